@@ -576,15 +576,21 @@ def analyse(table: str, roots, out_dir, presets=None, figures: bool = True, n_bo
     return {"rows": rows, "reliability": rel, "figures": figs, "trials": len(trials)}
 
 
-def analyse_summary(roots, out_dir, tables=("table2", "table3", "table4"), n_boot: int = 2000) -> dict:
+def analyse_summary(roots, out_dir, tables=("table2", "table3", "table4"), n_boot: int = 2000,
+                    table_rows_by_name: dict | None = None) -> dict:
     """Every setting of Tables 2-4 together (paper Figure 15): out_dir/summary.md, summary.csv and
-    figures/summary_wins (heat map of won/20 per setting and agent, ours beside the paper's)."""
+    figures/summary_wins (heat map of won/20 per setting and agent, ours beside the paper's).
+    table_rows_by_name: the rows of each table as ``analyse`` returned them (with the rows it kept,
+    marked †); without it the rows are computed from the trials under the roots. The heat map reads
+    only the rows, so it is drawn in either case; the reliability statistics need every trial and
+    cover the settings with trials."""
     roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
     out_dir = Path(out_dir)
     trials = collect(*roots)
     rows, seen = [], set()
     for t in tables:
-        for r in table_rows(trials, t):
+        given = (table_rows_by_name or {}).get(t)
+        for r in (given if given is not None else table_rows(trials, t)):
             if (r["preset"], r["agent"], r["metric"]) not in seen:
                 seen.add((r["preset"], r["agent"], r["metric"]))
                 rows.append(r)
@@ -592,7 +598,7 @@ def analyse_summary(roots, out_dir, tables=("table2", "table3", "table4"), n_boo
     rel = reliability(trials, presets, n_boot=n_boot)
     from experiments import figures as F
 
-    fig = F.wins_heatmap(rows, out_dir / "figures" / "summary_wins")
+    fig = F.wins_heatmap(rows, out_dir / "figures" / "summary_wins", metric="won")
     write_csv(rows, out_dir / "summary.csv")
     md = markdown(rows, "table2", rel, roots, [fig] if fig else [])
     md = md.replace("# table2: ours vs", "# Every setting of Tables 2-4 (Figure 15): ours vs", 1)

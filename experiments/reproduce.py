@@ -313,6 +313,7 @@ def main(argv=None) -> int:
     from experiments.analysis import analyse
 
     out = args.out or root / "results"
+    rows_by_table = {}
     for t in tables:
         ps = None
         if presets:
@@ -322,13 +323,14 @@ def main(argv=None) -> int:
         elif args.cfd or t in CFD_TABLES:
             ps = table_presets(t, True)  # CFD rows appear (as 'not run') even without --cfd
         res = analyse(t, [root], out, ps, figures=not args.no_figures, keep=args.keep_rows)
+        rows_by_table[t] = res["rows"]
         ran = [r for r in res["rows"] if r["n"]]
         print(f"{t}: {len(ran)}/{len(res['rows'])} rows with runs ({res['trials']} trials under {root}); "
               f"flagged {sum(bool(r['flag']) for r in ran)}; {out / (t + '.md')}")
     if args.table == "all" and not presets:
         from experiments.analysis import analyse_summary
 
-        analyse_summary([root], out)
+        analyse_summary([root], out, table_rows_by_name=rows_by_table)  # with the rows kept (--keep-rows)
         print(f"summary of Tables 2-4: {out / 'summary.md'}")
     return 1 if failed else 0
 

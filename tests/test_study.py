@@ -430,3 +430,30 @@ def test_analysis_keeps_earlier_rows_of_lost_cells(tmp_path):
     again = {(r["preset"], r["agent"]): r for r in A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50)["rows"]}
     assert again[("rb_500", "ddpg")]["n"] == 0 and "†" not in (out / "table2.md").read_text()
     assert "earlier_reliability" not in json.loads((out / "table2.json").read_text())
+
+
+def test_summary_takes_the_kept_rows_of_each_table(tmp_path):
+    """Figure 15's summary over every setting: given the tables' rows (with the rows kept for lost
+    cells) it shows them; from the trials alone a lost cell reads 'not run'."""
+    make_synthetic(tmp_path / "runs")
+    out = tmp_path / "out"
+    A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50)
+    import shutil
+
+    shutil.rmtree(tmp_path / "runs" / "singles")  # rb_500/ddpg lost
+    rows = A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50, keep=True)["rows"]
+    with_kept = A.analyse_summary([tmp_path / "runs"], out, tables=("table2",), n_boot=50,
+                                  table_rows_by_name={"table2": rows})
+    cell = {(r["preset"], r["agent"]): r for r in with_kept["rows"]}
+    assert cell[("rb_500", "ddpg")]["won"] == 20 and cell[("rb_500", "ddpg")]["kept"]
+    assert cell[("baseline", "td3")]["won"] == 15
+    assert (out / "figures" / "summary_wins.png").stat().st_size > 0
+    assert "20/20 †" in (out / "summary.md").read_text()
+    with open(out / "summary.csv") as f:
+        got = {(r["preset"], r["agent"]): r["won"] for r in csv.DictReader(f)}
+    assert got[("rb_500", "ddpg")] == "20"
+    # every trial of the summary's reliability statistics is still under the roots
+    assert with_kept["reliability"]["agents"]["ddpg"]["trials"] == 20
+    alone = {(r["preset"], r["agent"]): r for r in A.analyse_summary([tmp_path / "runs"], out, tables=("table2",),
+                                                                     n_boot=50)["rows"]}
+    assert alone[("rb_500", "ddpg")]["n"] == 0
