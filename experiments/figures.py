@@ -181,40 +181,52 @@ def action_pdfs(trials, presets, stem, winners_only: bool = True, bins: int = 41
     return _save(fig, stem)
 
 
-def wins_heatmap(rows, stem, metric: str | None = None) -> Path | None:
-    """Won out of n per setting and agent: ours (left) and the paper's (right), as percentages."""
+def wins_grid(rows, metric: str | None = None):
+    """The cells of ``wins_heatmap``: one line per (setting, metric) of ``rows`` (one metric when
+    ``metric`` is given) and one column per agent. Returns (labels, ours, paper, text of ours, text
+    of the paper's), the fractions NaN where there is no value; None if no row is left."""
     rows = [r for r in rows if metric is None or r["metric"] == metric]
-    if metric is None and rows:
-        m0 = rows[0]["metric"]
-        rows = [r for r in rows if r["metric"] == m0]
-    presets = list(dict.fromkeys(r["preset"] for r in rows))
-    if not presets:
+    lines = list(dict.fromkeys((r["preset"], r["metric"]) for r in rows))
+    if not lines:
         return None
-    ours = np.full((len(presets), len(AGENTS)), np.nan)
+    multi = len({m for _, m in lines}) > 1
+    ours = np.full((len(lines), len(AGENTS)), np.nan)
     paper = np.full_like(ours, np.nan)
-    txt_o = [["" for _ in AGENTS] for _ in presets]
+    txt_o = [["" for _ in AGENTS] for _ in lines]
+    txt_p = [["" for _ in AGENTS] for _ in lines]
     for r in rows:
-        i, j = presets.index(r["preset"]), AGENTS.index(r["agent"])
+        i, j = lines.index((r["preset"], r["metric"])), AGENTS.index(r["agent"])
         if r["n"]:
             ours[i, j] = r["won"] / r["n"]
-            txt_o[i][j] = f"{r['won']}/{r['n']}" + ("!" if r["flag"] else "")
+            txt_o[i][j] = f"{r['won']}/{r['n']}" + ("!" if r["flag"] else "") + (" †" if r.get("kept") else "")
         if r["paper_won"] is not None:
             paper[i, j] = r["paper_won"] / r["paper_of"]
+            txt_p[i][j] = f"{r['paper_won']}/{r['paper_of']}"
+    labels = [case_label(p) + (" " + re.sub(r"^won_(ood_)?", "", m) if multi else "") for p, m in lines]
+    return labels, ours, paper, txt_o, txt_p
+
+
+def wins_heatmap(rows, stem, metric: str | None = None) -> Path | None:
+    """Won out of n per setting and agent: ours (left) and the paper's (right), as fractions. A
+    table with several metrics (Table 5: evaluation and random points; Table B1: six ood targets)
+    gets one line per (setting, metric) unless ``metric`` picks one (``wins_grid``). ``!``: the
+    paper's value is outside our 95% interval; ``†``: a row kept from an earlier analysis."""
+    grid = wins_grid(rows, metric)
+    if grid is None:
+        return None
+    labels, ours, paper, txt_o, txt_p = grid
+    wide = max(len(s) for s in labels) > 14
     plt = _plt()
-    txt_p = [["" for _ in AGENTS] for _ in presets]
-    for r in rows:
-        if r["paper_won"] is not None:
-            txt_p[presets.index(r["preset"])][AGENTS.index(r["agent"])] = f"{r['paper_won']}/{r['paper_of']}"
-    fig, axes = plt.subplots(1, 2, figsize=(8, 0.4 * len(presets) + 1.6), sharey=True)
-    for ax, data, title, txt in ((axes[0], ours, "ours (!: paper outside our 95% CI)", txt_o),
+    fig, axes = plt.subplots(1, 2, figsize=(8 + 0.6 * wide, 0.4 * len(labels) + 1.6), sharey=True)
+    for ax, data, title, txt in ((axes[0], ours, "ours (!: paper outside our 95% CI; †: kept row)", txt_o),
                                  (axes[1], paper, "paper", txt_p)):
         im = ax.imshow(data, cmap="RdYlGn", vmin=0, vmax=1, aspect="auto")
         ax.set_xticks(range(len(AGENTS)), [a.upper() for a in AGENTS])
         ax.set_title(title, fontsize=9)
-        for i in range(len(presets)):
+        for i in range(len(labels)):
             for j in range(len(AGENTS)):
                 ax.text(j, i, txt[i][j] or "-", ha="center", va="center", fontsize=7)
-    axes[0].set_yticks(range(len(presets)), [case_label(p) for p in presets])
+    axes[0].set_yticks(range(len(labels)), labels)
     fig.colorbar(im, ax=axes, label="won fraction", shrink=0.8)
     return _save(fig, stem)
 
@@ -311,7 +323,7 @@ def table_figures(trials, table: str, rows, presets, out_dir) -> list[Path]:
         for p in presets:  # Fig. 14a-b: the SAC policies of every setting
             if p != first and group(ts, p, "sac"):
                 figs.append(policies(group(ts, p, "sac"), out_dir / f"{table}_{p}_policies_sac"))
-    if table in ("table5", "tableB1"):
+    if table == "table5":  # the test targets, ood ones included: Table B1's trials are Table 5's
         for p in presets:
             for a in AGENTS:
                 if group(ts, p, a):

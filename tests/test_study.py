@@ -457,3 +457,27 @@ def test_summary_takes_the_kept_rows_of_each_table(tmp_path):
     alone = {(r["preset"], r["agent"]): r for r in A.analyse_summary([tmp_path / "runs"], out, tables=("table2",),
                                                                      n_boot=50)["rows"]}
     assert alone[("rb_500", "ddpg")]["n"] == 0
+
+
+def test_wins_grid_one_line_per_setting_and_metric(tmp_path):
+    """The won/n heat map of a table with several metrics (Table B1: six ood targets) has a line
+    per (setting, metric); one metric picked, a line per setting; kept rows carry their †."""
+    d = tmp_path / "bvar_lo" / "ddpg" / "member_00"
+    fake_trial(d, "bvar_lo", "ddpg", 0, True,
+               tests={"ood": {"won": 6, "total": 6, "all_won": True, "mean_return": 50.0, "returns": [50.0] * 6,
+                              "won_each": [True, False, True, False, True, False]}})
+    from experiments import figures as F
+
+    rows = A.table_rows(A.collect(tmp_path), "tableB1", ["bvar_lo", "bvar_cfd"])
+    labels, ours, paper, txt_o, txt_p = F.wins_grid(rows)
+    assert len(labels) == 12 and labels[0].endswith(" y=+0.4c") and labels[5].endswith(" y=-0.8c")
+    j = list(F.AGENTS).index("ddpg")
+    np.testing.assert_array_equal(ours[:6, j], [1, 0, 1, 0, 1, 0])
+    assert np.isnan(ours[6:, j]).all() and np.isnan(ours[:, list(F.AGENTS).index("sac")]).all()
+    assert txt_p[0][j] == "18/20" and paper[0, j] == 0.9  # the paper's Table B1, DDPG at y = +0.4c
+    assert txt_o[1][j].startswith("0/1")
+    labels1, ours1, *_ = F.wins_grid(rows, metric="won_ood_y=-0.6c")
+    assert len(labels1) == 2 and " y=" not in labels1[0] and ours1[0, j] == 0
+    rows[0] = {**rows[0], "kept": True}
+    assert F.wins_grid(rows)[3][0][j].endswith("†")
+    assert F.wins_heatmap(rows, tmp_path / "wins").stat().st_size > 0
