@@ -486,8 +486,11 @@ def _reliability_lines(rel: dict, heading: str) -> list:
     return lines
 
 
-def markdown(rows, table: str, rel: dict | None = None, roots=(), figures=(), earlier: dict | None = None) -> str:
-    """A table in Markdown: ours beside the paper's, then the aggregate reliability statistics."""
+def markdown(rows, table: str, rel: dict | None = None, roots=(), figures=(), earlier: dict | None = None,
+             drawn: bool = False) -> str:
+    """A table in Markdown: ours beside the paper's, then the aggregate reliability statistics.
+    drawn: the figures were drawn by this analysis, from the trials under the roots (so without the
+    kept rows' trials, which the caption then says)."""
     multi = len(METRICS[table]) > 1
     lines = [f"# {table}: ours vs Berger et al. (2024)", ""]
     if roots:
@@ -526,7 +529,11 @@ def markdown(rows, table: str, rel: dict | None = None, roots=(), figures=(), ea
     if earlier and earlier.get("agents"):
         lines += _reliability_lines(earlier, "## Reliability of the earlier analysis, with the † rows' trials")
     if figures:
-        lines += ["", "## Figures", ""] + [f"- [{Path(f).name}]({Path(f).name if Path(f).parent.name != 'figures' else 'figures/' + Path(f).name})"
+        lines += ["", "## Figures", ""]
+        if drawn and kept:
+            lines += ["Drawn from the trials under the roots: the † rows are in the won/n heat map, which "
+                      "reads the rows, and in no other figure (their trials are gone).", ""]
+        lines += [f"- [{Path(f).name}]({Path(f).name if Path(f).parent.name != 'figures' else 'figures/' + Path(f).name})"
                                             for f in figures]
     return "\n".join(lines) + "\n"
 
@@ -570,7 +577,7 @@ def analyse(table: str, roots, out_dir, presets=None, figures: bool = True, n_bo
     else:  # the figures already drawn stay (and stay linked)
         figs = sorted(str(p) for p in (out_dir / "figures").glob(f"{table}_*.png"))
     write_csv(rows, out_dir / f"{table}.csv")
-    (out_dir / f"{table}.md").write_text(markdown(rows, table, rel, roots, figs, earlier))
+    (out_dir / f"{table}.md").write_text(markdown(rows, table, rel, roots, figs, earlier, drawn=figures))
     out = {"rows": rows, "reliability": rel, **({"earlier_reliability": earlier} if earlier else {})}
     (out_dir / f"{table}.json").write_text(json.dumps(out, indent=1, default=str))
     return {"rows": rows, "reliability": rel, "figures": figs, "trials": len(trials)}

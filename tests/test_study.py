@@ -422,11 +422,15 @@ def test_analysis_keeps_earlier_rows_of_lost_cells(tmp_path):
     assert not rows[("baseline", "td3")].get("kept") and rows[("baseline", "td3")]["won"] == 15
     md = (out / "table2.md").read_text()
     assert "20/20 †" in md and "1 rows are kept" in md
+    assert "† rows are in the won/n heat map" not in md  # no figure drawn, none captioned
     saved = json.loads((out / "table2.json").read_text())
     # the reliability of the earlier analysis (with rb_500/ddpg's trials) is carried beside the new one
     assert saved["earlier_reliability"]["agents"]["ddpg"]["trials"] == 40
     assert saved["reliability"]["agents"]["ddpg"]["trials"] == 20
     assert "Reliability of the earlier analysis" in md
+    drawn = A.analyse("table2", [tmp_path / "runs"], out, figures=True, n_boot=50, keep=True)
+    assert any(Path(f).name == "table2_learning_curves.png" for f in drawn["figures"])
+    assert "the † rows are in the won/n heat map, which reads the rows, and in no other figure" in (out / "table2.md").read_text()
     again = {(r["preset"], r["agent"]): r for r in A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50)["rows"]}
     assert again[("rb_500", "ddpg")]["n"] == 0 and "†" not in (out / "table2.md").read_text()
     assert "earlier_reliability" not in json.loads((out / "table2.json").read_text())
