@@ -485,3 +485,31 @@ def test_wins_grid_one_line_per_setting_and_metric(tmp_path):
     rows[0] = {**rows[0], "kept": True}
     assert F.wins_grid(rows)[3][0][j].endswith("†")
     assert F.wins_heatmap(rows, tmp_path / "wins").stat().st_size > 0
+
+
+def test_noise_robustness_retests_every_member(compose_cfg, tmp_path):
+    """experiments.noise_robustness: each member's final policy re-tested on many noisy episodes;
+    without noise every episode is the same (fraction 0 or 1); the clipped mode bounds the pitch
+    rate the physics sees; bad modes are refused."""
+    from aerorl.trainer import Trainer
+    from experiments import noise_robustness as N
+
+    cfg = compose_cfg("+experiment=sigma_050", "episodes=2", "warmup_episodes=1", "progress=false", "members=2")
+    Trainer(cfg, tmp_path).run()
+    ms = N.members(tmp_path)
+    assert [m.name for m in ms] == ["member_00", "member_01"]
+    for m in ms:
+        assert N.win_fraction(m, 20, "none") in (0.0, 1.0)
+        f = N.win_fraction(m, 20, "trained", seed=3)
+        assert 0.0 <= f <= 1.0 and f == N.win_fraction(m, 20, "trained", seed=3)  # seeded
+    with pytest.raises(ValueError, match="mode"):
+        N.win_fraction(ms[0], 5, "loud")
+    assert N.main([str(tmp_path), "--modes", "loud"]) == 2
+
+    class Recorder:
+        def advance(self, beta_dot, mask=None):
+            self.seen = np.array(beta_dot)
+
+    rec = N.clip_pitch_rate(Recorder(), 2.0)
+    rec.advance(np.array([-5.0, 1.5, 3.0]))
+    np.testing.assert_array_equal(rec.seen, [-2.0, 1.5, 2.0])
