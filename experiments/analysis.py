@@ -534,7 +534,7 @@ def markdown(rows, table: str, rel: dict | None = None, roots=(), figures=(), ea
             lines += ["Drawn from the trials under the roots: the † rows are in the won/n heat map, which "
                       "reads the rows, and in no other figure (their trials are gone).", ""]
         lines += [f"- [{Path(f).name}]({Path(f).name if Path(f).parent.name != 'figures' else 'figures/' + Path(f).name})"
-                                            for f in figures]
+                  for f in figures]
     return "\n".join(lines) + "\n"
 
 
