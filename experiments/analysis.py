@@ -561,24 +561,31 @@ def analyse(table: str, roots, out_dir, presets=None, figures: bool = True, n_bo
             keep: bool = False) -> dict:
     """Table `table` from the runs under `roots`: writes out_dir/TABLE.md, TABLE.csv, TABLE.json
     (rows and reliability statistics) and the figures under out_dir/figures/. Returns the rows.
-    keep: cells without runs keep their row of the TABLE.json already in out_dir (keep_earlier_rows)."""
+    keep: cells without runs keep their row of the TABLE.json already in out_dir (keep_earlier_rows).
+    figures=False keeps the figures of the last analysis that drew them, listed (and captioned) as then."""
     roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     trials = collect(*roots)
     rows = table_rows(trials, table, presets)
-    earlier = keep_earlier_rows(rows, out_dir / f"{table}.json") if keep else None
+    prev_json = out_dir / f"{table}.json"
+    prev = json.loads(prev_json.read_text()) if prev_json.exists() else {}
+    earlier = keep_earlier_rows(rows, prev_json) if keep else None
     rows_presets = list(dict.fromkeys(r["preset"] for r in rows))
     rel = reliability(trials, rows_presets, n_boot=n_boot)
     if figures:
         from experiments import figures as F
 
         figs = F.table_figures(trials, table, rows, rows_presets, out_dir / "figures")
-    else:  # the figures already drawn stay (and stay linked)
-        figs = sorted(str(p) for p in (out_dir / "figures").glob(f"{table}_*.png"))
+        drawn = True
+    else:  # the figures already drawn stay, listed as they were drawn (else as found)
+        listed = [out_dir / "figures" / n for n in prev.get("figures", [])]
+        figs = [str(p) for p in listed if p.exists()] or sorted(str(p) for p in (out_dir / "figures").glob(f"{table}_*.png"))
+        drawn = bool(prev.get("figures_drawn")) and bool(listed)
     write_csv(rows, out_dir / f"{table}.csv")
-    (out_dir / f"{table}.md").write_text(markdown(rows, table, rel, roots, figs, earlier, drawn=figures))
-    out = {"rows": rows, "reliability": rel, **({"earlier_reliability": earlier} if earlier else {})}
+    (out_dir / f"{table}.md").write_text(markdown(rows, table, rel, roots, figs, earlier, drawn=drawn))
+    out = {"rows": rows, "reliability": rel, **({"earlier_reliability": earlier} if earlier else {}),
+           "figures": [Path(f).name for f in figs], "figures_drawn": drawn}
     (out_dir / f"{table}.json").write_text(json.dumps(out, indent=1, default=str))
     return {"rows": rows, "reliability": rel, "figures": figs, "trials": len(trials)}
 

@@ -430,7 +430,12 @@ def test_analysis_keeps_earlier_rows_of_lost_cells(tmp_path):
     assert "Reliability of the earlier analysis" in md
     drawn = A.analyse("table2", [tmp_path / "runs"], out, figures=True, n_boot=50, keep=True)
     assert any(Path(f).name == "table2_learning_curves.png" for f in drawn["figures"])
-    assert "the † rows are in the won/n heat map, which reads the rows, and in no other figure" in (out / "table2.md").read_text()
+    caption = "the † rows are in the won/n heat map, which reads the rows, and in no other figure"
+    assert caption in (out / "table2.md").read_text()
+    listed = [line for line in (out / "table2.md").read_text().splitlines() if line.startswith("- [table2_")]
+    A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50, keep=True)  # figures kept as drawn
+    md = (out / "table2.md").read_text()
+    assert caption in md and [line for line in md.splitlines() if line.startswith("- [table2_")] == listed
     again = {(r["preset"], r["agent"]): r for r in A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50)["rows"]}
     assert again[("rb_500", "ddpg")]["n"] == 0 and "†" not in (out / "table2.md").read_text()
     assert "earlier_reliability" not in json.loads((out / "table2.json").read_text())
