@@ -538,15 +538,14 @@ def markdown(rows, table: str, rel: dict | None = None, roots=(), figures=(), ea
     return "\n".join(lines) + "\n"
 
 
-def keep_earlier_rows(rows, earlier: Path) -> dict | None:
-    """Rows without trials take the row of an earlier analysis (``earlier``: its TABLE.json) where
+def keep_earlier_rows(rows, prev: dict) -> dict | None:
+    """Rows without trials take the row of an earlier analysis (``prev``: its TABLE.json, parsed) where
     that one had trials, marked ``kept``: the runs of a cell can be lost while its published
     numbers stand. The reliability statistics cannot be recomputed without every trial, so the
     earlier analysis's statistics are returned (the oldest ones that still stand, when that
     analysis kept rows itself) to be shown beside the new ones; None if no row was kept."""
-    if not Path(earlier).exists():
+    if not prev:
         return None
-    prev = json.loads(Path(earlier).read_text())
     old = {(r["preset"], r["agent"], r["metric"]): r for r in prev["rows"] if r.get("n")}
     kept = 0
     for i, r in enumerate(rows):
@@ -568,9 +567,9 @@ def analyse(table: str, roots, out_dir, presets=None, figures: bool = True, n_bo
     out_dir.mkdir(parents=True, exist_ok=True)
     trials = collect(*roots)
     rows = table_rows(trials, table, presets)
-    prev_json = out_dir / f"{table}.json"
+    prev_json = out_dir / f"{table}.json"  # the last analysis: its rows (keep) and its figure list
     prev = json.loads(prev_json.read_text()) if prev_json.exists() else {}
-    earlier = keep_earlier_rows(rows, prev_json) if keep else None
+    earlier = keep_earlier_rows(rows, prev) if keep else None
     rows_presets = list(dict.fromkeys(r["preset"] for r in rows))
     rel = reliability(trials, rows_presets, n_boot=n_boot)
     if figures:

@@ -35,12 +35,23 @@ def clip_pitch_rate(physics, bound: float):
     return physics
 
 
-def win_fraction(run_dir: Path, episodes: int, mode: str, seed: int = 0) -> float:
-    """Fraction of ``episodes`` episodes on the run's first test target that reach B."""
-    if mode not in MODES:
-        raise ValueError(f"mode: one of {MODES}, got {mode!r}")
+def win_fractions(run_dir: Path, episodes: int, modes=MODES, seed: int = 0) -> list[float]:
+    """Per mode, the fraction of ``episodes`` episodes on the run's first test target that reach B
+    (the run's policy loaded once)."""
+    bad = [m for m in modes if m not in MODES]
+    if bad:
+        raise ValueError(f"mode: one of {MODES}, got {bad}")
     cfg, task, agent, _ = load_run(run_dir)
     target = eval_set(str(cfg.env.test_sets[0]), task).reshape(-1, 2)[:1]
+    return [_fraction(cfg, task, agent, target, episodes, m, seed) for m in modes]
+
+
+def win_fraction(run_dir: Path, episodes: int, mode: str, seed: int = 0) -> float:
+    """Fraction of ``episodes`` episodes on the run's first test target that reach B, in one mode."""
+    return win_fractions(run_dir, episodes, [mode], seed)[0]
+
+
+def _fraction(cfg, task, agent, target, episodes: int, mode: str, seed: int) -> float:
     noise = 0.0 if mode == "none" else float(cfg.env.action_noise)
     physics = make_physics(cfg.env, episodes)
     if mode == "clipped":
@@ -79,7 +90,7 @@ def main(argv=None) -> int:
         return 2
     for run in args.runs:
         ms = members(run)
-        fr = np.array([[win_fraction(m, args.episodes, mode, seed=i) for mode in modes] for i, m in enumerate(ms)])
+        fr = np.array([win_fractions(m, args.episodes, modes, seed=i) for i, m in enumerate(ms)])
         print(f"{run}: win fraction over {args.episodes} episodes per member ({' / '.join(modes)})")
         for m, f in zip(ms, fr):
             print(f"  {m.name}: " + " / ".join(f"{v:.3f}" for v in f))
