@@ -413,8 +413,16 @@ def normalised_returns(trials, presets) -> dict:
 def reliability(trials, presets, n_boot: int = 2000, seed: int = 0) -> dict:
     """Aggregate interval estimates per agent over the settings (stratified bootstrap, 95%):
     win rate, mean and IQM of the per-setting min-max normalised test return; and P(X > Y) of
-    the raw test return for each pair of agents."""
+    the raw test return for each pair of agents.
+
+    Only the settings that every agent with trials has run enter ("settings"; the others are
+    "left_out"), so that the agents are compared on the same settings and each setting's min-max
+    normalisation spans every agent (over one agent's trials alone it would stretch their spread,
+    winners included, to [0, 1])."""
     presets = [p for p in presets if group(trials, p)]
+    agents = [a for a in AGENTS if any(group(trials, p, a) for p in presets)]
+    left_out = [p for p in presets if not all(group(trials, p, a) for a in agents)]
+    presets = [p for p in presets if p not in left_out]
     norm = normalised_returns(trials, presets)
     per_agent = {}
     for a in AGENTS:
@@ -434,7 +442,7 @@ def reliability(trials, presets, n_boot: int = 2000, seed: int = 0) -> dict:
         for y in AGENTS:
             if x != y and x in per_agent and y in per_agent:
                 pairs[f"P({x} > {y})"] = prob_improvement(raw[x], raw[y], n_boot, seed)
-    return {"agents": per_agent, "prob_improvement": pairs}
+    return {"agents": per_agent, "prob_improvement": pairs, "settings": presets, "left_out": left_out}
 
 
 # ============================================================================ outputs
@@ -469,10 +477,22 @@ def _num(v, fmt="{:.2f}") -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v)
 
 
+def _settings_sentence(rel: dict) -> str:
+    """Which settings the statistics cover (older analyses did not record it: empty)."""
+    if "settings" not in rel:
+        return ""
+    names = lambda ps: ", ".join(CASE_NAMES.get(p, p) for p in ps)  # noqa: E731
+    out = f" Settings: {names(rel['settings'])}" if rel["settings"] else " No setting has every agent's trials"
+    if rel.get("left_out"):
+        out += f"; left out, not run for every agent: {names(rel['left_out'])}"
+    return out + "."
+
+
 def _reliability_lines(rel: dict, heading: str) -> list:
     lines = ["", heading, "",
              "Win rate over every trial; test return min-max normalised per setting over all agents' trials, "
-             "then mean and IQM; trials resampled within each setting (2000 replicates).", "",
+             "then mean and IQM; trials resampled within each setting (2000 replicates)."
+             + _settings_sentence(rel), "",
              "| agent | settings | trials | win rate | normalised return: mean | IQM |", "|---|---|---|---|---|---|"]
     for a, st in rel["agents"].items():
         f3 = lambda v: f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]"  # noqa: E731

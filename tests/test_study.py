@@ -177,7 +177,14 @@ def test_reliability_statistics(tmp_path):
     sac, td3 = rel["agents"]["sac"], rel["agents"]["td3"]
     assert sac["win_rate"][0] == pytest.approx(19 / 20) and td3["win_rate"][0] == pytest.approx(15 / 20)
     assert td3["win_rate"][1] < 0.75 < td3["win_rate"][2]
-    assert rel["agents"]["ddpg"]["settings"] == 2 and rel["agents"]["ddpg"]["trials"] == 40
+    # rb_500 has only DDPG's trials: left out, so that every agent is compared on the same settings
+    # (and its min-max normalisation over DDPG's 20 winners alone would spread them over [0, 1])
+    assert rel["settings"] == ["baseline"] and rel["left_out"] == ["rb_500"]
+    assert rel["agents"]["ddpg"]["settings"] == 1 and rel["agents"]["ddpg"]["trials"] == 20
+    # baseline normalised over all 60 trials: min 60 (the losers), max 109.18 (SAC/DDPG seed 18)
+    x = (np.array([109.0 + 0.01 * s for s in range(19)] + [60.0]) - 60.0) / (109.18 - 60.0)
+    assert rel["agents"]["sac"]["norm_return_mean"][0] == pytest.approx(x.mean())
+    assert "left out, not run for every agent: RB^{500}." in "\n".join(A._reliability_lines(rel, "#"))
     p = rel["prob_improvement"]["P(sac > td3)"]
     assert p[1] <= p[0] <= p[2] and p[0] > 0.5
 
@@ -424,9 +431,10 @@ def test_analysis_keeps_earlier_rows_of_lost_cells(tmp_path):
     assert "20/20 †" in md and "1 rows are kept" in md
     assert "† rows are in the won/n heat map" not in md  # no figure drawn, none captioned
     saved = json.loads((out / "table2.json").read_text())
-    # the reliability of the earlier analysis (with rb_500/ddpg's trials) is carried beside the new one
-    assert saved["earlier_reliability"]["agents"]["ddpg"]["trials"] == 40
-    assert saved["reliability"]["agents"]["ddpg"]["trials"] == 20
+    # the reliability of the earlier analysis (when rb_500/ddpg's trials existed) is carried beside the
+    # new one; each leaves out the settings that not every agent has run
+    assert saved["earlier_reliability"]["left_out"] == ["rb_500"] and saved["reliability"]["left_out"] == ["p_80"]
+    assert saved["earlier_reliability"]["agents"]["ddpg"]["trials"] == saved["reliability"]["agents"]["ddpg"]["trials"] == 20
     assert "Reliability of the earlier analysis" in md
     drawn = A.analyse("table2", [tmp_path / "runs"], out, figures=True, n_boot=50, keep=True)
     assert any(Path(f).name == "table2_learning_curves.png" for f in drawn["figures"])
