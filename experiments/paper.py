@@ -23,9 +23,12 @@ TABLES = {
     "table5": ["bvar_lo"],
     "tableB1": ["bvar_lo"],  # the ood test of the Table 5 runs: no runs of its own
 }
-# Navier-Stokes rows, run only with --cfd (single runs, members=1)
+# Navier-Stokes rows, run only with --cfd (single runs, members=1). A CFD episode costs about a
+# thousand low-order ones (~40 s with its evaluation here), so they checkpoint every 10 episodes
+# (the default 50 loses up to half an hour of a killed trial; a checkpoint costs about a second).
 CFD_TABLES = {"table4": ["cfd"], "table5": ["bvar_cfd"], "tableB1": ["bvar_cfd"]}
-CFD_OVERRIDES = {"cfd": ["env=cfd"], "bvar_cfd": ["env=cfd_variable"]}
+CFD_CHECKPOINT = ["checkpoint_every=10"]
+CFD_OVERRIDES = {"cfd": ["env=cfd"] + CFD_CHECKPOINT, "bvar_cfd": ["env=cfd_variable"] + CFD_CHECKPOINT}
 CFD_EPISODES = 500
 ALL_TABLES = ("table2", "table3", "table4", "table5", "tableB1")
 

@@ -257,6 +257,7 @@ def test_plan_covers_tables_and_skips_finished(tmp_path):
     cfd = R.plan(["table4", "table5"], tmp_path, cfd=True)
     cfd_argv = [c.argv for c in cfd if any(a.startswith("env=cfd") for a in c.argv)]
     assert len(cfd_argv) == 2 and all("members=1" in a and "episodes=500" in a for a in cfd_argv)
+    assert all("checkpoint_every=10" in a for a in cfd_argv)  # CFD episodes are dear: checkpoint often
     assert any("env=cfd_variable" in a for a in cfd_argv)
     # finish baseline/sac (ensemble layout) and one seed of rb_500/ddpg in single mode
     for s in range(20):
