@@ -15,6 +15,16 @@ that an ensemble cell of 20 trials x 1000 episodes packs to about 200 kB (xz).
 ``restore`` unpacks every archived cell whose trials are missing under a root, so that
 ``python -m experiments.reproduce`` skips them and the analysis finds them, exactly as if they
 had been trained there. Used by ``python -m experiments.reproduce ... --archive [DIR]``.
+
+Unfinished runs are carried too, where their checkpoint is small: ``carry`` packs the
+``checkpoint/`` (and the ``eval.csv`` files) of every run directory of an unfinished cell into
+``ARCHIVE/unfinished/PRESET/AGENT[/seed_S].tar.xz`` when it is at most ``limit_mb`` (a CFD trial:
+agent, optimisers and a buffer of <= 500 episodes, a few MB; an ensemble of 20 low-order members
+holds 20 buffers, hundreds of MB, and stays behind), and ``restore_unfinished`` puts it back
+where the run directory has no checkpoint, so that the next command resumes the run where the
+lost machine last checkpointed it (the trainer checks that the configuration is the same). A
+finished cell's carried checkpoints are deleted when it is archived. TensorBoard events of the
+carried episodes are not kept.
 """
 
 from __future__ import annotations
@@ -29,6 +39,9 @@ from pathlib import Path
 from experiments.paper import ROOT
 
 DEFAULT_ARCHIVE = ROOT / "docs" / "results" / "study" / "archive"
+UNFINISHED = "unfinished"
+CHECKPOINT = "checkpoint"  # aerorl.trainer.CHECKPOINT (not imported: the analysis needs no torch)
+CARRY_LIMIT_MB = 16.0
 TOP_FILES = ("config.yaml", ".hydra/overrides.yaml")
 TRIAL_FILES = ("results.json", "eval.csv", "test_trajectory.csv")
 
@@ -55,6 +68,26 @@ def round_csv(text: str, digits: int = 7) -> str:
     return out.getvalue()
 
 
+def _write_tar(files, base: Path, dest: Path, preset: int = 9) -> Path:
+    """``files`` (paths under ``base``) into the xz tar ``dest``, written atomically, with
+    reproducible bytes (mtime 0, no owner) and the floats of CSV files rounded (round_csv)."""
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:xz", preset=preset) as tar:
+        for f in files:
+            data = f.read_bytes()
+            if f.suffix == ".csv":
+                data = round_csv(data.decode()).encode()
+            info = tarfile.TarInfo(f.relative_to(base).as_posix())
+            info.size, info.mode = len(data), 0o644
+            tar.addfile(info, io.BytesIO(data))
+    tmp = dest.with_name(dest.name + ".tmp")
+    tmp.write_bytes(buf.getvalue())
+    tmp.replace(dest)
+    return dest
+
+
 def pack(cell: Path, results: list[Path], dest: Path) -> Path:
     """Pack one finished cell (its directory and the results.json of each of its trials) into
     ``dest``, written atomically; paths inside are relative to the cell directory."""
@@ -65,21 +98,7 @@ def pack(cell: Path, results: list[Path], dest: Path) -> Path:
     files = [cell / f for f in TOP_FILES if (cell / f).exists()]
     for d in sorted({Path(p).parent for p in results}):
         files += [d / f for f in TRIAL_FILES if (d / f).exists()]
-    dest = Path(dest)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w:xz", preset=9) as tar:
-        for f in files:
-            data = f.read_bytes()
-            if f.suffix == ".csv":
-                data = round_csv(data.decode()).encode()
-            info = tarfile.TarInfo(f.relative_to(cell).as_posix())
-            info.size, info.mode = len(data), 0o644  # mtime 0, no owner: reproducible bytes
-            tar.addfile(info, io.BytesIO(data))
-    tmp = dest.with_name(dest.name + ".tmp")
-    tmp.write_bytes(buf.getvalue())
-    tmp.replace(dest)
-    return dest
+    return _write_tar(files, cell, dest)
 
 
 def unpack(src: Path, cell: Path) -> list[Path]:
@@ -126,4 +145,69 @@ def restore(archive, cells: dict) -> list[tuple[str, str]]:
         if src.exists() and not all(Path(p).exists() for p in results):
             unpack(src, cell)
             restored.append((preset, agent))
+    return restored
+
+
+# ---------------------------------------------------------------------- unfinished runs
+def unfinished_archive(archive, preset: str, agent: str, rel: str = ".") -> Path:
+    """Where the checkpoint of one run directory of a cell is carried (``rel``: the run directory
+    relative to the cell: ``.`` for an ensemble, ``seed_S`` for single runs)."""
+    name = agent if rel in (".", "") else f"{agent}/{rel}"
+    return Path(archive) / UNFINISHED / preset / f"{name}.tar.xz"
+
+
+def _run_dirs(cell: Path, results: list[Path]) -> list[Path]:
+    """The directories that can hold a run's checkpoint: the cell (an ensemble, or one run) and
+    the directory of each unfinished trial (single runs: seed_S)."""
+    return sorted({Path(cell)} | {Path(p).parent for p in results if not Path(p).exists()})
+
+
+def _carry_files(d: Path) -> list[Path]:
+    ck = d / CHECKPOINT
+    if not (ck / "trainer.json").exists():  # no checkpoint, or one being written
+        return []
+    return sorted(f for f in ck.iterdir() if f.is_file()) + sorted(d.glob("eval.csv")) + sorted(d.glob("member_*/eval.csv"))
+
+
+def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> list[Path]:
+    """Pack the checkpoint of every run of an unfinished cell whose checkpoint files total at most
+    ``limit_mb`` MB and are newer than their carried copy; delete the carried checkpoints of
+    finished cells. Returns the archives written."""
+    written = []
+    for (preset, agent), (cell, results) in cells.items():
+        if results and all(Path(p).exists() for p in results):
+            stale = Path(archive) / UNFINISHED / preset
+            for f in [stale / f"{agent}.tar.xz", *sorted((stale / agent).glob("*.tar.xz"))]:
+                if f.exists():
+                    f.unlink()
+                    log(f"deleted {f} (the cell is finished)")
+            continue
+        for d in _run_dirs(cell, results):
+            files = _carry_files(d)
+            if not files:
+                continue
+            dest = unfinished_archive(archive, preset, agent, d.relative_to(cell).as_posix())
+            size = sum(f.stat().st_size for f in files) / 2 ** 20
+            if size > limit_mb:
+                log(f"not carried: {d} (checkpoint {size:.0f} MB > {limit_mb:g} MB)")
+                continue
+            newest = max(f.stat().st_mtime for f in files)
+            if dest.exists() and dest.stat().st_mtime >= newest:
+                continue
+            written.append(_write_tar(files, d, dest, preset=6))
+    return written
+
+
+def restore_unfinished(archive, cells: dict) -> list[Path]:
+    """Unpack each carried checkpoint whose run directory has none (a lost machine); returns the
+    run directories restored."""
+    restored = []
+    for (preset, agent), (cell, results) in cells.items():
+        if results and all(Path(p).exists() for p in results):
+            continue
+        for d in _run_dirs(cell, results):
+            src = unfinished_archive(archive, preset, agent, d.relative_to(cell).as_posix())
+            if src.exists() and d not in restored and not (d / CHECKPOINT).exists() and not (d / "results.json").exists():
+                unpack(src, d)
+                restored.append(d)
     return restored

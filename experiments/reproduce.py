@@ -20,6 +20,8 @@ The default ROOT is runs/study; with --seeds or --episodes it is runs/study_s{SE
 so that short runs never mix with full ones. ``--archive`` keeps the finished cells, small, in the
 repository (docs/results/study/archive, experiments/archive.py) and restores them into ROOT, so
 that a study survives the loss of its machine: ``python -m experiments.reproduce all --archive``.
+It carries the small checkpoints of unfinished runs too (the CFD trials; ``--carry-limit``): run
+``... --status --archive`` before the machine goes, commit the archive, and the next machine resumes them.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from experiments.archive import DEFAULT_ARCHIVE
+from experiments.archive import CARRY_LIMIT_MB, DEFAULT_ARCHIVE
 from experiments.paper import (AGENTS, ALL_TABLES, CFD_EPISODES, CFD_OVERRIDES, CFD_TABLES, CONF_DIR, ROOT,
                                table_presets)
 
@@ -245,11 +247,14 @@ def execute(cmds, dry_run: bool = False, log=print) -> int:
     return failed
 
 
-def _archive(archive, study_cells) -> None:
-    from experiments.archive import archive_finished
+def _archive(archive, study_cells, carry_limit: float) -> None:
+    from experiments.archive import archive_finished, carry
 
     for f in archive_finished(archive, study_cells):
         print(f"archived {f}")
+    if carry_limit > 0:
+        for f in carry(archive, study_cells, carry_limit):
+            print(f"carried the checkpoint of an unfinished run: {f}")
 
 
 def main(argv=None) -> int:
@@ -276,11 +281,16 @@ def main(argv=None) -> int:
     ap.add_argument("--archive", type=Path, nargs="?", const=DEFAULT_ARCHIVE, default=None, metavar="DIR",
                     help="restore the finished cells archived in DIR (default docs/results/study/archive) before "
                          "anything else, and archive every finished cell there after (experiments/archive.py)")
+    ap.add_argument("--carry-limit", type=float, default=None, metavar="MB",
+                    help="with --archive: also carry the checkpoints of unfinished runs up to MB each into "
+                         "DIR/unfinished and restore them into a lost root (default 16: the CFD trials; 0: none)")
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                     help="extra Hydra override for every command (repeatable), e.g. hydra.launcher.partition=cpu")
     args = ap.parse_args(argv)
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")
+    if args.carry_limit is not None and (args.carry_limit < 0 or args.archive is None):
+        ap.error(f"--carry-limit {args.carry_limit:g}: needs --archive and a size >= 0 MB")
     tables = list(ALL_TABLES) if args.table == "all" else [args.table]
     root = (args.root or default_root(args.seeds, args.episodes)).resolve()
     presets = args.presets.split(",") if args.presets else None
@@ -289,13 +299,17 @@ def main(argv=None) -> int:
     if bad:
         ap.error(f"--agents: unknown {bad}")
     study_cells = cells(tables, root, args.seeds, args.single, args.cfd, presets, agents)
+    carry_limit = CARRY_LIMIT_MB if args.carry_limit is None else args.carry_limit
     if args.archive is not None:
-        from experiments.archive import restore
+        from experiments.archive import restore, restore_unfinished
 
         back = restore(args.archive, study_cells)
         if back:
             print(f"restored {len(back)} finished cell(s) from {args.archive}: " + ", ".join(f"{p}/{a}" for p, a in back))
-        _archive(args.archive, study_cells)  # cells finished by an earlier, killed command
+        if carry_limit > 0:
+            for d in restore_unfinished(args.archive, study_cells):
+                print(f"restored the checkpoint of an unfinished run: {d} (it resumes from there)")
+        _archive(args.archive, study_cells, carry_limit)  # cells finished by an earlier, killed command
     if args.status:
         print(format_status(status(tables, root, args.seeds, args.single, args.episodes, args.cfd, presets, agents), root))
         return 0
@@ -307,7 +321,7 @@ def main(argv=None) -> int:
             print(f"nothing to run: every run of {args.table} under {root} is finished")
         failed = execute(cmds, args.dry_run)
     if args.archive is not None and not args.dry_run:
-        _archive(args.archive, study_cells)
+        _archive(args.archive, study_cells, carry_limit)
     if args.dry_run or args.no_analyse:
         return 1 if failed else 0
     from experiments.analysis import analyse

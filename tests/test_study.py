@@ -389,6 +389,57 @@ def test_archive_packs_finished_cells_small_and_restores_them(tmp_path, capsys):
                 tmp_path / "x.tar.xz")
 
 
+def test_archive_carries_a_killed_runs_checkpoint_across_a_lost_machine(compose_cfg, tmp_path, capsys):
+    """An unfinished run's small checkpoint is packed into ARCHIVE/unfinished, restored into a lost
+    root, and the run resumes from it to the numbers of an uninterrupted run; once finished, the
+    carried copy is deleted."""
+    import shutil
+    import tarfile
+
+    from aerorl.trainer import Trainer
+    from experiments import archive as AR
+
+    o = ["agent=sac", "members=1", "episodes=6", "warmup_episodes=2", "progress=false", "checkpoint_every=2", "seed=0"]
+    ref = Trainer(compose_cfg(*o), tmp_path / "ref").run()
+    root, arch = tmp_path / "study", tmp_path / "archive"
+    cells = R.cells(["table2"], root, seeds=1, single=True, presets=["baseline"], agents=["sac"])
+    run = root / "baseline" / "sac" / "seed_0"
+    assert cells[("baseline", "sac")] == (root / "baseline" / "sac", [run / "results.json"])
+
+    class Killed(Exception):
+        pass
+
+    def kill(trainer):
+        if trainer.episode[0] >= 4:
+            raise Killed
+
+    with pytest.raises(Killed):
+        Trainer(compose_cfg(*o), run).run(on_checkpoint=kill)
+    assert AR.carry(arch, cells, limit_mb=1e-4) == []  # over the limit: stays behind
+    assert "not carried" in capsys.readouterr().out
+    dest = arch / "unfinished" / "baseline" / "sac" / "seed_0.tar.xz"
+    assert AR.carry(arch, cells) == [dest]
+    with tarfile.open(dest) as tar:
+        names = sorted(tar.getnames())
+    assert {"checkpoint/agent.pt", "checkpoint/buffer.npz", "checkpoint/trainer.json", "eval.csv"} <= set(names)
+    assert AR.carry(arch, cells) == []  # not newer than its copy
+    shutil.rmtree(root)  # the machine is lost
+    assert AR.restore_unfinished(arch, cells) == [run]
+    assert AR.restore_unfinished(arch, cells) == []  # a run that has its checkpoint keeps it
+    assert AR.carry(arch, cells) == []  # restored files are as old as their archive
+    resumed = Trainer(compose_cfg(*o), run).run()
+    assert [(r["test_return"], r["steps"], r["won"]) for r in resumed] == [(r["test_return"], r["steps"], r["won"]) for r in ref]
+    assert AR.carry(arch, cells) == [] and not dest.exists()
+    assert "deleted" in capsys.readouterr().out
+
+
+def test_carry_limit_needs_archive(tmp_path):
+    with pytest.raises(SystemExit):
+        R.main(["table2", "--status", "--root", str(tmp_path), "--carry-limit", "4"])
+    with pytest.raises(SystemExit):
+        R.main(["table2", "--status", "--root", str(tmp_path), "--archive", str(tmp_path / "a"), "--carry-limit", "-1"])
+
+
 def test_archive_rounds_csv_floats_only():
     from experiments import archive as AR
 
