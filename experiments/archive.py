@@ -34,6 +34,7 @@ import io
 import math
 import os
 import tarfile
+import time
 from pathlib import Path
 
 from experiments.paper import ROOT
@@ -68,18 +69,17 @@ def round_csv(text: str, digits: int = 7) -> str:
     return out.getvalue()
 
 
-def _write_tar(files, base: Path, dest: Path, preset: int = 9) -> Path:
-    """``files`` (paths under ``base``) into the xz tar ``dest``, written atomically, with
+def _write_tar(entries, dest: Path, preset: int = 9) -> Path:
+    """``entries`` ((name, bytes) pairs) into the xz tar ``dest``, written atomically, with
     reproducible bytes (mtime 0, no owner) and the floats of CSV files rounded (round_csv)."""
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w:xz", preset=preset) as tar:
-        for f in files:
-            data = f.read_bytes()
-            if f.suffix == ".csv":
+        for name, data in entries:
+            if name.endswith(".csv"):
                 data = round_csv(data.decode()).encode()
-            info = tarfile.TarInfo(f.relative_to(base).as_posix())
+            info = tarfile.TarInfo(name)
             info.size, info.mode = len(data), 0o644
             tar.addfile(info, io.BytesIO(data))
     tmp = dest.with_name(dest.name + ".tmp")
@@ -98,7 +98,7 @@ def pack(cell: Path, results: list[Path], dest: Path) -> Path:
     files = [cell / f for f in TOP_FILES if (cell / f).exists()]
     for d in sorted({Path(p).parent for p in results}):
         files += [d / f for f in TRIAL_FILES if (d / f).exists()]
-    return _write_tar(files, cell, dest)
+    return _write_tar([(f.relative_to(cell).as_posix(), f.read_bytes()) for f in files], dest)
 
 
 def unpack(src: Path, cell: Path) -> list[Path]:
@@ -169,6 +169,24 @@ def _carry_files(d: Path) -> list[Path]:
     return sorted(f for f in ck.iterdir() if f.is_file()) + sorted(d.glob("eval.csv")) + sorted(d.glob("member_*/eval.csv"))
 
 
+def _read_checkpoint(d: Path, files: list[Path], tries: int = 5):
+    """The bytes of ``files`` (under ``d``) as one checkpoint: a running trainer replaces its
+    checkpoint directory as a whole, so the files are read again until trainer.json is the same
+    before and after (no mix of two checkpoints); None if it kept changing."""
+    meta = d / CHECKPOINT / "trainer.json"
+    for _ in range(tries):
+        try:
+            before = meta.read_bytes()
+            entries = [(f.relative_to(d).as_posix(), f.read_bytes()) for f in files]
+            if meta.read_bytes() == before:
+                return entries
+        except FileNotFoundError:  # caught between the trainer's renames
+            pass
+        time.sleep(0.5)
+        files = _carry_files(d)
+    return None
+
+
 def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> list[Path]:
     """Pack the checkpoint of every run of an unfinished cell whose checkpoint files total at most
     ``limit_mb`` MB and are newer than their carried copy; delete the carried checkpoints of
@@ -194,7 +212,11 @@ def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> 
             newest = max(f.stat().st_mtime for f in files)
             if dest.exists() and dest.stat().st_mtime >= newest:
                 continue
-            written.append(_write_tar(files, d, dest, preset=6))
+            entries = _read_checkpoint(d, files)
+            if entries is None:
+                log(f"not carried: {d} (its checkpoint was being rewritten; run again)")
+                continue
+            written.append(_write_tar(entries, dest, preset=6))
     return written
 
 

@@ -433,6 +433,43 @@ def test_archive_carries_a_killed_runs_checkpoint_across_a_lost_machine(compose_
     assert "deleted" in capsys.readouterr().out
 
 
+def test_carry_never_mixes_two_checkpoints(tmp_path, monkeypatch):
+    """A checkpoint replaced while it is read (trainer.json changes) is read again, and given up
+    on (not carried) if it keeps changing."""
+    from experiments import archive as AR
+
+    d = tmp_path / "run"
+    (d / "checkpoint").mkdir(parents=True)
+    (d / "checkpoint" / "trainer.json").write_text("1")
+    (d / "checkpoint" / "agent.pt").write_bytes(b"a1")
+    files = AR._carry_files(d)
+    real = Path.read_bytes
+    rewrites = []
+
+    def read_bytes(self):
+        data = real(self)
+        if self.name == "agent.pt" and len(rewrites) < 1:  # the trainer writes checkpoint 2 meanwhile
+            rewrites.append(1)
+            (d / "checkpoint" / "agent.pt").write_bytes(b"a2")
+            (d / "checkpoint" / "trainer.json").write_text("2")
+        return data
+
+    monkeypatch.setattr(AR.time, "sleep", lambda s: None)
+    monkeypatch.setattr(Path, "read_bytes", read_bytes)
+    assert dict(AR._read_checkpoint(d, files)) == {"checkpoint/agent.pt": b"a2", "checkpoint/trainer.json": b"2"}
+    rewrites.clear()
+
+    def always(self):
+        data = real(self)
+        if self.name == "agent.pt":
+            (d / "checkpoint" / "trainer.json").write_text(str(len(rewrites)))
+            rewrites.append(1)
+        return data
+
+    monkeypatch.setattr(Path, "read_bytes", always)
+    assert AR._read_checkpoint(d, files) is None
+
+
 def test_carry_limit_needs_archive(tmp_path):
     with pytest.raises(SystemExit):
         R.main(["table2", "--status", "--root", str(tmp_path), "--carry-limit", "4"])
