@@ -19,8 +19,8 @@ had been trained there. Used by ``python -m experiments.reproduce ... --archive 
 Unfinished runs are carried too, where their checkpoint is small: ``carry`` packs the
 ``checkpoint/`` (and the ``eval.csv`` files) of every run directory of an unfinished cell into
 ``ARCHIVE/unfinished/PRESET/AGENT[/seed_S].tar.xz`` when it is at most ``limit_mb`` (a CFD trial:
-agent, optimisers and a buffer of <= 500 episodes, a few MB; an ensemble of 20 low-order members
-holds 20 buffers, hundreds of MB, and stays behind), and ``restore_unfinished`` puts it back
+agent, optimisers and a buffer of <= 500 episodes, up to ~2 MB packed; an ensemble of 20
+low-order members holds 20 buffers, 53 MB at episode 200 of 1000, and stays behind), and ``restore_unfinished`` puts it back
 where the run directory has no checkpoint, so that the next command resumes the run where the
 lost machine last checkpointed it (the trainer checks that the configuration is the same). A
 finished cell's carried checkpoints are deleted when it is archived. TensorBoard events of the
