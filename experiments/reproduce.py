@@ -21,7 +21,7 @@ so that short runs never mix with full ones. ``--archive`` keeps the finished ce
 repository (docs/results/study/archive, experiments/archive.py) and restores them into ROOT, so
 that a study survives the loss of its machine: ``python -m experiments.reproduce all --archive``.
 It carries the small checkpoints of unfinished runs too (the CFD trials; ``--carry-limit``): run
-``... --status --archive`` before the machine goes, commit the archive, and the next machine resumes them.
+``... --cfd --status --archive`` before the machine goes, commit the archive, and the next machine resumes them.
 """
 
 from __future__ import annotations
