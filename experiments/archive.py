@@ -122,12 +122,17 @@ def unpack(src: Path, cell: Path) -> list[Path]:
     return written
 
 
+def finished(results) -> bool:
+    """Whether a cell has all its trials: a results.json for each (and at least one trial)."""
+    return bool(results) and all(Path(p).exists() for p in results)
+
+
 def archive_finished(archive, cells: dict) -> list[Path]:
     """Pack every finished cell not yet archived, or whose archive is older than its results.
     ``cells``: {(preset, agent): (cell directory, [results.json of each trial])}."""
     packed = []
     for (preset, agent), (cell, results) in cells.items():
-        if not results or not all(Path(p).exists() for p in results):
+        if not finished(results):
             continue
         dest = cell_archive(archive, preset, agent)
         newest = max(Path(p).stat().st_mtime for p in results)
@@ -142,7 +147,7 @@ def restore(archive, cells: dict) -> list[tuple[str, str]]:
     restored = []
     for (preset, agent), (cell, results) in cells.items():
         src = cell_archive(archive, preset, agent)
-        if src.exists() and not all(Path(p).exists() for p in results):
+        if src.exists() and not finished(results):
             unpack(src, cell)
             restored.append((preset, agent))
     return restored
@@ -193,9 +198,9 @@ def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> 
     finished cells. Returns the archives written."""
     written = []
     for (preset, agent), (cell, results) in cells.items():
-        if results and all(Path(p).exists() for p in results):
-            stale = Path(archive) / UNFINISHED / preset
-            for f in [stale / f"{agent}.tar.xz", *sorted((stale / agent).glob("*.tar.xz"))]:
+        if finished(results):
+            ensemble = unfinished_archive(archive, preset, agent)
+            for f in [ensemble, *sorted((ensemble.parent / agent).glob("*.tar.xz"))]:  # AGENT.tar.xz, AGENT/seed_S.tar.xz
                 if f.exists():
                     f.unlink()
                     log(f"deleted {f} (the cell is finished)")
@@ -225,11 +230,11 @@ def restore_unfinished(archive, cells: dict) -> list[Path]:
     run directories restored."""
     restored = []
     for (preset, agent), (cell, results) in cells.items():
-        if results and all(Path(p).exists() for p in results):
+        if finished(results):
             continue
         for d in _run_dirs(cell, results):
             src = unfinished_archive(archive, preset, agent, d.relative_to(cell).as_posix())
-            if src.exists() and d not in restored and not (d / CHECKPOINT).exists() and not (d / "results.json").exists():
+            if src.exists() and not (d / CHECKPOINT).exists() and not (d / "results.json").exists():
                 unpack(src, d)
                 restored.append(d)
     return restored
