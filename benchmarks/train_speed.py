@@ -1,7 +1,7 @@
 """Training speed, evaluation included: aerorl's trainer (E = 1 and an E-member ensemble) vs Stable-Baselines3.
 
     python benchmarks/train_speed.py [--threads 1 2] [--agents sac td3 ddpg] [--members 1 20]
-                                     [--peer | --no-peer] [--episodes N] [--repeats R]
+                                     [--hidden 32,32 128,128,128] [--peer | --no-peer] [--episodes N] [--repeats R]
 
 What is measured (all in this one process, repeats interleaved so that load drift on a shared
 machine hits every contender alike):
@@ -22,6 +22,10 @@ machine hits every contender alike):
   evaluation callback that plays one deterministic episode on a separate env at the end of every
   training episode. Same window (first episode end with learning on, to the last episode end).
   The peer is optional (``pip install stable-baselines3``); without it, it is skipped with a message.
+
+- ``--hidden``: ours with other network sizes (the hidden layers of actor and critics, as Table 2's
+  NN^{LxN} rows); every size is a row of its own, interleaved with the others in each repeat, and
+  its steps/s is also given relative to the first size of the list (the peer keeps [32, 32]).
 
 Reported: medians over the repeats (and the range), ratios within the same run (median over repeats
 of ours / peer of the same repeat), per torch thread count. The table is printed and written to
@@ -54,17 +58,18 @@ LEARNING_STARTS = 900  # SB3: ~ 8 episodes of the glider task
 
 
 # ----------------------------------------------------------------------------------------- ours
-def compose(agent: str, members: int, episodes: int, threads: int, seed: int):
+def compose(agent: str, members: int, episodes: int, threads: int, seed: int, hidden: tuple | None = None):
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         return hydra_compose("config", overrides=[
             f"agent={agent}", f"members={members}", f"episodes={episodes}", f"warmup_episodes={WARMUP_EPISODES}",
-            "checkpoint_every=0", "progress=false", f"threads={threads}", f"seed={seed}", "device=cpu"])
+            "checkpoint_every=0", "progress=false", f"threads={threads}", f"seed={seed}", "device=cpu"]
+            + ([f"agent.hidden_sizes=[{','.join(map(str, hidden))}]"] if hidden else []))
 
 
-def run_ours(agent: str, members: int, episodes: int, threads: int, seed: int) -> float:
+def run_ours(agent: str, members: int, episodes: int, threads: int, seed: int, hidden: tuple | None = None) -> float:
     """Steady-state member steps per second of the trainer (aggregate over members), evaluation included.
 
     The window opens at the first gradient step at which every member is past warm-up and closes
@@ -74,7 +79,7 @@ def run_ours(agent: str, members: int, episodes: int, threads: int, seed: int) -
     """
     from aerorl.trainer import Trainer
 
-    cfg = compose(agent, members, episodes, threads, seed)
+    cfg = compose(agent, members, episodes, threads, seed, hidden)
     with tempfile.TemporaryDirectory(prefix="aerorl_bench_") as d:
         tr = Trainer(cfg, d, progress=False)
         marks = {}
@@ -190,6 +195,17 @@ def ratio(xs: list[float]) -> str:
     return f"{statistics.median(xs):.2f}x" if xs else "-"
 
 
+def hidden_sizes(text: str) -> tuple:
+    """``128,128,128`` -> (128, 128, 128): the hidden layers of one network size."""
+    try:
+        sizes = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        sizes = ()
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of layer widths >= 1")
+    return sizes
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
@@ -200,6 +216,8 @@ def main(argv=None) -> None:
     peer.add_argument("--peer", dest="peer", action="store_true", default=None,
                       help="require the stable-baselines3 peer (default: run it if installed)")
     peer.add_argument("--no-peer", dest="peer", action="store_false")
+    ap.add_argument("--hidden", type=hidden_sizes, nargs="+", metavar="N,N[,N]",
+                    help="network sizes of ours, each a row (default: conf/'s, [32, 32]); e.g. 128,128 128,128,128")
     ap.add_argument("--episodes", type=int, default=20,
                     help=f"training episodes per run, the first {WARMUP_EPISODES} being warm-up (default 20)")
     ap.add_argument("--repeats", type=int, default=3)
@@ -221,45 +239,53 @@ def main(argv=None) -> None:
 
     done = {}  # (threads, agent, rep, contender) -> steps/s, from --resume-log
     if args.resume_log:
-        pat = re.compile(r"threads=(\d+) (\w+) rep (\d+): (ours E=\d+|SB3): ([\d,.]+)")
+        pat = re.compile(r"threads=(\d+) (\w+) rep (\d+): (ours E=\d+(?: h=[\d,]+)?|SB3): ([\d,.]+)")
         for line in Path(args.resume_log).read_text().splitlines():
             m = pat.match(line)
             if m:
                 key = (int(m[1]), m[2], int(m[3]), "sb3" if m[4] == "SB3" else m[4])
                 done[key] = float(m[5].replace(",", ""))
+    sizes = args.hidden or [None]  # None: conf/'s network
+    label = {h: "" if h is None else " h=" + ",".join(map(str, h)) for h in sizes}
     results = {}  # (threads, agent, contender) -> list of steps/s
     t_start = time.perf_counter()
     for threads in args.threads:
         for agent in args.agents:
             for rep in range(args.repeats):
                 seed = rep
-                contenders = [f"ours E={E}" for E in args.members] + (["sb3"] if use_peer else [])
-                for who in contenders:
+                contenders = [(f"ours E={E}{label[h]}", E, h) for h in sizes for E in args.members]
+                contenders += [("sb3", 1, None)] if use_peer else []
+                for who, E, h in contenders:
                     v = done.get((threads, agent, rep, who))
                     if v is None:
                         torch.set_num_threads(threads)
                         v = run_sb3(agent, args.episodes, seed) if who == "sb3" else \
-                            run_ours(agent, int(who.split("=")[1]), args.episodes, threads, seed)
+                            run_ours(agent, E, args.episodes, threads, seed, h)
                     results.setdefault((threads, agent, who), []).append(v)
                     unit = "steps/s" if who == "sb3" else "member-steps/s"
                     print(f"threads={threads} {agent} rep {rep}: {'SB3' if who == 'sb3' else who}: {v:,.0f} {unit}", flush=True)
     elapsed = time.perf_counter() - t_start
 
-    header = ["threads", "agent"] + [f"ours E={E} steps/s" if E == 1 else f"ours E={E} member-steps/s (aggregate)"
-                                     for E in args.members]
+    header = ["threads", "agent"] + (["hidden"] if args.hidden else []) + [
+        f"ours E={E} steps/s" if E == 1 else f"ours E={E} member-steps/s (aggregate)" for E in args.members]
+    if len(sizes) > 1:
+        header += [f"E={E} / {list(sizes[0])}" for E in args.members]
     if use_peer:
         header += ["SB3 steps/s"] + [f"E={E} / SB3" for E in args.members]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for threads in args.threads:
         for agent in args.agents:
-            row = [str(threads), agent] + [fmt(results[(threads, agent, f"ours E={E}")]) for E in args.members]
-            if use_peer:
-                peer_v = results[(threads, agent, "sb3")]
-                row.append(fmt(peer_v))
-                for E in args.members:
-                    ours = results[(threads, agent, f"ours E={E}")]
-                    row.append(ratio([o / p for o, p in zip(ours, peer_v)]))
-            lines.append("| " + " | ".join(row) + " |")
+            for h in sizes:
+                ours = {E: results[(threads, agent, f"ours E={E}{label[h]}")] for E in args.members}
+                row = [str(threads), agent] + ([str(list(h))] if args.hidden else []) + [fmt(ours[E]) for E in args.members]
+                if len(sizes) > 1:  # per repeat, against the first size of the same repeat
+                    first = {E: results[(threads, agent, f"ours E={E}{label[sizes[0]]}")] for E in args.members}
+                    row += [ratio([o / f for o, f in zip(ours[E], first[E])]) for E in args.members]
+                if use_peer:
+                    peer_v = results[(threads, agent, "sb3")]
+                    row.append(fmt(peer_v))
+                    row += [ratio([o / p for o, p in zip(ours[E], peer_v)]) for E in args.members]
+                lines.append("| " + " | ".join(row) + " |")
     table = "\n".join(lines)
     now = datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
     peer_line = f"stable-baselines3 {version}" if use_peer else "peer skipped (stable-baselines3 not installed or --no-peer)"
