@@ -24,7 +24,9 @@ low-order members holds 20 buffers, 53 MB at episode 200 of 1000, and stays behi
 where the run directory has no checkpoint, so that the next command resumes the run where the
 lost machine last checkpointed it (the trainer checks that the configuration is the same). A
 finished cell's carried checkpoints are deleted when it is archived. TensorBoard events of the
-carried episodes are not kept.
+carried episodes are not kept. A single run (``seed_S``) that finishes before the rest of its cell
+is carried as its outputs (TRIAL_FILES, as in a finished cell's archive) in place of its last
+checkpoint, so that a lost machine does not send it back to that checkpoint.
 """
 
 from __future__ import annotations
@@ -194,8 +196,9 @@ def _read_checkpoint(d: Path, files: list[Path], tries: int = 5):
 
 def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> list[Path]:
     """Pack the checkpoint of every run of an unfinished cell whose checkpoint files total at most
-    ``limit_mb`` MB and are newer than their carried copy; delete the carried checkpoints of
-    finished cells. Returns the archives written."""
+    ``limit_mb`` MB and are newer than their carried copy, and the outputs (TRIAL_FILES) of each of
+    its single runs that has finished; delete the carried checkpoints of finished cells. Returns
+    the archives written."""
     written = []
     for (preset, agent), (cell, results) in cells.items():
         if finished(results):
@@ -222,7 +225,20 @@ def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> 
                 log(f"not carried: {d} (its checkpoint was being rewritten; run again)")
                 continue
             written.append(_write_tar(entries, dest, preset=6))
+        for d in _finished_trials(cell, results):  # their outputs, in place of their last checkpoint
+            dest = unfinished_archive(archive, preset, agent, d.relative_to(cell).as_posix())
+            files = [d / f for f in TRIAL_FILES if (d / f).exists()]
+            if not (dest.exists() and dest.stat().st_mtime >= max(f.stat().st_mtime for f in files)):
+                written.append(_write_tar([(f.relative_to(d).as_posix(), f.read_bytes()) for f in files], dest))
     return written
+
+
+def _finished_trials(cell: Path, results: list[Path]) -> list[Path]:
+    """The finished single runs (``seed_S``) of a cell: in an unfinished cell of CFD trials they
+    finish one by one, and a lost machine would otherwise take them back to their last carried
+    checkpoint (an ensemble's members finish together)."""
+    return sorted(Path(p).parent for p in results
+                  if Path(p).exists() and Path(p).parent.parent == Path(cell) and Path(p).parent.name.startswith("seed_"))
 
 
 def restore_unfinished(archive, cells: dict) -> list[Path]:

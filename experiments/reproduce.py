@@ -254,7 +254,7 @@ def _archive(archive, study_cells, carry_limit: float) -> None:
         print(f"archived {f}")
     if carry_limit > 0:
         for f in carry(archive, study_cells, carry_limit):
-            print(f"carried the checkpoint of an unfinished run: {f}")
+            print(f"carried (a run of an unfinished cell: its checkpoint, or its results once finished): {f}")
 
 
 def main(argv=None) -> int:

@@ -4,7 +4,11 @@ synthetic run directories, restart/skip, a tiny end-to-end table, the parallel l
 import csv
 import json
 import math
+import os
+import shutil
 import sys
+import tarfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -468,6 +472,38 @@ def test_carry_never_mixes_two_checkpoints(tmp_path, monkeypatch):
 
     monkeypatch.setattr(Path, "read_bytes", always)
     assert AR._read_checkpoint(d, files) is None
+
+
+def test_carry_takes_a_finished_trial_of_an_unfinished_cell_as_its_outputs(tmp_path):
+    """CFD trials finish one by one: a finished seed is carried as its results (not sent back to
+    its last carried checkpoint by a lost machine), restored as finished, and deleted with the
+    rest once the cell is finished."""
+    from experiments import archive as AR
+
+    cell, arch = tmp_path / "root" / "cfd" / "ddpg", tmp_path / "arch"
+    s0, s1 = cell / "seed_0", cell / "seed_1"
+    for d in (s0, s1):
+        (d / "checkpoint").mkdir(parents=True)
+        (d / "checkpoint" / "trainer.json").write_text('{"episode": 140}')
+        (d / "eval.csv").write_text("episode,eval_return\n0,39.43970710779651\n")
+    cells = {("cfd", "ddpg"): (cell, [s0 / "results.json", s1 / "results.json"])}
+    assert len(AR.carry(arch, cells)) == 2  # both unfinished: their checkpoints
+    (s0 / "results.json").write_text('{"won": true, "test_return": 109.03903224586946}')
+    (s0 / "test_trajectory.csv").write_text("t,x\n0,0.0\n")
+    dest0 = AR.unfinished_archive(arch, "cfd", "ddpg", "seed_0")
+    os.utime(dest0, (time.time() - 60, time.time() - 60))  # the checkpoint was carried a while before
+    assert AR.carry(arch, cells) == [dest0]
+    with tarfile.open(dest0) as tar:
+        assert sorted(tar.getnames()) == ["eval.csv", "results.json", "test_trajectory.csv"]
+    assert AR.carry(arch, cells) == []  # not newer than its copy
+    shutil.rmtree(tmp_path / "root")  # the machine is lost
+    assert AR.restore_unfinished(arch, cells) == [s0, s1]
+    assert json.loads((s0 / "results.json").read_text())["test_return"] == 109.03903224586946
+    assert not (s0 / "checkpoint").exists() and (s1 / "checkpoint" / "trainer.json").exists()
+    assert not AR.finished(cells[("cfd", "ddpg")][1])
+    (s1 / "results.json").write_text('{"won": true}')
+    assert AR.carry(arch, cells) == [] and not dest0.exists()  # the cell is finished: copies deleted
+    assert not AR.unfinished_archive(arch, "cfd", "ddpg", "seed_1").exists()
 
 
 def test_carry_limit_needs_archive(tmp_path):
