@@ -294,7 +294,7 @@ def main(argv=None) -> None:
           f"- command: `python benchmarks/train_speed.py {' '.join(sys.argv[1:] if argv is None else argv)}`\n"
           f"- settings: {args.episodes} episodes per run ({WARMUP_EPISODES} warm-up), steady-state window after warm-up, "
           f"{args.repeats} repeats (median, range in parentheses), ratios = median over repeats of ours / SB3 "
-          f"of the same repeat; total benchmark time {elapsed:.0f} s"
+          f"of the same repeat{' (and of ours / ours with the first network size)' if len(sizes) > 1 else ''}; total benchmark time {elapsed:.0f} s"
           f"{' (plus the resumed measurements)' if done else ''}\n\n{table}\n")
     print()
     print(table)
