@@ -103,9 +103,10 @@ def pack(cell: Path, results: list[Path], dest: Path) -> Path:
     return _write_tar([(f.relative_to(cell).as_posix(), f.read_bytes()) for f in files], dest)
 
 
-def unpack(src: Path, cell: Path) -> list[Path]:
+def unpack(src: Path, cell: Path, replace=()) -> list[Path]:
     """Unpack an archived cell into ``cell`` (only regular files with relative paths inside the
-    cell are accepted); returns the files written. Files already there are kept."""
+    cell are accepted); returns the files written. Files already there are kept, except under the
+    directories ``replace`` (relative to the cell): there the archive's copies win."""
     cell = Path(cell)
     written = []
     stamp = Path(src).stat().st_mtime  # restored files are as old as their archive: not repacked
@@ -115,7 +116,7 @@ def unpack(src: Path, cell: Path) -> list[Path]:
             if not m.isfile() or p.is_absolute() or ".." in p.parts:
                 raise ValueError(f"{src}: refusing archive member {m.name!r} (only relative regular files)")
             out = cell / p
-            if out.exists():
+            if out.exists() and not any(p.parent == Path(r) for r in replace):
                 continue
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_bytes(tar.extractfile(m).read())
@@ -150,7 +151,10 @@ def restore(archive, cells: dict) -> list[tuple[str, str]]:
     for (preset, agent), (cell, results) in cells.items():
         src = cell_archive(archive, preset, agent)
         if src.exists() and not finished(results):
-            unpack(src, cell)
+            # a trial unfinished here but finished in the archive (e.g. resumed from a carried
+            # checkpoint): the archive's results and its whole eval.csv replace the partial ones
+            unfinished = [Path(p).parent.relative_to(cell) for p in results if not Path(p).exists()]
+            unpack(src, cell, replace=unfinished)
             restored.append((preset, agent))
     return restored
 
@@ -197,8 +201,8 @@ def _read_checkpoint(d: Path, files: list[Path], tries: int = 5):
 def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> list[Path]:
     """Pack the checkpoint of every run of an unfinished cell whose checkpoint files total at most
     ``limit_mb`` MB and are newer than their carried copy, and the outputs (TRIAL_FILES) of each of
-    its single runs that has finished; delete the carried checkpoints of finished cells. Returns
-    the archives written."""
+    its single runs that has finished (unless the cell's archive has it); delete the carried
+    checkpoints of finished cells. Returns the archives written."""
     written = []
     for (preset, agent), (cell, results) in cells.items():
         if finished(results):
@@ -225,12 +229,23 @@ def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> 
                 log(f"not carried: {d} (its checkpoint was being rewritten; run again)")
                 continue
             written.append(_write_tar(entries, dest, preset=6))
+        archived = _members(cell_archive(archive, preset, agent))  # e.g. an earlier, smaller --seeds
         for d in _finished_trials(cell, results):  # their outputs, in place of their last checkpoint
-            dest = unfinished_archive(archive, preset, agent, d.relative_to(cell).as_posix())
+            rel = d.relative_to(cell).as_posix()
+            if f"{rel}/results.json" in archived:  # restore() brings it back
+                continue
+            dest = unfinished_archive(archive, preset, agent, rel)
             files = [d / f for f in TRIAL_FILES if (d / f).exists()]
             if not (dest.exists() and dest.stat().st_mtime >= max(f.stat().st_mtime for f in files)):
                 written.append(_write_tar([(f.relative_to(d).as_posix(), f.read_bytes()) for f in files], dest))
     return written
+
+
+def _members(src: Path) -> set[str]:
+    if not src.exists():
+        return set()
+    with tarfile.open(src, "r:*") as tar:
+        return set(tar.getnames())
 
 
 def _finished_trials(cell: Path, results: list[Path]) -> list[Path]:

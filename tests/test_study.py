@@ -504,6 +504,15 @@ def test_carry_takes_a_finished_trial_of_an_unfinished_cell_as_its_outputs(tmp_p
     (s1 / "results.json").write_text('{"won": true}')
     assert AR.carry(arch, cells) == [] and not dest0.exists()  # the cell is finished: copies deleted
     assert not AR.unfinished_archive(arch, "cfd", "ddpg", "seed_1").exists()
+    # the two seeds archived as a cell, then a command with three: the archived ones are not carried
+    assert AR.archive_finished(arch, cells) == [AR.cell_archive(arch, "cfd", "ddpg")]
+    three = {("cfd", "ddpg"): (cell, [s0 / "results.json", s1 / "results.json", cell / "seed_2" / "results.json"])}
+    assert AR.carry(arch, three) == []
+    # a root where seed 1 was resumed from its carried checkpoint: the archive's finished trial wins
+    (s1 / "results.json").unlink()
+    (s1 / "eval.csv").write_text("episode,eval_return\n")
+    assert AR.restore(arch, cells) == [("cfd", "ddpg")]
+    assert (s1 / "results.json").exists() and (s1 / "eval.csv").read_text().count("\n") == 2
 
 
 def test_carry_limit_needs_archive(tmp_path):
