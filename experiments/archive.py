@@ -99,15 +99,24 @@ def pack(cell: Path, results: list[Path], dest: Path) -> Path:
         raise FileNotFoundError(f"cell {cell} is not finished: {len(missing)} results.json missing, e.g. {missing[0]}")
     files = [cell / f for f in TOP_FILES if (cell / f).exists()]
     for d in sorted({Path(p).parent for p in results}):
-        files += [d / f for f in TRIAL_FILES if (d / f).exists()]
+        files += _trial_files(d)
     return _write_tar([(f.relative_to(cell).as_posix(), f.read_bytes()) for f in files], dest)
+
+
+def _trial_files(d: Path) -> list[Path]:
+    return [d / f for f in TRIAL_FILES if (d / f).exists()]
+
+
+def _up_to_date(dest: Path, files) -> bool:
+    """Whether the archive ``dest`` exists and is at least as new as every one of ``files``."""
+    return dest.exists() and dest.stat().st_mtime >= max(Path(f).stat().st_mtime for f in files)
 
 
 def unpack(src: Path, cell: Path, replace=()) -> list[Path]:
     """Unpack an archived cell into ``cell`` (only regular files with relative paths inside the
     cell are accepted); returns the files written. Files already there are kept, except under the
     directories ``replace`` (relative to the cell): there the archive's copies win."""
-    cell = Path(cell)
+    cell, replace = Path(cell), {Path(r) for r in replace}
     written = []
     stamp = Path(src).stat().st_mtime  # restored files are as old as their archive: not repacked
     with tarfile.open(src, "r:*") as tar:
@@ -116,7 +125,7 @@ def unpack(src: Path, cell: Path, replace=()) -> list[Path]:
             if not m.isfile() or p.is_absolute() or ".." in p.parts:
                 raise ValueError(f"{src}: refusing archive member {m.name!r} (only relative regular files)")
             out = cell / p
-            if out.exists() and not any(p.parent == Path(r) for r in replace):
+            if out.exists() and p.parent not in replace:
                 continue
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_bytes(tar.extractfile(m).read())
@@ -138,8 +147,7 @@ def archive_finished(archive, cells: dict) -> list[Path]:
         if not finished(results):
             continue
         dest = cell_archive(archive, preset, agent)
-        newest = max(Path(p).stat().st_mtime for p in results)
-        if dest.exists() and dest.stat().st_mtime >= newest:
+        if _up_to_date(dest, results):
             continue
         packed.append(pack(cell, results, dest))
     return packed
@@ -221,8 +229,7 @@ def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> 
             if size > limit_mb:
                 log(f"not carried: {d} (checkpoint {size:.0f} MB > {limit_mb:g} MB)")
                 continue
-            newest = max(f.stat().st_mtime for f in files)
-            if dest.exists() and dest.stat().st_mtime >= newest:
+            if _up_to_date(dest, files):
                 continue
             entries = _read_checkpoint(d, files)
             if entries is None:
@@ -235,8 +242,8 @@ def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> 
             if f"{rel}/results.json" in archived:  # restore() brings it back
                 continue
             dest = unfinished_archive(archive, preset, agent, rel)
-            files = [d / f for f in TRIAL_FILES if (d / f).exists()]
-            if not (dest.exists() and dest.stat().st_mtime >= max(f.stat().st_mtime for f in files)):
+            files = _trial_files(d)
+            if not _up_to_date(dest, files):
                 written.append(_write_tar([(f.relative_to(d).as_posix(), f.read_bytes()) for f in files], dest))
     return written
 
