@@ -19,11 +19,14 @@ independent learners batched in the same tensors (see :mod:`aerorl.agents`).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import json
 import os
 import shutil
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +45,45 @@ from aerorl.errors import ConfigError, require
 # still run); finished.
 TRAIN, WAIT, TRAINED, DONE = 0, 1, 2, 3
 CHECKPOINT = "checkpoint"
+
+
+class CheckpointOnSignal:
+    """While a run trains, SIGTERM or SIGINT (a scheduler's or a shell's kill, Ctrl-C) first lets the
+    tick in progress end and a checkpoint be written, then acts as it would have (``pass_on``).
+
+    Only in the main thread, and not for a signal that is ignored. The first signal restores the
+    handlers found, so a second one acts at once.
+    """
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.received = None
+        self._found = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                if signal.getsignal(s) not in (signal.SIG_IGN, None):
+                    self._found[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        self.received = signum
+        self._restore()
+
+    def _restore(self):
+        for s, h in self._found.items():
+            signal.signal(s, h)
+        self._found = {}
+
+    def pass_on(self):
+        """Deliver the signal received to the handler it was meant for (SIGTERM's default ends the process)."""
+        signum, self.received = self.received, None
+        signal.raise_signal(signum)
+
+    def __exit__(self, *exc):
+        self._restore()
 
 
 def member_seed(seed: int, member: int) -> int:
@@ -272,21 +314,25 @@ class Trainer:
         B = int(cfg.agent.batch_size)
         warmup = int(cfg.warmup_episodes)
         ckpt_every = int(cfg.checkpoint_every)
-        while np.any(self.phase != DONE):
-            self._checkpoint_due = False
-            training = self.phase == TRAIN
-            if training.any() or E > 1:  # E > 1: every tick draws the same random numbers (see _train_tick)
-                self._train_tick(training, warmup, B)
-            if self.eval_busy.any():
-                self._eval_tick()
-                for e in np.flatnonzero(self.eval_busy):
-                    if not self.eval_active[e * self.K:(e + 1) * self.K].any():
-                        self._finish_eval(e, time.perf_counter() - t0, bar, ckpt_every)
-            if self._checkpoint_due:  # at the end of a tick, so that a resume continues exactly
-                self.elapsed = time.perf_counter() - t0
-                self.save_checkpoint()
-                if on_checkpoint is not None:
-                    on_checkpoint(self)
+        with CheckpointOnSignal() if ckpt_every else contextlib.nullcontext() as stop:
+            while np.any(self.phase != DONE):
+                self._checkpoint_due = False
+                training = self.phase == TRAIN
+                if training.any() or E > 1:  # E > 1: every tick draws the same random numbers (see _train_tick)
+                    self._train_tick(training, warmup, B)
+                if self.eval_busy.any():
+                    self._eval_tick()
+                    for e in np.flatnonzero(self.eval_busy):
+                        if not self.eval_active[e * self.K:(e + 1) * self.K].any():
+                            self._finish_eval(e, time.perf_counter() - t0, bar, ckpt_every)
+                killed = stop is not None and stop.received is not None
+                if self._checkpoint_due or killed:  # at the end of a tick, so that a resume continues exactly
+                    self.elapsed = time.perf_counter() - t0
+                    self.save_checkpoint()
+                    if on_checkpoint is not None:
+                        on_checkpoint(self)
+                    if killed:
+                        stop.pass_on()
         self.elapsed = time.perf_counter() - t0
         if bar is not None:
             bar.close()

@@ -13,7 +13,7 @@ episodes: 1000       # training episodes per member
 warmup_episodes: 8   # first episodes with uniform random actions and no gradient step
 buffer:
   capacity: 500000   # FIFO replay buffer capacity per member (paper: 500000, 5000, 500)
-checkpoint_every: 50 # episodes between checkpoints (0: none); a killed run resumes from the last
+checkpoint_every: 50 # episodes between checkpoints (0: none; else also on SIGTERM/Ctrl-C); a killed run resumes from the last
 progress: true       # progress bar (turn off in batch jobs: progress=false)
 
 hydra:

@@ -90,6 +90,76 @@ def test_resume_after_kill_matches_uninterrupted(compose_cfg, tmp_path, agent, m
     np.testing.assert_array_equal(read_csv(tmp_path / "ref" / sub / "eval.csv"), read_csv(tmp_path / "run" / sub / "eval.csv"))
 
 
+KILL_AT_TICK = """
+import os, signal, sys
+from aerorl.trainer import Trainer
+tick, n = Trainer._train_tick, [0]
+def train_tick(self, *a):
+    n[0] += 1
+    if n[0] == {tick}:
+        os.kill(os.getpid(), signal.{sig})
+    return tick(self, *a)
+Trainer._train_tick = train_tick
+sys.argv = ["aerorl.train", *{overrides!r}]
+from aerorl.train import main
+main()
+"""
+
+
+def test_sigterm_checkpoints_the_tick_then_dies_and_the_resume_matches(compose_cfg, tmp_path):
+    # checkpoint_every=50 > episodes: the only checkpoint before the end is the one SIGTERM asks for
+    overrides = ["agent=ddpg", "members=2", "episodes=6", "warmup_episodes=2", "progress=false", "checkpoint_every=50", "seed=5"]
+    ref = Trainer(compose_cfg(*overrides), tmp_path / "ref").run()
+    run = tmp_path / "run"
+    code = KILL_AT_TICK.format(tick=500, sig="SIGTERM", overrides=[*overrides, f"hydra.run.dir={run}"])
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == -15, p.stderr[-3000:]  # killed by the signal, as without the handler
+    meta = json.loads((run / "checkpoint" / "trainer.json").read_text())
+    assert 0 < min(len(h) for h in meta["history"]) < 6 and not (run / "member_00" / "results.json").exists()
+    resumed = Trainer(compose_cfg(*overrides), run).run()
+    for a, b in zip(ref, resumed):
+        assert (a["test_return"], a["steps"], a["won"]) == (b["test_return"], b["steps"], b["won"])
+    np.testing.assert_array_equal(read_csv(tmp_path / "ref" / "member_01" / "eval.csv"), read_csv(run / "member_01" / "eval.csv"))
+
+
+def test_ctrl_c_checkpoints_then_raises_keyboardinterrupt(compose_cfg, tmp_path, monkeypatch):
+    import signal
+
+    overrides = ["agent=sac", "episodes=5", "warmup_episodes=1", "progress=false", "checkpoint_every=50", "seed=2"]
+    ref = Trainer(compose_cfg(*overrides), tmp_path / "ref").run()
+    tick, n = Trainer._train_tick, [0]
+
+    def train_tick(self, *a):
+        n[0] += 1
+        if n[0] == 300:
+            signal.raise_signal(signal.SIGINT)
+        return tick(self, *a)
+
+    monkeypatch.setattr(Trainer, "_train_tick", train_tick)
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(compose_cfg(*overrides), tmp_path / "run").run()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler found is back
+    meta = json.loads((tmp_path / "run" / "checkpoint" / "trainer.json").read_text())
+    assert 0 < len(meta["history"][0]) < 5 and not (tmp_path / "run" / "results.json").exists()
+    monkeypatch.setattr(Trainer, "_train_tick", tick)
+    resumed = Trainer(compose_cfg(*overrides), tmp_path / "run").run()
+    assert (ref[0]["test_return"], ref[0]["steps"]) == (resumed[0]["test_return"], resumed[0]["steps"])
+    np.testing.assert_array_equal(read_csv(tmp_path / "ref" / "eval.csv"), read_csv(tmp_path / "run" / "eval.csv"))
+
+
+def test_an_ignored_signal_stays_ignored(monkeypatch):
+    import signal
+
+    from aerorl.trainer import CheckpointOnSignal
+
+    monkeypatch.setattr(signal, "getsignal", lambda s: signal.SIG_IGN if s == signal.SIGTERM else signal.default_int_handler)
+    installed = []
+    monkeypatch.setattr(signal, "signal", lambda s, h: installed.append(s) or signal.SIG_DFL)
+    with CheckpointOnSignal():
+        pass
+    assert installed[0] == signal.SIGINT and signal.SIGTERM not in installed
+
+
 def test_resume_with_another_configuration_is_refused(compose_cfg, tmp_path):
     o = ["episodes=4", "warmup_episodes=1", "progress=false", "checkpoint_every=2"]
 
