@@ -1,4 +1,6 @@
 import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -19,3 +21,32 @@ def compose_cfg():
             return compose("config", overrides=list(overrides))
 
     return _compose
+
+
+SIGNAL_AT_TICK = """
+import os, signal, sys
+from aerorl.trainer import Trainer
+tick, n = Trainer._train_tick, [0]
+def train_tick(self, *a):
+    n[0] += 1
+    if n[0] == {tick}:
+        {kill}
+    return tick(self, *a)
+Trainer._train_tick = train_tick
+sys.argv = ["aerorl.train", *{overrides!r}]
+from aerorl.train import main
+main()
+"""
+
+
+@pytest.fixture
+def train_signalled_at_tick():
+    """Run ``python -m aerorl.train OVERRIDES`` in a subprocess (a session of its own) whose trainer
+    executes the statement ``kill`` (e.g. sends itself SIGTERM) before its tick number ``tick``."""
+
+    def _run(tick: int, kill: str, overrides: list, timeout: float = 600):
+        code = SIGNAL_AT_TICK.format(tick=int(tick), kill=kill, overrides=list(overrides))
+        return subprocess.run([sys.executable, "-c", code], cwd=os.path.dirname(CONF_DIR), capture_output=True,
+                              text=True, timeout=timeout, start_new_session=True)
+
+    return _run

@@ -90,29 +90,12 @@ def test_resume_after_kill_matches_uninterrupted(compose_cfg, tmp_path, agent, m
     np.testing.assert_array_equal(read_csv(tmp_path / "ref" / sub / "eval.csv"), read_csv(tmp_path / "run" / sub / "eval.csv"))
 
 
-KILL_AT_TICK = """
-import os, signal, sys
-from aerorl.trainer import Trainer
-tick, n = Trainer._train_tick, [0]
-def train_tick(self, *a):
-    n[0] += 1
-    if n[0] == {tick}:
-        os.kill(os.getpid(), signal.{sig})
-    return tick(self, *a)
-Trainer._train_tick = train_tick
-sys.argv = ["aerorl.train", *{overrides!r}]
-from aerorl.train import main
-main()
-"""
-
-
-def test_sigterm_checkpoints_the_tick_then_dies_and_the_resume_matches(compose_cfg, tmp_path):
+def test_sigterm_checkpoints_the_tick_then_dies_and_the_resume_matches(compose_cfg, tmp_path, train_signalled_at_tick):
     # checkpoint_every=50 > episodes: the only checkpoint before the end is the one SIGTERM asks for
     overrides = ["agent=ddpg", "members=2", "episodes=6", "warmup_episodes=2", "progress=false", "checkpoint_every=50", "seed=5"]
     ref = Trainer(compose_cfg(*overrides), tmp_path / "ref").run()
     run = tmp_path / "run"
-    code = KILL_AT_TICK.format(tick=500, sig="SIGTERM", overrides=[*overrides, f"hydra.run.dir={run}"])
-    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    p = train_signalled_at_tick(500, "os.kill(os.getpid(), signal.SIGTERM)", [*overrides, f"hydra.run.dir={run}"])
     assert p.returncode == -15, p.stderr[-3000:]  # killed by the signal, as without the handler
     meta = json.loads((run / "checkpoint" / "trainer.json").read_text())
     assert 0 < min(len(h) for h in meta["history"]) < 6 and not (run / "member_00" / "results.json").exists()

@@ -53,7 +53,10 @@ class ServerProcess:
         root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self._stderr = tempfile.TemporaryFile()
-        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=self._stderr, stdin=subprocess.DEVNULL, env=env)
+        # a session of its own: a kill or Ctrl-C meant for the trainer's process group leaves the solver
+        # answering while the trainer checkpoints; the server exits with its parent (--exit-with-parent)
+        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=self._stderr, stdin=subprocess.DEVNULL, env=env,
+                                     start_new_session=True)
         try:
             self.host, self.port = self._wait_listening(float(start_timeout))
         except BaseException:
