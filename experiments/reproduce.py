@@ -28,7 +28,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -232,17 +234,57 @@ def plan(tables, root, seeds: int = DEFAULT_SEEDS, single: bool = False, episode
     return cmds
 
 
+FORWARDED = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGINT", "SIGHUP") if hasattr(signal, n))
+GROUP_WAIT_S = 60.0  # after a forwarded signal, how long to wait for the group's processes to end
+
+
+def run_forwarding_signals(argv) -> tuple[int, int | None]:
+    """Run ``argv`` in a process group of its own and pass SIGTERM, SIGINT (Ctrl-C) or SIGHUP, should
+    this process get one, to that whole group once (every trainer in it, in local parallel workers
+    too, checkpoints and stops; see aerorl.trainer.CheckpointOnSignal). Returns (exit status, the
+    signal received or None)."""
+    proc = subprocess.Popen(argv, cwd=ROOT, start_new_session=True)
+    got = []
+
+    def forward(signum, frame):
+        got.append(signum)
+        try:
+            os.killpg(proc.pid, signum)
+        except ProcessLookupError:
+            pass
+
+    found = {s: signal.signal(s, forward) for s in FORWARDED}
+    try:
+        rc = proc.wait()
+        deadline = time.monotonic() + GROUP_WAIT_S
+        while got and time.monotonic() < deadline:  # the workers may still be writing their checkpoints
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.2)
+    finally:
+        for s, h in found.items():
+            signal.signal(s, h)
+    return rc, (got[0] if got else None)
+
+
 def execute(cmds, dry_run: bool = False, log=print) -> int:
     """Run the commands one after another (each a multirun its launcher parallelises); returns
-    the number of failed commands."""
+    the number of failed commands. A signal (kill, Ctrl-C) stops every run at a checkpoint and
+    exits with 128 + its number: rerun the same command to resume."""
     failed = 0
     for i, c in enumerate(cmds):
         log(f"[{i + 1}/{len(cmds)}] {c.jobs} job(s): {c.shell()}")
         if dry_run:
             continue
         t0 = time.time()
-        rc = subprocess.run(c.argv, cwd=ROOT).returncode
+        rc, signum = run_forwarding_signals(c.argv)
         log(f"[{i + 1}/{len(cmds)}] exit {rc} after {time.time() - t0:.0f} s")
+        if signum is not None:
+            log(f"stopped by {signal.Signals(signum).name}, passed on to the runs started here (local runs checkpoint and "
+                "stop; jobs already queued on a cluster go on); rerun the same command to resume")
+            raise SystemExit(128 + signum)
         failed += rc != 0
     return failed
 
