@@ -50,3 +50,23 @@ def train_signalled_at_tick():
                               text=True, timeout=timeout, start_new_session=True)
 
     return _run
+
+
+def pids_running(text: str) -> list:
+    """Process ids whose command line contains ``text`` (Linux /proc; no pgrep needed)."""
+    pids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/cmdline", "rb") as f:
+                    cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if text in cmd and int(d) != os.getpid():
+                pids.append(int(d))
+    return pids
+
+
+@pytest.fixture
+def running():
+    return pids_running

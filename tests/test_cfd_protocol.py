@@ -11,7 +11,6 @@ import shutil
 import signal
 import socket
 import struct
-import subprocess
 import sys
 import threading
 import time
@@ -392,7 +391,7 @@ def test_hydra_env_configs_build_cfd_physics(compose_cfg, cache, env_name, targe
         phys.close()
 
 
-def test_sigterm_to_the_process_group_lets_a_cfd_run_checkpoint(cache, tmp_path, train_signalled_at_tick):
+def test_sigterm_to_the_process_group_lets_a_cfd_run_checkpoint(cache, tmp_path, train_signalled_at_tick, running):
     """A kill of the trainer's whole process group (Ctrl-C, a scheduler) does not reach the solver
     server it started (a session of its own): the tick ends, the checkpoint is written, the trainer
     dies of the signal, and the server exits with its parent."""
@@ -405,6 +404,6 @@ def test_sigterm_to_the_process_group_lets_a_cfd_run_checkpoint(cache, tmp_path,
     meta = json.loads((run / "checkpoint" / "trainer.json").read_text())
     assert len(meta["history"]) == 1 and not (run / "results.json").exists()
     deadline = time.monotonic() + 30
-    while subprocess.run(["pgrep", "-f", f"aerorl.cfd.server.*--cache-dir {mine}"], capture_output=True).returncode == 0:
+    while running(f"--cache-dir {mine}"):
         assert time.monotonic() < deadline, "the solver server outlived its trainer"
         time.sleep(0.5)

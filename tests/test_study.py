@@ -662,7 +662,7 @@ def test_noise_robustness_retests_every_member(compose_cfg, tmp_path):
     np.testing.assert_array_equal(rec.seen, [-2.0, 1.5, 2.0])
 
 
-def test_a_killed_study_stops_every_parallel_run_at_a_checkpoint(tmp_path):
+def test_a_killed_study_stops_every_parallel_run_at_a_checkpoint(tmp_path, running):
     import signal
     import subprocess
 
@@ -672,16 +672,25 @@ def test_a_killed_study_stops_every_parallel_run_at_a_checkpoint(tmp_path):
             "--no-analyse", "--override", "checkpoint_every=1000"]  # no periodic checkpoint before the end
     p = subprocess.Popen(argv, cwd=R.ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     runs = [root / "nn_2x8" / a for a in ("sac", "td3")]
-    deadline = time.time() + 300
-    while not all((d / "member_01" / "tb").exists() for d in runs):  # both workers have ended an episode
-        assert p.poll() is None and time.time() < deadline, p.stdout.read()
-        time.sleep(0.2)
-    group = int(subprocess.run(["pgrep", "-f", f"hydra.sweep.dir={root}"], capture_output=True, text=True).stdout.split()[0])
-    p.send_signal(signal.SIGTERM)
-    out, _ = p.communicate(timeout=120)
-    assert p.returncode == 128 + signal.SIGTERM, out
-    assert "stopped by SIGTERM" in out
-    assert subprocess.run(["pgrep", "-g", str(group)], capture_output=True).returncode == 1
-    for d in runs:  # each trainer wrote its checkpoint before it went
-        meta = json.loads((d / "checkpoint" / "trainer.json").read_text())
-        assert min(len(h) for h in meta["history"]) < 400 and not (d / "member_00" / "results.json").exists()
+    group = None
+    try:
+        deadline = time.time() + 300
+        while not all((d / "member_01" / "tb").exists() for d in runs):  # both workers have ended an episode
+            assert p.poll() is None and time.time() < deadline, p.stdout.read()
+            time.sleep(0.2)
+        group = os.getpgid(running(f"hydra.sweep.dir={root}")[0])  # the multirun's own process group
+        assert group != os.getpgid(0)
+        p.send_signal(signal.SIGTERM)
+        out, _ = p.communicate(timeout=120)
+        assert p.returncode == 128 + signal.SIGTERM, out
+        assert "stopped by SIGTERM" in out
+        with pytest.raises(ProcessLookupError):  # nothing of the multirun is left
+            os.killpg(group, 0)
+        for d in runs:  # each trainer wrote its checkpoint before it went
+            meta = json.loads((d / "checkpoint" / "trainer.json").read_text())
+            assert min(len(h) for h in meta["history"]) < 400 and not (d / "member_00" / "results.json").exists()
+    finally:  # a failed test leaves no training behind
+        for pid in running(str(root)):
+            os.kill(pid, signal.SIGKILL)
+        if p.poll() is None:
+            p.kill()
