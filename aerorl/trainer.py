@@ -19,7 +19,6 @@ independent learners batched in the same tensors (see :mod:`aerorl.agents`).
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import csv
 import json
@@ -51,18 +50,19 @@ class CheckpointOnSignal:
     """While a run trains, SIGTERM or SIGINT (a scheduler's or a shell's kill, Ctrl-C) first lets the
     tick in progress end and a checkpoint be written, then acts as it would have (``pass_on``).
 
-    Only in the main thread, and not for a signal that is ignored. The first signal restores the
-    handlers found, so a second one acts at once.
+    Only in the main thread, and not for a signal that is ignored (nor when ``enabled`` is false:
+    no checkpoints). The first signal restores the handlers found, so a second one acts at once.
     """
 
     SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
-    def __init__(self):
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled
         self.received = None
         self._found = {}
 
     def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
+        if self.enabled and threading.current_thread() is threading.main_thread():
             for s in self.SIGNALS:
                 if signal.getsignal(s) not in (signal.SIG_IGN, None):
                     self._found[s] = signal.signal(s, self._handle)
@@ -314,7 +314,7 @@ class Trainer:
         B = int(cfg.agent.batch_size)
         warmup = int(cfg.warmup_episodes)
         ckpt_every = int(cfg.checkpoint_every)
-        with CheckpointOnSignal() if ckpt_every else contextlib.nullcontext() as stop:
+        with CheckpointOnSignal(enabled=ckpt_every > 0) as stop:
             while np.any(self.phase != DONE):
                 self._checkpoint_due = False
                 training = self.phase == TRAIN
@@ -325,7 +325,7 @@ class Trainer:
                     for e in np.flatnonzero(self.eval_busy):
                         if not self.eval_active[e * self.K:(e + 1) * self.K].any():
                             self._finish_eval(e, time.perf_counter() - t0, bar, ckpt_every)
-                killed = stop is not None and stop.received is not None
+                killed = stop.received is not None
                 if self._checkpoint_due or killed:  # at the end of a tick, so that a resume continues exactly
                     self.elapsed = time.perf_counter() - t0
                     self.save_checkpoint()

@@ -100,7 +100,12 @@ def pack(cell: Path, results: list[Path], dest: Path) -> Path:
     files = [cell / f for f in TOP_FILES if (cell / f).exists()]
     for d in sorted({Path(p).parent for p in results}):
         files += _trial_files(d)
-    return _write_tar([(f.relative_to(cell).as_posix(), f.read_bytes()) for f in files], dest)
+    return _tar_files(files, cell, dest)
+
+
+def _tar_files(files, base: Path, dest: Path) -> Path:
+    """The ``files`` into the xz tar ``dest``, named relative to ``base``."""
+    return _write_tar([(f.relative_to(base).as_posix(), f.read_bytes()) for f in files], dest)
 
 
 def _trial_files(d: Path) -> list[Path]:
@@ -236,15 +241,16 @@ def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> 
                 log(f"not carried: {d} (its checkpoint was being rewritten; run again)")
                 continue
             written.append(_write_tar(entries, dest, preset=6))
-        archived = _members(cell_archive(archive, preset, agent))  # e.g. an earlier, smaller --seeds
-        for d in _finished_trials(cell, results):  # their outputs, in place of their last checkpoint
+        trials = _finished_trials(cell, results)  # their outputs, in place of their last checkpoint
+        archived = _members(cell_archive(archive, preset, agent)) if trials else set()  # e.g. a smaller --seeds
+        for d in trials:
             rel = d.relative_to(cell).as_posix()
             if f"{rel}/results.json" in archived:  # restore() brings it back
                 continue
             dest = unfinished_archive(archive, preset, agent, rel)
             files = _trial_files(d)
             if not _up_to_date(dest, files):
-                written.append(_write_tar([(f.relative_to(d).as_posix(), f.read_bytes()) for f in files], dest))
+                written.append(_tar_files(files, d, dest))
     return written
 
 
