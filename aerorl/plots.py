@@ -71,3 +71,61 @@ def render_frame(path, target, chord, beta, size=(480, 320)) -> np.ndarray:
     frame = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
     plt.close(fig)
     return frame
+
+
+def training_figure(path_file, episodes, targets, train_returns, eval_returns, test_path, test_actions, test_target,
+                    test_return, title, chord=0.01):
+    """One run's training, as the paper's Figures 8 and 9 draw it. Top: the evaluation return after
+    each episode (8a) and every trajectory explored in training (8b), coloured by episode. Bottom:
+    the first and the best training episode (highest training return) and the test episode, their
+    trajectories, normalised actions and pitch angles (9a-c). ``episodes``: one array (rows, 6:
+    x, y, u, v, beta, action) per training episode, as :class:`aerorl.trainer.TrainingRecorder`
+    records them; ``targets``: each episode's B."""
+    from matplotlib.collections import LineCollection
+
+    n = len(episodes)
+    fig = plt.figure(figsize=(15, 8.5))
+    gs = fig.add_gridspec(2, 3)
+    ax_h, ax_p = fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[0, 1:])
+    cmap, norm = plt.get_cmap("viridis"), plt.Normalize(0, max(n - 1, 1))
+    if len(eval_returns):
+        sc = ax_h.scatter(np.arange(len(eval_returns)), eval_returns, c=np.arange(len(eval_returns)), cmap=cmap,
+                          norm=norm, s=4)
+        fig.colorbar(sc, ax=ax_h, label="episode")
+    ax_h.set(xlabel="episode", ylabel="evaluation return", title="(8a) evaluation after each episode")
+    ax_h.grid(alpha=0.3)
+    lines = LineCollection([p[:, :2] / chord for p in episodes], cmap=cmap, norm=norm, lw=0.6, alpha=0.6)
+    lines.set_array(np.arange(n))
+    ax_p.add_collection(lines)
+    tg = np.asarray(targets).reshape(-1, 2) / chord
+    if len(np.unique(tg, axis=0)) > 1:  # Task 2: each episode's B
+        ax_p.scatter(tg[:, 0], tg[:, 1], c=np.arange(len(tg)), cmap=cmap, norm=norm, s=6, marker="*")
+    ax_p.plot(0, 0, "ko")
+    ax_p.plot(*(np.asarray(test_target) / chord), "r*", ms=12)
+    ax_p.autoscale()
+    ax_p.set_aspect("equal", adjustable="datalim")
+    ax_p.set(xlabel="x / c", ylabel="y / c", title=f"(8b) the {n} trajectories explored in training")
+    ax_p.grid(alpha=0.3)
+    ax_t, ax_a, ax_b = (fig.add_subplot(gs[1, i]) for i in range(3))
+    shown = []
+    if n:
+        best = int(np.argmax(train_returns[:n])) if len(train_returns) else 0
+        shown = [(episodes[0], tg[0] * chord, f"first episode (return {train_returns[0]:.2f})" if len(train_returns) else "first episode"),
+                 (episodes[best], tg[best] * chord, f"best, episode {best} (return {train_returns[best]:.2f})"
+                  if len(train_returns) else f"episode {best}")]
+    test = np.column_stack([np.asarray(test_path), np.append(np.asarray(test_actions, dtype=float), np.nan)])
+    shown.append((test, np.asarray(test_target), f"test (return {test_return:.2f})"))
+    for (p, target, label), color in zip(shown, ("tab:gray", "tab:blue", "tab:red")):
+        plot_trajectory(ax_t, p[:, :5], target, chord, label=label, color=color, plates=4)
+        ax_a.plot(np.arange(len(p) - 1), p[:-1, 5], color=color, lw=1)
+        ax_b.plot(np.arange(len(p)), np.degrees(p[:, 4]), color=color, lw=1)
+    ax_t.legend(fontsize=8)
+    ax_t.set_title("(9a) trajectories")
+    ax_a.set(xlabel="control step", ylabel="normalised pitch rate", ylim=(-1.05, 1.05), title="(9b) actions")
+    ax_b.set(xlabel="control step", ylabel="beta [deg]", title="(9c) pitch angle")
+    for ax in (ax_a, ax_b):
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path_file, dpi=110)
+    plt.close(fig)

@@ -44,6 +44,7 @@ from aerorl.errors import ConfigError, require
 # still run); finished.
 TRAIN, WAIT, TRAINED, DONE = 0, 1, 2, 3
 CHECKPOINT = "checkpoint"
+TRAINING_PATHS = "training_paths.npz"
 
 
 class CheckpointOnSignal:
@@ -127,6 +128,8 @@ def validate(cfg) -> None:
     require(int(cfg.checkpoint_every) == cfg.checkpoint_every and cfg.checkpoint_every >= 0, "checkpoint_every",
             "an integer >= 0 (episodes; 0 disables checkpoints)", cfg.checkpoint_every)
     require(int(cfg.threads) == cfg.threads and cfg.threads >= 0, "threads", "an integer >= 0 (0 keeps torch's default)", cfg.threads)
+    rec = cfg.get("record_training", False)
+    require(isinstance(rec, bool), "record_training", "true or false", rec)
     try:
         torch.device(cfg.device)
     except RuntimeError:
@@ -176,6 +179,51 @@ def test_policy(agent, task, env_cfg, test_sets: dict, rng) -> dict:
     return out
 
 
+class TrainingRecorder:
+    """Every training episode of one member, step by step (``record_training=true``): what the
+    paper's Figures 8b and 9 draw. Rows: the plate state (x, y, u, v, beta) before each control
+    step with the normalised action then taken (before noise), and the final state (action NaN)."""
+
+    COLUMNS = ("x", "y", "u", "v", "beta", "action")
+
+    def __init__(self):
+        self.episodes, self.targets, self.rows = [], [], []
+
+    def step(self, state, action: float) -> None:
+        self.rows.append([*state, action])
+
+    def end(self, state, target) -> None:
+        self.step(state, float("nan"))
+        self.episodes.append(np.array(self.rows, dtype=np.float32))
+        self.targets.append(np.asarray(target, dtype=np.float64).copy())
+        self.rows = []
+
+    def arrays(self) -> dict:
+        """``paths`` (rows, 6) of every ended episode, ``lengths`` (rows per episode), ``targets``
+        (episodes, 2), ``current``: the rows of the episode in progress."""
+        w = len(self.COLUMNS)
+        return {"paths": np.concatenate(self.episodes) if self.episodes else np.zeros((0, w), np.float32),
+                "lengths": np.array([len(p) for p in self.episodes], dtype=np.int64),
+                "targets": np.array(self.targets, dtype=np.float64).reshape(-1, 2),
+                "current": np.array(self.rows, dtype=np.float32).reshape(-1, w), "columns": np.array(self.COLUMNS)}
+
+    def save(self, path) -> None:
+        np.savez_compressed(path, **self.arrays())
+
+    def load(self, path) -> None:
+        with np.load(path, allow_pickle=False) as f:
+            self.episodes = np.split(f["paths"], np.cumsum(f["lengths"])[:-1]) if len(f["lengths"]) else []
+            self.targets = list(f["targets"])
+            self.rows = [list(r) for r in f["current"]]
+
+
+def load_training_paths(path) -> tuple[list, np.ndarray]:
+    """A ``training_paths.npz``: (one array (rows, 6) per training episode, targets (episodes, 2))."""
+    rec = TrainingRecorder()
+    rec.load(path)
+    return rec.episodes, np.array(rec.targets).reshape(-1, 2)
+
+
 @dataclass
 class Episode:
     """Running statistics of one member's current training episode."""
@@ -189,7 +237,8 @@ class Trainer:
 
     ``run_dir`` receives, for a single run (or ``member_XX/`` per member of an ensemble):
     ``results.json``, ``eval.csv``, TensorBoard events, ``policy.pt``, ``test_trajectory.csv``,
-    ``run.png``; and, at the top, ``config.yaml`` and ``checkpoint/``.
+    ``run.png`` (and, for member 0 with ``record_training``, ``training_paths.npz`` and
+    ``training.png``); and, at the top, ``config.yaml`` and ``checkpoint/``.
     """
 
     def __init__(self, cfg, run_dir, progress: bool | None = None):
@@ -243,6 +292,7 @@ class Trainer:
             p.requires_grad_(False)
         self.history = [[] for _ in range(E)]  # rows: episode, steps, train_return, train_length, eval_return, eval_won
         self.best = [(-np.inf, -1, None) for _ in range(E)]  # (score, episode, actor state)
+        self.recorder = TrainingRecorder() if cfg.get("record_training", False) else None  # member 0's episodes
         self.elapsed = 0.0
         self._sums, self._counts = {}, {}
         self._writers = None
@@ -353,7 +403,11 @@ class Trainer:
         for e in np.flatnonzero(warm & training):
             a[e] = self.rng[e].uniform(-1.0, 1.0, size=a.shape[1])
         mask = None if training.all() else training
+        if self.recorder is not None and training[0]:
+            self.recorder.step(self.train_env.state[0], float(a[0, 0]))
         obs2, r, term, trunc, _ = self.train_env.step(a, mask)
+        if self.recorder is not None and training[0] and (term[0] or trunc[0]):
+            self.recorder.end(self.train_env.state[0], self.train_env.targets[0])
         self.buffer.add(self.obs, a, r, obs2, term, mask)
         learn = training & ~warm
         if E > 1:
@@ -508,10 +562,23 @@ class Trainer:
                        f"(test return {res['test_return']:.2f})", self.task.cfg.chord,
                        tolerance=self.task.cfg.won_tolerance * float(self.task.rho0(t["targets"][:1])[0]), won=t["won"][e])
             results.append(res)
+        if self.recorder is not None:
+            self._write_training_record(tests[primary], results[0])
         with torch.no_grad():
             for k, v in self.agent.actor.state_dict().items():
                 v.copy_(final_actor[k])
         return results
+
+    def _write_training_record(self, test: dict, res: dict) -> None:
+        """Member 0's recorded training episodes and their figure (the paper's Figures 8 and 9)."""
+        from aerorl.plots import training_figure
+
+        d = self.member_dir(0)
+        self.recorder.save(d / TRAINING_PATHS)
+        h = np.array(self.history[0]) if self.history[0] else np.zeros((0, 6))
+        training_figure(d / "training.png", self.recorder.episodes, self.recorder.targets, h[:, 2], h[:, 4],
+                        np.array(test["paths"][0]), test["actions"][0], test["targets"][0], res["test_return"],
+                        f"{self.cfg.agent.name} seed {res['member_seed']}", self.task.cfg.chord)
 
     def _key_settings(self) -> dict:
         return {**key_settings(self.cfg), "device": str(self.cfg.device)}
@@ -553,6 +620,8 @@ class Trainer:
         sums = {k: self._sums[k].cpu() for k in sorted(self._sums)}
         torch.save(sums, tmp / "metrics.pt")
         np.savez(tmp / "trainer.npz", **arrays)
+        if self.recorder is not None:
+            self.recorder.save(tmp / TRAINING_PATHS)
         meta = {"rng": {n: g.bit_generator.state for n, g in self._rngs().items()}, "elapsed": self.elapsed,
                 "checkpointed": self._checkpointed, "history": self.history, "best": [[b[0], b[1]] for b in self.best],
                 "eval_of": self.eval_of, "pending": self.pending, "config": self._run_config(),
@@ -575,6 +644,8 @@ class Trainer:
         c = OmegaConf.to_container(self.cfg, resolve=True)
         for k in ("progress", "threads", "checkpoint_every"):
             c.pop(k, None)
+        if not c.get("record_training", False):  # as in checkpoints written before the key existed
+            c.pop("record_training", None)
         return c
 
     def _rngs(self) -> dict:
@@ -617,4 +688,6 @@ class Trainer:
         self.elapsed, self._checkpointed = meta["elapsed"], meta["checkpointed"]
         self.history = meta["history"]
         self.best = [(s, ep, st) for (s, ep), st in zip(meta["best"], ck["best"])]
+        if self.recorder is not None:
+            self.recorder.load(d / TRAINING_PATHS)
         return True

@@ -156,6 +156,61 @@ def test_resume_with_another_configuration_is_refused(compose_cfg, tmp_path):
         Trainer(compose_cfg(*o), tmp_path).run(on_checkpoint=kill)
     with pytest.raises(ConfigError, match="another configuration"):
         Trainer(compose_cfg(*o, "agent.batch_size=32"), tmp_path).run()
+    # a recording resumed from a run that did not record would miss its first episodes
+    with pytest.raises(ConfigError, match="another configuration"):
+        Trainer(compose_cfg(*o, "record_training=true"), tmp_path).run()
+    # record_training=false is what checkpoints written before the key existed mean
+    assert "record_training" not in Trainer(compose_cfg(*o), tmp_path / "new")._run_config()
+
+
+def test_recorded_training_episodes_are_what_happened_and_survive_a_resume(compose_cfg, tmp_path):
+    from aerorl.envs import make_physics
+    from aerorl.envs.batch import GliderBatch
+    from aerorl.trainer import load_training_paths
+
+    o = ["agent=td3", "members=2", "episodes=6", "warmup_episodes=2", "progress=false", "checkpoint_every=2", "seed=3"]
+    plain = Trainer(compose_cfg(*o), tmp_path / "plain").run()
+    ref_trainer = Trainer(compose_cfg(*o, "record_training=true"), tmp_path / "ref")
+    ref = ref_trainer.run()
+    assert [r["test_return"] for r in ref] == [r["test_return"] for r in plain]  # recording changes no number
+    np.testing.assert_array_equal(read_csv(tmp_path / "ref" / "member_00" / "eval.csv"),
+                                  read_csv(tmp_path / "plain" / "member_00" / "eval.csv"))
+    assert (tmp_path / "ref" / "member_00" / "training.png").stat().st_size > 0
+    assert not (tmp_path / "ref" / "member_01" / "training_paths.npz").exists()
+    assert not (tmp_path / "plain" / "member_00" / "training_paths.npz").exists()
+    episodes, targets = load_training_paths(tmp_path / "ref" / "member_00" / "training_paths.npz")
+    history = read_csv(tmp_path / "ref" / "member_00" / "eval.csv")
+    assert len(episodes) == 6 and targets.shape == (6, 2)
+    assert [len(p) for p in episodes] == [int(n) + 1 for n in history[:, 3]]  # a row per step and the final state
+    for p in episodes:
+        assert np.all(p[0, :2] == 0) and np.isnan(p[-1, 5]) and np.all(np.abs(p[:-1, 5]) <= 1)
+    # replaying an episode's recorded actions (no action noise) gives its recorded states
+    task = ref_trainer.task
+    for p, b in ((episodes[0], targets[0]), (episodes[-1], targets[-1])):
+        env = GliderBatch(task, make_physics(compose_cfg(*o).env, 1), 1)
+        env.reset([0], b[None])
+        for k in range(len(p) - 1):
+            env.step(p[k:k + 1, 5:6])
+            np.testing.assert_allclose(env.state[0], p[k + 1, :5], rtol=1e-6, atol=1e-9)
+
+    class Killed(Exception):
+        pass
+
+    calls = []
+
+    def kill_at_second_checkpoint(trainer):
+        calls.append(1)
+        if len(calls) == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        Trainer(compose_cfg(*o, "record_training=true"), tmp_path / "run").run(on_checkpoint=kill_at_second_checkpoint)
+    Trainer(compose_cfg(*o, "record_training=true"), tmp_path / "run").run()
+    with np.load(tmp_path / "ref" / "member_00" / "training_paths.npz") as x, \
+            np.load(tmp_path / "run" / "member_00" / "training_paths.npz") as y:
+        assert x.files == y.files
+        for k in x.files:
+            np.testing.assert_array_equal(x[k], y[k])
 
 
 @pytest.mark.parametrize("override,key", [
@@ -167,6 +222,7 @@ def test_resume_with_another_configuration_is_refused(compose_cfg, tmp_path):
     ("warmup_episodes=2000", "warmup_episodes"),
     ("env.physics.density_ratio=-1", "density_ratio"),
     ("env.task.c1=oops", "c1"),
+    ("record_training=3", "record_training"),
 ])
 def test_bad_config_fails_before_training_naming_the_key(compose_cfg, tmp_path, override, key):
     overrides = [override, "progress=false"]
@@ -199,11 +255,15 @@ def test_ensemble_members_have_their_own_outputs_and_seeds(compose_cfg, tmp_path
 
 
 def test_variable_target_run_tests_the_best_policy_on_every_set(compose_cfg, tmp_path):
-    cfg = compose_cfg("+experiment=bvar_lo", "episodes=3", "warmup_episodes=1", "progress=false")
-    (res,) = Trainer(cfg, tmp_path).run()
+    o = ["+experiment=bvar_lo", "episodes=3", "warmup_episodes=1", "progress=false"]
+    (res,) = Trainer(compose_cfg(*o), tmp_path / "all").run()
     assert res["tested_policy"] == "best"
-    assert {k: v["total"] for k, v in res["tests"].items()} == {"eval4": 4, "random100": 100, "eval11": 11, "ood": 6}
+    assert {k: v["total"] for k, v in res["tests"].items()} == {"eval4": 4, "random100": 100, "eval11": 11, "ood": 6,
+                                                                 "fixed": 1}
     assert res["test_set"] == "eval4"
+    # a test set added at the end (Task 1's B, for Figure 19) leaves every other set's numbers as they were
+    (fewer,) = Trainer(compose_cfg(*o, "env.test_sets=[eval4,random100,eval11,ood]"), tmp_path / "fewer").run()
+    assert {k: v for k, v in res["tests"].items() if k != "fixed"} == fewer["tests"]
 
 
 def test_evaluate_cli_reloads_the_policy(tmp_path):

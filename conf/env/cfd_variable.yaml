@@ -9,5 +9,5 @@ name: cfd_variable
 task:
   target: variable
 eval_set: eval4
-test_sets: [eval4, eval11]
+test_sets: [eval4, eval11, fixed]  # fixed: Task 1's B (Figure 19)
 test_best_policy: true

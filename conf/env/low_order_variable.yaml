@@ -6,5 +6,5 @@ name: low_order_variable
 task:
   target: variable
 eval_set: eval4
-test_sets: [eval4, random100, eval11, ood]
+test_sets: [eval4, random100, eval11, ood, fixed]  # fixed: Task 1's B (Figure 19)
 test_best_policy: true
