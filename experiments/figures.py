@@ -4,7 +4,8 @@
   against control steps, one panel per setting (paper Figures 11-13, 18).
 - ``history``: the evaluation return of one trial after each episode, coloured by episode (Fig. 8a).
 - ``policies``: test trajectories, actions and pitch angles of a setting's policies (Figs. 10, 14a-b).
-- ``action_pdfs``: density of the actions along the test trajectories per agent (Fig. 14c, 19c).
+- ``action_pdfs``: density of the actions along the test trajectories per agent (Fig. 14c).
+- ``task_comparison``: the policies of Task 1 and Task 2 flown to Task 1's target (Fig. 19).
 - ``wins_heatmap``: won/20 per setting and agent, ours beside the paper's (Fig. 15).
 - ``targets``: the Task 2 domain, evaluation, random and out-of-domain B positions, coloured by the
   fraction of policies that reached each (Figs. 16-17, Table B1).
@@ -117,37 +118,88 @@ def _primary(t: Trial) -> str:
     return t.res.get("test_set", next(iter(t.tests), "fixed"))
 
 
-def policies(trials, stem, test_set: str | None = None, target: int = 0) -> Path | None:
-    """Trajectories, actions and pitch angles of the trials on one target of a test set."""
+def _won_on(t: Trial, test_set: str, target: int | None = None) -> bool:
+    """Whether the trial reached one target of a test set, or (target None) all of them: on its
+    primary test set with no target named, its verdict."""
+    if test_set == _primary(t) and (target is None or len(t.tests.get(test_set, {}).get("won_each", [])) <= 1):
+        return bool(t.won)
+    w = t.point_wins(test_set)
+    return w is not None and len(w) > 0 and bool(w.all() if target is None else w[target])
+
+
+def _episodes(trials, test_set: str | None = None, target: int = 0) -> list:
+    """(trial, won there, test episode) on one target of a test set (default: each trial's primary)."""
     eps = []
     for t in trials:
         s = test_set or _primary(t)
         e = t.trajectories().get(s)
         if e and target < len(e):
-            eps.append((t, e[target]))
+            eps.append((t, _won_on(t, s, target), e[target]))
+    return eps
+
+
+def _draw_episodes(eps, ax_xy, ax_action, ax_beta=None) -> None:
+    """Trajectories (dashed: lost), actions and (optionally) pitch angles of test episodes."""
+    for _, won, e in eps:
+        style = dict(lw=0.9, alpha=0.8) if won else dict(lw=0.8, ls="--", color="0.6")
+        ln, = ax_xy.plot(e["xy"][:, 0] / CHORD, e["xy"][:, 1] / CHORD, **style)
+        col, ls = ln.get_color(), style.get("ls", "-")
+        ax_action.plot(np.arange(len(e["action"])), e["action"], color=col, lw=0.7, alpha=0.8, ls=ls)
+        if ax_beta is not None:
+            ax_beta.plot(np.arange(len(e["beta"])), np.degrees(e["beta"]), color=col, lw=0.8, alpha=0.8, ls=ls)
+    b = eps[0][2]["target"]
+    ax_xy.plot([0], [0], "ko")
+    ax_xy.plot([b[0] / CHORD], [b[1] / CHORD], "r*", ms=12)
+    ax_xy.invert_xaxis()
+    ax_xy.set(xlabel="x / c", ylabel="y / c", title="trajectories (dashed: lost)")
+    ax_action.set(xlabel="control step", ylabel="normalised pitch rate", ylim=(-1.05, 1.05), title="actions")
+    if ax_beta is not None:
+        ax_beta.set(xlabel="control step", ylabel="beta [deg]", title="pitch angle")
+
+
+def policies(trials, stem, test_set: str | None = None, target: int = 0) -> Path | None:
+    """Trajectories, actions and pitch angles of the trials on one target of a test set."""
+    eps = _episodes(trials, test_set, target)
     if not eps:
         return None
     plt = _plt()
     fig, ax = plt.subplots(1, 3, figsize=(14, 3.6))
-    rets = [t.test_return for t, _ in eps]
-    for t, e in eps:
-        style = dict(lw=0.9, alpha=0.8) if t.won else dict(lw=0.8, ls="--", color="0.6")
-        ln, = ax[0].plot(e["xy"][:, 0] / CHORD, e["xy"][:, 1] / CHORD, **style)
-        col = ln.get_color()
-        ax[1].plot(np.arange(len(e["action"])), e["action"], color=col, lw=0.7, alpha=0.8, ls=style.get("ls", "-"))
-        ax[2].plot(np.arange(len(e["beta"])), np.degrees(e["beta"]), color=col, lw=0.8, alpha=0.8, ls=style.get("ls", "-"))
-    b = eps[0][1]["target"]
-    ax[0].plot([0], [0], "ko")
-    ax[0].plot([b[0] / CHORD], [b[1] / CHORD], "r*", ms=12)
-    ax[0].invert_xaxis()
-    ax[0].set(xlabel="x / c", ylabel="y / c", title="trajectories (dashed: lost)")
-    ax[1].set(xlabel="control step", ylabel="normalised pitch rate", ylim=(-1.05, 1.05), title="actions")
-    ax[2].set(xlabel="control step", ylabel="beta [deg]", title="pitch angle")
+    _draw_episodes(eps, *ax)
+    rets = [t.test_return for t, _, _ in eps]
     t0 = eps[0][0]
-    fig.suptitle(f"{case_label(t0.preset)}, {t0.agent}: {sum(t.won for t, _ in eps)}/{len(eps)} won; "
+    fig.suptitle(f"{case_label(t0.preset)}, {t0.agent}: {sum(t.won for t, _, _ in eps)}/{len(eps)} won; "
                  f"test returns in [{min(rets):.2f}; {max(rets):.2f}]")
     fig.tight_layout()
     return _save(fig, stem)
+
+
+def action_densities(trials, test_set: str | None = None, winners_only: bool = True, bins: int = 41) -> dict:
+    """Per agent: (bin centres, the density of the normalised actions along the test trajectories of
+    a test set (default: each trial's primary) averaged over its trials that won every target of
+    it (or all its trials), how many). Agents without such a trial are left out."""
+    edges = np.linspace(-1, 1, bins + 1)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    out = {}
+    for a in AGENTS:
+        dens = []
+        for t in [t for t in trials if t.agent == a]:
+            s = test_set or _primary(t)
+            if winners_only and not _won_on(t, s):
+                continue
+            acts = np.concatenate([e["action"] for e in t.trajectories().get(s, [])] or [np.zeros(0)])
+            if len(acts):
+                dens.append(np.histogram(np.clip(acts, -1, 1), edges, density=True)[0])
+        if dens:
+            out[a] = (mid, np.mean(dens, 0), len(dens))
+    return out
+
+
+def _draw_pdfs(ax, trials, test_set: str | None = None, winners_only: bool = True, bins: int = 41) -> None:
+    for a, (mid, dens, n) in action_densities(trials, test_set, winners_only, bins).items():
+        ax.plot(mid, dens, color=COLORS[a], label=f"{a} ({n})")
+    ax.set(xlabel="normalised action", ylabel="PDF")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
 
 
 def action_pdfs(trials, presets, stem, winners_only: bool = True, bins: int = 41) -> Path | None:
@@ -159,24 +211,32 @@ def action_pdfs(trials, presets, stem, winners_only: bool = True, bins: int = 41
     plt = _plt()
     r, c = _grid(len(presets))
     fig, axes = plt.subplots(r, c, figsize=(4.2 * c, 3.0 * r), squeeze=False)
-    edges = np.linspace(-1, 1, bins + 1)
-    mid = 0.5 * (edges[1:] + edges[:-1])
     for ax, p in zip(axes.flat, presets):
-        for a in AGENTS:
-            dens = []
-            for t in group(trials, p, a):
-                if winners_only and not t.won:
-                    continue
-                acts = np.concatenate([e["action"] for e in t.trajectories().get(_primary(t), [])] or [np.zeros(0)])
-                if len(acts):
-                    dens.append(np.histogram(np.clip(acts, -1, 1), edges, density=True)[0])
-            if dens:
-                ax.plot(mid, np.mean(dens, 0), color=COLORS[a], label=f"{a} ({len(dens)})")
-        ax.set(title=case_label(p), xlabel="normalised action", ylabel="PDF")
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
+        _draw_pdfs(ax, group(trials, p), winners_only=winners_only, bins=bins)
+        ax.set_title(case_label(p))
     for ax in list(axes.flat)[len(presets):]:
         ax.axis("off")
+    fig.tight_layout()
+    return _save(fig, stem)
+
+
+def task_comparison(trials, presets, stem, agent: str = "sac", test_set: str = "fixed") -> Path | None:
+    """The paper's Figure 19: the policies of several settings flown to the same target (Task 1's B,
+    test set ``fixed``, which a Task 2 run tests when its ``env.test_sets`` names it). One row per
+    setting: ``agent``'s trajectories and actions, and every agent's action PDF (winners only)."""
+    rows = [(p, group(trials, p)) for p in presets]
+    rows = [(p, ts) for p, ts in rows if any(test_set in t.trajectories() for t in ts)]
+    if not rows:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(len(rows), 3, figsize=(14, 3.4 * len(rows)), squeeze=False)
+    for ax, (p, ts) in zip(axes, rows):
+        eps = _episodes([t for t in ts if t.agent == agent], test_set)
+        if eps:
+            _draw_episodes(eps, ax[0], ax[1])
+            ax[0].set_title(f"{case_label(p)}, {agent}: {sum(w for _, w, _ in eps)}/{len(eps)} reached B")
+        _draw_pdfs(ax[2], ts, test_set)
+        ax[2].set_title(f"{case_label(p)}: action PDFs (winners)")
     fig.tight_layout()
     return _save(fig, stem)
 
@@ -323,6 +383,8 @@ def table_figures(trials, table: str, rows, presets, out_dir) -> list[Path]:
         for p in presets:  # Fig. 14a-b: the SAC policies of every setting
             if p != first and group(ts, p, "sac"):
                 figs.append(policies(group(ts, p, "sac"), out_dir / f"{table}_{p}_policies_sac"))
+    if table == "table5":  # Fig. 19: Task 2's policies beside the baseline's, on Task 1's B
+        figs.append(task_comparison(trials, ["baseline", *presets], out_dir / "table5_task_comparison"))
     if table == "table5":  # the test targets, ood ones included: Table B1's trials are Table 5's
         for p in presets:
             for a in AGENTS:

@@ -97,12 +97,12 @@ def _settings(preset):
 
 
 def fake_trial(d: Path, preset: str, agent: str, seed: int, won: bool, ret: float = 109.0, won_at: int = 5,
-               env: str | None = None, tests: dict | None = None):
+               env: str | None = None, tests: dict | None = None, test_set: str = "fixed"):
     """A run directory as the trainer writes it: results.json and eval.csv (10 episodes of 100
     steps; the evaluation is won from episode won_at on)."""
     d.mkdir(parents=True, exist_ok=True)
     penv = env or A.preset_signatures()[preset][0]
-    res = {"won": won, "test_return": ret, "test_set": "fixed",
+    res = {"won": won, "test_return": ret, "test_set": test_set,
            "tests": tests or {"fixed": {"won": int(won), "total": 1, "all_won": won, "mean_return": ret,
                                         "returns": [ret]}},
            "steps": 1000, "episodes": 10, "wall_time": 1.0, "seed": 0, "member": seed, "member_seed": seed,
@@ -632,6 +632,48 @@ def test_wins_grid_one_line_per_setting_and_metric(tmp_path):
     rows[0] = {**rows[0], "kept": True}
     assert F.wins_grid(rows)[3][0][j].endswith("†")
     assert F.wins_heatmap(rows, tmp_path / "wins").stat().st_size > 0
+
+
+def _write_trajectories(d: Path, episodes):
+    """test_trajectory.csv with, per (set, target index), two states and one action."""
+    with open(d / "test_trajectory.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["set", "target", "target_x", "target_y", "step", "x", "y", "u", "v", "beta", "action"])
+        for name, j, action in episodes:
+            w.writerow([name, j, -0.02, 0.002, 0, 0.0, 0.0, -10.0, 0.0, 0.0, action])
+            w.writerow([name, j, -0.02, 0.002, 1, -0.02, 0.002, -9.0, 0.0, 0.01, "nan"])
+
+
+def test_task_comparison_flies_task_2_policies_to_task_1_target(tmp_path):
+    """Figure 19: a Task 2 trial counts as a winner on the 'fixed' set by that set's outcome, not by its
+    verdict on the evaluation points; the baseline's by its verdict; a setting without the set is left out."""
+    from experiments import figures as F
+
+    four = {"won": 4, "total": 4, "all_won": True, "mean_return": 90.0, "returns": [90.0] * 4, "won_each": [True] * 4}
+    for s, (won_fixed, action) in enumerate(((True, 0.5), (False, -0.5))):  # both won eval4
+        d = tmp_path / "bvar_lo" / "sac" / f"member_{s:02d}"
+        fake_trial(d, "bvar_lo", "sac", s, True, tests={"eval4": four, "fixed": {
+            "won": int(won_fixed), "total": 1, "all_won": won_fixed, "mean_return": 1.0, "returns": [1.0],
+            "won_each": [won_fixed]}}, test_set="eval4")
+        _write_trajectories(d, [("eval4", j, 0.0) for j in range(4)] + [("fixed", 0, action)])
+    for s, won in enumerate((True, False)):
+        d = tmp_path / "baseline" / "ddpg" / f"member_{s:02d}"
+        fake_trial(d, "baseline", "ddpg", s, won)
+        _write_trajectories(d, [("fixed", 0, -0.9 if won else 0.9)])
+    fake_trial(tmp_path / "rb_500" / "sac" / "member_00", "rb_500", "sac", 0, True)  # no trajectories
+    trials = A.collect(tmp_path)
+    bvar = [t for t in trials if t.preset == "bvar_lo"]
+    base = [t for t in trials if t.preset == "baseline"]
+    mid, dens, n = F.action_densities(bvar, "fixed")["sac"]
+    assert n == 1 and mid[np.argmax(dens)] == pytest.approx(0.5, abs=0.03)  # the one that reached B
+    assert F.action_densities(bvar, "fixed", winners_only=False)["sac"][2] == 2
+    assert F.action_densities(bvar)["sac"][2] == 2  # on their own (eval4) both won
+    mid, dens, n = F.action_densities(base)["ddpg"]
+    assert n == 1 and mid[np.argmax(dens)] == pytest.approx(-0.9, abs=0.03) and "sac" not in F.action_densities(base)
+    assert [w for _, w, _ in F._episodes(bvar, "fixed")] == [True, False]
+    out = F.task_comparison(trials, ["baseline", "rb_500", "bvar_lo"], tmp_path / "fig19")
+    assert out.stat().st_size > 1000 and out.with_suffix(".pdf").exists()
+    assert F.task_comparison(trials, ["rb_500"], tmp_path / "none") is None
 
 
 def test_noise_robustness_retests_every_member(compose_cfg, tmp_path):
