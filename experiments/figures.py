@@ -373,14 +373,16 @@ def table_figures(trials, table: str, rows, presets, out_dir) -> list[Path]:
         figs.append(sample_efficiency(ts, presets, out_dir / f"{table}_sample_efficiency"))
         figs.append(action_pdfs(ts, presets, out_dir / f"{table}_action_pdfs"))
     figs.append(wins_heatmap(rows, out_dir / f"{table}_wins"))
-    first = presets[0] if group(ts, presets[0]) else next(p for p in presets if group(ts, p))
-    if table in ("table2", "table3", "table4"):
+    # the baseline, a row of Tables 2-4 alike, has its trials drawn once: with Table 2
+    own = [p for p in presets if group(ts, p) and (table == "table2" or p != "baseline")]
+    if table in ("table2", "table3", "table4") and own:
+        first = own[0]
         sac = group(ts, first, "sac") or group(ts, first)
         figs.append(history(sac[0], out_dir / f"{table}_{first}_history_{sac[0].agent}_seed{sac[0].seed}"))
         for a in AGENTS:
             if group(ts, first, a):
                 figs.append(policies(group(ts, first, a), out_dir / f"{table}_{first}_policies_{a}"))
-        for p in presets:  # Fig. 14a-b: the SAC policies of every setting
+        for p in own:  # Fig. 14a-b: the SAC policies of every setting
             if p != first and group(ts, p, "sac"):
                 figs.append(policies(group(ts, p, "sac"), out_dir / f"{table}_{p}_policies_sac"))
     if table == "table5":  # Fig. 19: Task 2's policies beside the baseline's, on Task 1's B

@@ -240,6 +240,10 @@ def test_analyse_writes_markdown_csv_and_figures(tmp_path):
         assert (out / "figures" / f"{name}.png").stat().st_size > 1000
         assert (out / "figures" / f"{name}.pdf").exists()
     assert len(res["figures"]) >= 4
+    # the baseline is a row of Table 3 too, but its trials' own figures are drawn once, with Table 2
+    A.analyse("table3", [tmp_path / "runs"], out, n_boot=200)
+    assert (out / "figures" / "table3_learning_curves.png").exists()
+    assert not list((out / "figures").glob("table3_baseline_*"))
 
 
 def test_ensemble_curve_interpolates_on_common_grid(tmp_path):
