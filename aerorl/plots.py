@@ -80,7 +80,7 @@ def training_figure(path_file, episodes, targets, train_returns, eval_returns, t
     the first and the best training episode (highest training return) and the test episode, their
     trajectories, normalised actions and pitch angles (9a-c). ``episodes``: one array (rows, 6:
     x, y, u, v, beta, action) per training episode, as :class:`aerorl.trainer.TrainingRecorder`
-    records them; ``targets``: each episode's B."""
+    records them; ``targets``: each episode's B; ``train_returns`` and ``eval_returns``: one per episode."""
     from matplotlib.collections import LineCollection
 
     n = len(episodes)
@@ -108,11 +108,10 @@ def training_figure(path_file, episodes, targets, train_returns, eval_returns, t
     ax_p.grid(alpha=0.3)
     ax_t, ax_a, ax_b = (fig.add_subplot(gs[1, i]) for i in range(3))
     shown = []
-    if n:
-        best = int(np.argmax(train_returns[:n])) if len(train_returns) else 0
-        shown = [(episodes[0], tg[0] * chord, f"first episode (return {train_returns[0]:.2f})" if len(train_returns) else "first episode"),
-                 (episodes[best], tg[best] * chord, f"best, episode {best} (return {train_returns[best]:.2f})"
-                  if len(train_returns) else f"episode {best}")]
+    if n:  # train_returns: one per recorded episode (eval.csv's train_return)
+        best = int(np.argmax(train_returns[:n]))
+        shown = [(episodes[0], tg[0] * chord, f"first episode (return {train_returns[0]:.2f})"),
+                 (episodes[best], tg[best] * chord, f"best, episode {best} (return {train_returns[best]:.2f})")]
     test = np.column_stack([np.asarray(test_path), np.append(np.asarray(test_actions, dtype=float), np.nan)])
     shown.append((test, np.asarray(test_target), f"test (return {test_return:.2f})"))
     for (p, target, label), color in zip(shown, ("tab:gray", "tab:blue", "tab:red")):
