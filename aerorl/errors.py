@@ -23,3 +23,12 @@ def require_numbers(obj, prefix: str) -> None:
         value = getattr(obj, f.name)
         ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
         require(ok, prefix + f.name, f"a finite number (default {default})", value)
+
+
+class FileFormatError(ValueError):
+    """A file given to aerorl (policy, checkpoint, buffer, cache) is refused; the message names the file."""
+
+    def __init__(self, path, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{path}: {problem}")

@@ -13,12 +13,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
-
 from aerorl.agents import AGENTS
+from aerorl.errors import FileFormatError
 from aerorl.envs import make_task
 from aerorl.envs.task import eval_set
 from aerorl.plots import run_figure
+from aerorl.tensorfile import load_tensors, require_keys
 from aerorl.trainer import agent_kwargs, test_policy
 
 
@@ -35,7 +35,8 @@ def load_run(run_dir: Path):
     cfg.device = "cpu"
     task = make_task(cfg.env)
     agent = AGENTS[cfg.agent.name](task.obs_dim, task.act_dim, seed=int(cfg.seed), **agent_kwargs(cfg))
-    policy = torch.load(run_dir / "policy.pt", map_location="cpu", weights_only=False)
+    policy = load_tensors(run_dir / "policy.pt")
+    require_keys(policy, ("actor",), run_dir / "policy.pt")
     agent.load_actor_state(0, policy["actor"])
     return cfg, task, agent, policy
 
@@ -49,7 +50,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         cfg, task, agent, policy = load_run(args.run_dir)
-    except (FileNotFoundError, KeyError) as err:
+    except (FileNotFoundError, KeyError, FileFormatError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     names = args.sets or list(cfg.env.test_sets)

@@ -14,7 +14,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from aerorl.errors import ConfigError
+from aerorl.errors import ConfigError, FileFormatError
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
@@ -40,6 +40,9 @@ def main(cfg: DictConfig) -> float:
         results = Trainer(cfg, run_dir).run()
     except ConfigError as err:
         print(f"configuration error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except FileFormatError as err:
+        print(f"refused file: {err}", file=sys.stderr)
         sys.exit(2)
     print(summary(results))
     print(f"outputs in {run_dir}")

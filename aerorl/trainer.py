@@ -39,6 +39,7 @@ from aerorl.envs import make_physics, make_task
 from aerorl.envs.batch import GliderBatch
 from aerorl.envs.task import WON, eval_set
 from aerorl.errors import ConfigError, require
+from aerorl.tensorfile import load_tensors
 
 # member phases: training; waiting for its evaluation slot; all episodes trained (evaluations may
 # still run); finished.
@@ -665,7 +666,7 @@ class Trainer:
         if meta.get("config") != self._run_config():
             raise ConfigError(f"{self.run_dir} holds a checkpoint of another configuration; resume it with the "
                               f"same settings (see {self.run_dir / 'config.yaml'}) or use a new run directory")
-        ck = torch.load(d / "agent.pt", map_location=self.agent.device, weights_only=False)
+        ck = load_tensors(d / "agent.pt", map_location=self.agent.device)
         self.agent.load_state_dict(ck["agent"])
         self.buffer.load(d / "buffer.npz")
         for n, g in self._rngs().items():
@@ -681,7 +682,7 @@ class Trainer:
         self.eval_actor.load_state_dict(ck["eval_actor"])
         self.eval_of, self.pending = meta["eval_of"], meta["pending"]
         self.cur = [Episode(float(r), int(n)) for r, n in zip(a["cur_ret"], a["cur_len"])]
-        sums = torch.load(d / "metrics.pt", weights_only=False)
+        sums = load_tensors(d / "metrics.pt")
         self._sums = {k: v.to(self.agent.device) for k, v in sums.items()}
         self._counts = {k: torch.as_tensor(a["counts"][i], device=self.agent.device, dtype=torch.float32)
                         for i, k in enumerate(sorted(sums))}

@@ -220,7 +220,9 @@ class OffPolicyAgent:
         torch.save(self.state_dict(), path)
 
     def load(self, path) -> None:
-        self.load_state_dict(torch.load(path, map_location=self.device, weights_only=False))
+        from aerorl.tensorfile import load_tensors
+
+        self.load_state_dict(load_tensors(path, map_location=self.device))
 
     def actor_state(self, member: int, actor: torch.nn.Module | None = None) -> dict:
         """A copy of one member's parameters of ``actor`` (default: the agent's actor)."""
