@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from aerorl import run_format as rf
 from aerorl.agents import AGENTS
 from aerorl.errors import FileFormatError
 from aerorl.envs import make_task
@@ -25,18 +26,16 @@ from aerorl.trainer import agent_kwargs, test_policy
 def load_run(run_dir: Path):
     from omegaconf import OmegaConf
 
-    cfg_file = run_dir / "config.yaml"
-    if not cfg_file.exists():
-        cfg_file = run_dir.parent / "config.yaml"
-    if not cfg_file.exists() or not (run_dir / "policy.pt").exists():
-        raise FileNotFoundError(f"{run_dir} is not a finished run directory (needs config.yaml and policy.pt)")
+    cfg_file = rf.config_path(run_dir)
+    if cfg_file is None or not (run_dir / rf.POLICY).exists():
+        raise FileNotFoundError(f"{run_dir} is not a finished run directory (needs {rf.CONFIG} and {rf.POLICY})")
     cfg = OmegaConf.load(cfg_file)
     cfg.members = 1
     cfg.device = "cpu"
     task = make_task(cfg.env)
     agent = AGENTS[cfg.agent.name](task.obs_dim, task.act_dim, seed=int(cfg.seed), **agent_kwargs(cfg))
-    policy = load_tensors(run_dir / "policy.pt")
-    require_keys(policy, ("actor",), run_dir / "policy.pt")
+    policy = load_tensors(run_dir / rf.POLICY)
+    require_keys(policy, ("actor",), run_dir / rf.POLICY)
     agent.load_actor_state(0, policy["actor"])
     return cfg, task, agent, policy
 
@@ -63,10 +62,14 @@ def main(argv=None) -> int:
         print(f"  {verdict}  {n}: {int(won.sum())}/{len(won)} targets reached, mean return {ret.mean():.2f}")
     first = tests[names[0]]
     T = len(first["targets"])
-    out = args.out or args.run_dir / "test.png"
-    hist = np.genfromtxt(args.run_dir / "eval.csv", delimiter=",", skip_header=1, ndmin=2) if (args.run_dir / "eval.csv").exists() else np.zeros((0, 6))
-    run_figure(out, [np.array(p) for p in first["paths"][:T]], first["targets"], hist[:, 1] if len(hist) else [],
-               hist[:, 4] if len(hist) else [], f"{cfg.agent.name}: {names[0]} {'WON' if first['won'][0].all() else 'LOST'}",
+    out = args.out or args.run_dir / rf.TEST_FIGURE
+    try:
+        hist = rf.read_eval(args.run_dir / rf.EVAL) if (args.run_dir / rf.EVAL).exists() else None
+    except FileFormatError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    run_figure(out, [np.array(p) for p in first["paths"][:T]], first["targets"], hist["steps"] if hist else [],
+               hist["eval_return"] if hist else [], f"{cfg.agent.name}: {names[0]} {'WON' if first['won'][0].all() else 'LOST'}",
                task.cfg.chord, tolerance=task.cfg.won_tolerance * float(task.rho0(first["targets"][:1])[0]), won=first["won"][0])
     print(f"figure: {out}")
     return 0 if all(t["won"][0].all() for t in tests.values()) else 1

@@ -20,7 +20,6 @@ independent learners batched in the same tensors (see :mod:`aerorl.agents`).
 from __future__ import annotations
 
 import copy
-import csv
 import json
 import os
 import shutil
@@ -33,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from aerorl import run_format as rf
 from aerorl.agents import AGENTS
 from aerorl.buffers import ReplayBuffer
 from aerorl.envs import make_physics, make_task
@@ -44,8 +44,8 @@ from aerorl.tensorfile import load_tensors
 # member phases: training; waiting for its evaluation slot; all episodes trained (evaluations may
 # still run); finished.
 TRAIN, WAIT, TRAINED, DONE = 0, 1, 2, 3
-CHECKPOINT = "checkpoint"
-TRAINING_PATHS = "training_paths.npz"
+CHECKPOINT = rf.CHECKPOINT
+TRAINING_PATHS = rf.TRAINING_PATHS
 
 
 class CheckpointOnSignal:
@@ -185,7 +185,7 @@ class TrainingRecorder:
     paper's Figures 8b and 9 draw. Rows: the plate state (x, y, u, v, beta) before each control
     step with the normalised action then taken (before noise), and the final state (action NaN)."""
 
-    COLUMNS = ("x", "y", "u", "v", "beta", "action")
+    COLUMNS = rf.TRAINING_PATH_COLUMNS
 
     def __init__(self):
         self.episodes, self.targets, self.rows = [], [], []
@@ -298,7 +298,7 @@ class Trainer:
         self._sums, self._counts = {}, {}
         self._writers = None
         self._checkpointed = 0  # evaluations of the slowest member at the last checkpoint
-        OmegaConf.save(cfg, self.run_dir / "config.yaml", resolve=True)
+        OmegaConf.save(cfg, self.run_dir / rf.CONFIG, resolve=True)
 
     def _init_members(self, seed: int) -> None:
         """Member i's networks are drawn from a generator seeded with member_seed(seed, i)."""
@@ -316,7 +316,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ paths and logs
     def member_dir(self, e: int) -> Path:
-        d = self.run_dir if self.E == 1 else self.run_dir / f"member_{e:02d}"
+        d = rf.member_dir(self.run_dir, e, self.E)
         d.mkdir(parents=True, exist_ok=True)
         return d
 
@@ -327,7 +327,7 @@ class Trainer:
             def purge(i):  # events logged after the checkpoint are dropped on a resume
                 return int(self.eval_of[i]["steps"] if self.eval_of[i] is not None else self.env_steps[i]) or None
 
-            self._writers = [SummaryWriter(str(self.member_dir(i) / "tb"), purge_step=purge(i)) for i in range(self.E)]
+            self._writers = [SummaryWriter(str(self.member_dir(i) / rf.TENSORBOARD), purge_step=purge(i)) for i in range(self.E)]
         return self._writers[e]
 
     def _accumulate(self, metrics: dict, mask: np.ndarray) -> None:
@@ -353,9 +353,9 @@ class Trainer:
     # ------------------------------------------------------------------ main loop
     def run(self, on_checkpoint=None) -> list[dict]:
         """Train every member to the end (resuming from a checkpoint if one exists), test, write."""
-        done = [self.member_dir(e) / "results.json" for e in range(self.E)]
+        done = [self.member_dir(e) / rf.RESULTS for e in range(self.E)]
         if all(p.exists() for p in done):
-            return [json.loads(p.read_text()) for p in done]
+            return [rf.read_results(p) for p in done]
         resumed = self.load_checkpoint()
         if not resumed:
             self.obs = self.train_env.reset(np.arange(self.E))
@@ -483,14 +483,13 @@ class Trainer:
             self.best[e] = (score, ep, self.agent.actor_state(e, self.eval_actor))
         w = self.writer(e)
         step = stats["steps"]
-        w.add_scalar("train/return", stats["return"], step)
-        w.add_scalar("train/length", stats["length"], step)
-        w.add_scalar("eval/return", score, step)
-        w.add_scalar("eval/won", won, step)
-        names = {"critic_loss": "loss/critic", "actor_loss": "loss/actor", "q": "q/mean", "alpha": "sac/alpha", "entropy": "sac/entropy"}
+        w.add_scalar(rf.TB_TRAIN_RETURN, stats["return"], step)
+        w.add_scalar(rf.TB_TRAIN_LENGTH, stats["length"], step)
+        w.add_scalar(rf.TB_EVAL_RETURN, score, step)
+        w.add_scalar(rf.TB_EVAL_WON, won, step)
         for k, v in stats["metrics"].items():
-            w.add_scalar(names.get(k, k), v, step)
-        w.add_scalar("perf/steps_per_second", float(self.env_steps.sum()) / max(wall, 1e-9) / self.E, step)
+            w.add_scalar(rf.TENSORBOARD_NAMES.get(k, k), v, step)
+        w.add_scalar(rf.TB_STEPS_PER_SECOND, float(self.env_steps.sum()) / max(wall, 1e-9) / self.E, step)
         self.eval_busy[e] = False
         self.eval_of[e] = None
         if self.phase[e] == WAIT:
@@ -535,7 +534,7 @@ class Trainer:
             d = self.member_dir(e)
             torch.save({"actor": self.agent.actor_state(e), "algo": self.cfg.agent.name,
                         "policy": "best" if use_best else "final",
-                        "episode": self.best[e][1] if use_best else int(self.cfg.episodes) - 1}, d / "policy.pt")
+                        "episode": self.best[e][1] if use_best else int(self.cfg.episodes) - 1}, d / rf.POLICY)
             self._write_history(e)
             per_set = {}
             for name, t in tests.items():
@@ -553,12 +552,12 @@ class Trainer:
                 "best_episode": int(self.best[e][1]), "best_eval_return": float(self.best[e][0]),
                 "settings": self._key_settings(),
             }
-            (d / "results.json").write_text(json.dumps(res, indent=2))
+            rf.write_results(d / rf.RESULTS, res)
             self._write_trajectories(e, tests)
             t = tests[primary]
             T = t["won"].shape[1]
             h = np.array(self.history[e]) if self.history[e] else np.zeros((0, 6))
-            run_figure(d / "run.png", [np.array(t["paths"][e * T + j]) for j in range(T)], t["targets"], h[:, 1], h[:, 4],
+            run_figure(d / rf.RUN_FIGURE, [np.array(t["paths"][e * T + j]) for j in range(T)], t["targets"], h[:, 1], h[:, 4],
                        f"{self.cfg.agent.name} seed {res['member_seed']}: {'WON' if res['won'] else 'LOST'} "
                        f"(test return {res['test_return']:.2f})", self.task.cfg.chord,
                        tolerance=self.task.cfg.won_tolerance * float(self.task.rho0(t["targets"][:1])[0]), won=t["won"][e])
@@ -577,7 +576,7 @@ class Trainer:
         d = self.member_dir(0)
         self.recorder.save(d / TRAINING_PATHS)
         h = np.array(self.history[0]) if self.history[0] else np.zeros((0, 6))
-        training_figure(d / "training.png", self.recorder.episodes, self.recorder.targets, h[:, 2], h[:, 4],
+        training_figure(d / rf.TRAINING_FIGURE, self.recorder.episodes, self.recorder.targets, h[:, 2], h[:, 4],
                         np.array(test["paths"][0]), test["actions"][0], test["targets"][0], res["test_return"],
                         f"{self.cfg.agent.name} seed {res['member_seed']}", self.task.cfg.chord)
 
@@ -585,22 +584,10 @@ class Trainer:
         return {**key_settings(self.cfg), "device": str(self.cfg.device)}
 
     def _write_history(self, e: int) -> None:
-        with open(self.member_dir(e) / "eval.csv", "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(["episode", "steps", "train_return", "train_length", "eval_return", "eval_won"])
-            w.writerows(self.history[e])
+        rf.write_eval(self.member_dir(e) / rf.EVAL, self.history[e])
 
     def _write_trajectories(self, e: int, tests: dict) -> None:
-        with open(self.member_dir(e) / "test_trajectory.csv", "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(["set", "target", "target_x", "target_y", "step", "x", "y", "u", "v", "beta", "action"])
-            for name, t in tests.items():
-                T = t["won"].shape[1]
-                for j in range(T):
-                    i = e * T + j
-                    acts = t["actions"][i] + [float("nan")]
-                    for k, s in enumerate(t["paths"][i]):
-                        w.writerow([name, j, *t["targets"][j], k, *s, acts[k]])
+        rf.write_test_trajectories(self.member_dir(e) / rf.TEST_TRAJECTORY, tests, e)
 
     # ------------------------------------------------------------------ checkpoints
     def save_checkpoint(self) -> None:

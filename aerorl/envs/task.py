@@ -167,6 +167,16 @@ class GliderTask:
         obs = np.stack([rho / rho0, sin_t, cos_t, rho_dot / self.k2, v_theta / self.cfg.k3, beta], axis=1)
         return obs.astype(np.float32)
 
+    def within_tolerance(self, rho: np.ndarray, rho0: np.ndarray) -> np.ndarray:
+        """The win test: rho / rho0 <= won_tolerance (rho: distance to B, rho0: :meth:`rho0`)."""
+        return rho / rho0 <= self.cfg.won_tolerance
+
+    def reached(self, xy: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """Whether plates at positions ``xy`` (N, 2) have reached their targets (N, 2)."""
+        xy, targets = np.asarray(xy, dtype=np.float64).reshape(-1, 2), np.asarray(targets, dtype=np.float64).reshape(-1, 2)
+        rho = np.hypot(xy[:, 0] - targets[:, 0], xy[:, 1] - targets[:, 1])
+        return self.within_tolerance(rho, self.rho0(targets))
+
     def outcome(self, prev_state, state, targets, rho0):
         """Reward (Eqs. 8-10) and outcome code of the transition prev_state -> state.
 
@@ -179,7 +189,7 @@ class GliderTask:
         dx = state[:, X] - targets[:, 0]
         rho = np.hypot(dx, state[:, Y] - targets[:, 1])
         code = np.full(len(state), RUNNING, dtype=np.int8)
-        won = rho / rho0 <= c.won_tolerance
+        won = self.within_tolerance(rho, rho0)
         passed = ~won & (dx <= 0)  # cos(theta) <= 0  <=>  x - xB <= 0
         code[passed] = LOST_PASSED
         if c.lose_if_backwards:

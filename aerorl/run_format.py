@@ -1,0 +1,257 @@
+"""The run directory: its file names, their columns, and the functions that write and read them.
+
+A run (``python -m aerorl.train``) writes into its run directory; an ensemble run (E > 1) writes
+the per-member files into ``member_00/`` ... ``member_{E-1}/`` (see :func:`member_dir`). Every
+reader and writer of these files goes through this module, which imports neither torch nor the
+agents, so that analyses of finished runs load fast. docs/outputs.md describes the same files.
+
+Per member: ``results.json`` (the run record), ``eval.csv`` (one row per training episode,
+:data:`EVAL_COLUMNS`), ``test_trajectory.csv`` (:data:`TRAJECTORY_COLUMNS`), ``policy.pt``,
+``tb/`` (TensorBoard, names in :data:`TENSORBOARD_NAMES`), ``run.png``; with
+``record_training``, member 0 also has ``training_paths.npz`` and ``training.png``. At the top:
+``config.yaml`` and ``checkpoint/`` (:data:`CHECKPOINT_FILES` and :data:`MANIFEST`).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from aerorl.errors import FileFormatError
+
+# ------------------------------------------------------------------------------------ file names
+CONFIG = "config.yaml"
+RESULTS = "results.json"
+EVAL = "eval.csv"
+POLICY = "policy.pt"
+TEST_TRAJECTORY = "test_trajectory.csv"
+TENSORBOARD = "tb"
+RUN_FIGURE = "run.png"
+TEST_FIGURE = "test.png"
+TRAINING_PATHS = "training_paths.npz"
+TRAINING_FIGURE = "training.png"
+CHECKPOINT = "checkpoint"
+MEMBER_PREFIX = "member_"
+
+# the files of a checkpoint directory, and its manifest (sha256 of each of them)
+CHECKPOINT_AGENT = "agent.pt"
+CHECKPOINT_BUFFER = "buffer.npz"
+CHECKPOINT_ARRAYS = "trainer.npz"
+CHECKPOINT_META = "trainer.json"
+CHECKPOINT_METRICS = "metrics.pt"
+CHECKPOINT_FILES = (CHECKPOINT_AGENT, CHECKPOINT_BUFFER, CHECKPOINT_ARRAYS, CHECKPOINT_META, CHECKPOINT_METRICS,
+                    TRAINING_PATHS)
+MANIFEST = "manifest.json"
+
+# ------------------------------------------------------------------------------------ columns
+EVAL_COLUMNS = ("episode", "steps", "train_return", "train_length", "eval_return", "eval_won")
+TRAJECTORY_COLUMNS = ("set", "target", "target_x", "target_y", "step", "x", "y", "u", "v", "beta", "action")
+TRAINING_PATH_COLUMNS = ("x", "y", "u", "v", "beta", "action")
+
+# TensorBoard scalars: the agents' metric names -> the logged names; and the trainer's own
+TENSORBOARD_NAMES = {"critic_loss": "loss/critic", "actor_loss": "loss/actor", "q": "q/mean",
+                     "alpha": "sac/alpha", "entropy": "sac/entropy"}
+TB_TRAIN_RETURN, TB_TRAIN_LENGTH = "train/return", "train/length"
+TB_EVAL_RETURN, TB_EVAL_WON = "eval/return", "eval/won"
+TB_STEPS_PER_SECOND = "perf/steps_per_second"
+
+# ------------------------------------------------------------------------------------ the run record
+# keys every results.json holds
+RESULTS_KEYS = ("won", "test_return", "test_set", "tests", "steps", "episodes", "wall_time", "seed", "member",
+                "member_seed", "members", "agent", "env", "tested_policy", "best_episode", "best_eval_return",
+                "settings")
+# fields of results.json that differ between two runs of the same configuration and seed on the
+# same machine (where the run took place and how long, not what it computed); wall_time is the
+# only one recorded
+PROVENANCE_FIELDS = ("wall_time",)
+
+
+def member_dir(run_dir, member: int, members: int) -> Path:
+    """The directory of member ``member`` of a run of ``members`` members (the run directory itself for one)."""
+    run_dir = Path(run_dir)
+    return run_dir if members == 1 else run_dir / f"{MEMBER_PREFIX}{member:02d}"
+
+
+def write_results(path, record: dict) -> None:
+    Path(path).write_text(json.dumps(record, indent=2))
+
+
+def read_results(path) -> dict:
+    """A results.json (the run record); refused naming the file if it is not one."""
+    path = Path(path)
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise FileFormatError(path, f"not a readable run record ({type(err).__name__}: {err})") from None
+    if not isinstance(record, dict):
+        raise FileFormatError(path, f"holds a {type(record).__name__}, expected a JSON object")
+    missing = [k for k in RESULTS_KEYS if k not in record]
+    if missing:
+        raise FileFormatError(path, f"lacks the run-record entries {missing}")
+    return record
+
+
+def without_provenance(record: dict) -> dict:
+    """The record less :data:`PROVENANCE_FIELDS`: what two runs of the same configuration and seed share."""
+    return {k: v for k, v in record.items() if k not in PROVENANCE_FIELDS}
+
+
+def write_eval(path, rows) -> None:
+    """eval.csv: a header of :data:`EVAL_COLUMNS`, then one row per evaluated training episode."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(EVAL_COLUMNS)
+        w.writerows(rows)
+
+
+def read_eval(path) -> dict:
+    """eval.csv as named columns: {column: array (episodes,)} for each of :data:`EVAL_COLUMNS`."""
+    path = Path(path)
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError) as err:
+        raise FileFormatError(path, f"not readable ({type(err).__name__}: {err})") from None
+    if not rows or tuple(rows[0]) != EVAL_COLUMNS:
+        raise FileFormatError(path, f"its header is {rows[0] if rows else 'missing'}, expected {list(EVAL_COLUMNS)}")
+    try:
+        values = np.array([[float(v) for v in r] for r in rows[1:] if r], dtype=np.float64).reshape(-1, len(EVAL_COLUMNS))
+    except ValueError as err:
+        raise FileFormatError(path, f"rows of {len(EVAL_COLUMNS)} numbers expected ({err})") from None
+    return {name: values[:, i] for i, name in enumerate(EVAL_COLUMNS)}
+
+
+def eval_rows(columns: dict) -> np.ndarray:
+    """Named eval.csv columns (from :func:`read_eval`) as an array (episodes, 6) in :data:`EVAL_COLUMNS` order."""
+    return np.stack([np.asarray(columns[c], dtype=np.float64) for c in EVAL_COLUMNS], axis=1).reshape(-1, len(EVAL_COLUMNS))
+
+
+def write_test_trajectories(path, tests: dict, member: int) -> None:
+    """test_trajectory.csv of member ``member``: every test episode of every set, one row per state.
+
+    ``tests``: per set, ``targets`` (T, 2), ``won`` (E, T), ``paths`` and ``actions`` (E*T
+    episodes, member-major), as :func:`aerorl.training.rollout.test_policy` returns them."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(TRAJECTORY_COLUMNS)
+        for name, t in tests.items():
+            T = t["won"].shape[1]
+            for j in range(T):
+                i = member * T + j
+                acts = t["actions"][i] + [float("nan")]
+                for k, s in enumerate(t["paths"][i]):
+                    w.writerow([name, j, *t["targets"][j], k, *s, acts[k]])
+
+
+def read_test_trajectories(path) -> dict:
+    """test_trajectory.csv: {set: [one dict per target: ``target`` (2,), ``states`` (n, 5: x, y, u,
+    v, beta), ``xy`` (n, 2), ``beta`` (n,), ``action`` (n - 1,)]}."""
+    path = Path(path)
+    out: dict = {}
+    try:
+        with open(path, newline="") as f:
+            rd = csv.reader(f)
+            header = next(rd, None)
+            if header is None or tuple(header) != TRAJECTORY_COLUMNS:
+                raise FileFormatError(path, f"its header is {header}, expected {list(TRAJECTORY_COLUMNS)}")
+            rows: dict = {}
+            for n, row in enumerate(rd, start=2):
+                if len(row) != len(TRAJECTORY_COLUMNS):
+                    raise FileFormatError(path, f"line {n} has {len(row)} fields, expected {len(TRAJECTORY_COLUMNS)}")
+                eps = rows.setdefault(row[0], [])
+                j = int(row[1])
+                while len(eps) <= j:
+                    eps.append([])
+                eps[j].append([float(v) for v in row[2:]])
+    except (OSError, UnicodeDecodeError) as err:
+        raise FileFormatError(path, f"not readable ({type(err).__name__}: {err})") from None
+    except ValueError as err:
+        if isinstance(err, FileFormatError):
+            raise
+        raise FileFormatError(path, f"a field is not a number ({err})") from None
+    col = {c: i for i, c in enumerate(TRAJECTORY_COLUMNS[2:])}
+    states = [col[c] for c in ("x", "y", "u", "v", "beta")]
+    for name, eps in rows.items():
+        out[name] = []
+        for e in eps:
+            a = np.array(e, dtype=np.float64).reshape(-1, len(col))
+            out[name].append({"target": a[0, [col["target_x"], col["target_y"]]] if len(a) else np.full(2, np.nan),
+                              "states": a[:, states], "xy": a[:, [col["x"], col["y"]]], "beta": a[:, col["beta"]],
+                              "action": a[:-1, col["action"]]})
+    return out
+
+
+def reached(final_xy, targets, task_config: dict | None = None) -> np.ndarray:
+    """The task's win test (:meth:`aerorl.envs.task.GliderTask.reached`) for plates that ended at
+    ``final_xy`` (N, 2) with targets (N, 2); ``task_config``: the run's ``env.task`` settings
+    (chord, target, ring_r_max, won_tolerance, ...; defaults for those missing)."""
+    from aerorl.envs.task import GliderTask, TaskConfig
+
+    fields = TaskConfig.__dataclass_fields__
+    task = GliderTask(TaskConfig(**{k: v for k, v in (task_config or {}).items() if k in fields}))
+    return task.reached(final_xy, targets)
+
+
+def trajectory_wins(episodes: list, task_config: dict | None = None) -> np.ndarray:
+    """Per test episode of :func:`read_test_trajectories` (one set): whether its final state reached its target."""
+    if not episodes:
+        return np.zeros(0, dtype=bool)
+    final = np.array([e["xy"][-1] if len(e["xy"]) else (math.nan, math.nan) for e in episodes])
+    return reached(final, np.array([e["target"] for e in episodes]), task_config)
+
+
+def config_path(run_dir) -> Path | None:
+    """The config.yaml of a run or member directory (a member's is its run's), or None."""
+    for d in (Path(run_dir), Path(run_dir).parent):
+        if (d / CONFIG).exists():
+            return d / CONFIG
+    return None
+
+
+def write_manifest(directory, names) -> None:
+    """A checkpoint's manifest: the sha256 and size of each of ``names`` in ``directory``."""
+    directory = Path(directory)
+    files = {n: {"sha256": sha256(directory / n), "bytes": (directory / n).stat().st_size} for n in names}
+    (directory / MANIFEST).write_text(json.dumps({"format": 1, "files": files}, indent=1))
+
+
+def verify_manifest(directory) -> list[str]:
+    """Check every file that a checkpoint's manifest lists against its checksum; returns their names.
+
+    Refused (FileFormatError naming the file) when the manifest is missing or malformed, a listed
+    file is missing, or its sha256 differs (a truncated, corrupted or replaced file)."""
+    directory = Path(directory)
+    path = directory / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+        files = manifest["files"]
+        ok = isinstance(files, dict) and all(isinstance(v, dict) and isinstance(v.get("sha256"), str) for v in files.values())
+    except FileNotFoundError:
+        raise FileFormatError(path, "missing: a checkpoint lists the checksum of each of its files") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as err:
+        raise FileFormatError(path, f"not a checkpoint manifest ({type(err).__name__}: {err})") from None
+    if not ok:
+        raise FileFormatError(path, "not a checkpoint manifest: 'files' maps names to {'sha256': ...}")
+    for name, entry in files.items():
+        f = directory / name
+        if Path(name).name != name or name == MANIFEST:
+            raise FileFormatError(path, f"lists {name!r}, which is not a checkpoint file name")
+        if not f.is_file():
+            raise FileFormatError(f, "missing, though the checkpoint manifest lists it")
+        if sha256(f) != entry["sha256"]:
+            raise FileFormatError(f, "its sha256 differs from the checkpoint manifest's: the file is corrupted or was replaced")
+    return list(files)
+
+
+def sha256(path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
