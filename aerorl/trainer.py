@@ -117,26 +117,11 @@ def key_settings(cfg) -> dict:
 
 
 def validate(cfg) -> None:
-    """Fail before training on bad input, naming the key and what is allowed."""
-    require(cfg.agent.name in AGENTS, "agent", f"one of {sorted(AGENTS)}", cfg.agent.name)
-    require(int(cfg.members) == cfg.members and cfg.members >= 1, "members", "an integer >= 1", cfg.members)
-    require(int(cfg.episodes) == cfg.episodes and cfg.episodes >= 1, "episodes", "an integer >= 1", cfg.episodes)
-    require(int(cfg.warmup_episodes) == cfg.warmup_episodes and 0 <= cfg.warmup_episodes <= cfg.episodes,
-            "warmup_episodes", f"an integer in [0, episodes={cfg.episodes}]", cfg.warmup_episodes)
-    cap = cfg.buffer.capacity
-    require(int(cap) == cap and cap >= 1, "buffer.capacity", "an integer >= 1", cap)
-    require(cfg.agent.batch_size <= cap, "agent.batch_size", f"at most buffer.capacity={cap}", cfg.agent.batch_size)
-    require(int(cfg.checkpoint_every) == cfg.checkpoint_every and cfg.checkpoint_every >= 0, "checkpoint_every",
-            "an integer >= 0 (episodes; 0 disables checkpoints)", cfg.checkpoint_every)
-    require(int(cfg.threads) == cfg.threads and cfg.threads >= 0, "threads", "an integer >= 0 (0 keeps torch's default)", cfg.threads)
-    rec = cfg.get("record_training", False)
-    require(isinstance(rec, bool), "record_training", "true or false", rec)
-    try:
-        torch.device(cfg.device)
-    except RuntimeError:
-        raise ConfigError(f"device={cfg.device!r} is not allowed: a torch device such as 'cpu' or 'cuda'") from None
-    if str(cfg.device).startswith("cuda"):
-        require(torch.cuda.is_available(), "device", "'cpu' on this machine (CUDA is not available)", cfg.device)
+    """Fail before training on bad input, naming the key (as typed) and what is allowed: the checks
+    of :mod:`aerorl.config_schema`, one per kind of key."""
+    from aerorl.config_schema import validate as check_config
+
+    check_config(cfg)
 
 
 def test_policy(agent, task, env_cfg, test_sets: dict, rng) -> dict:

@@ -1,0 +1,197 @@
+"""The configuration schema (aerorl.config_schema): one test per class of bad input (type, range,
+empty, too large, unknown key), the schema against every key of conf/, and the CLI's answer to the
+bad inputs of issue 21 (exit 2, the key named as typed, no traceback)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+from aerorl.config_schema import buffer_bytes, clamp_warmup, unlisted, validate
+from aerorl.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parent.parent
+CONF = ROOT / "conf"
+
+
+def error_of(cfg, **kw) -> str:
+    with pytest.raises(ConfigError) as info:
+        validate(cfg, **kw)
+    return str(info.value)
+
+
+@pytest.mark.parametrize("override, key", [
+    ("seed=abc", "seed"), ("episodes=abc", "episodes"), ("members=abc", "members"),
+    ("buffer.capacity=abc", "buffer.capacity"), ("agent.hidden_sizes=abc", "agent.hidden_sizes"),
+    ("agent.actor_lr='0.001'", "agent.actor_lr"), ("progress=maybe", "progress"), ("env.task.target_xy=1", "env.task.target_xy"),
+    ("agent.hidden_sizes=[32,abc]", "agent.hidden_sizes[1]"), ("env.task.max_steps=1.5", "env.task.max_steps"),
+])
+def test_wrong_type_names_the_key_and_what_is_allowed(compose_cfg, override, key):
+    msg = error_of(compose_cfg(override))
+    assert msg.startswith(key + "="), msg
+    assert "is not allowed: " in msg
+
+
+@pytest.mark.parametrize("overrides, key, allowed", [
+    (["seed=-1"], "seed", "an integer in [0, 4294967295]"),
+    (["seed=1e30"], "seed", "an integer in [0, 4294967295]"),
+    (["members=0"], "members", "an integer >= 1"),
+    (["agent.gamma=1"], "agent.gamma", "[0.0, 1.0)"),
+    (["agent=td3", "agent.policy_delay=0"], "agent.policy_delay", "an integer >= 1"),
+    (["env.task.won_tolerance=2"], "env.task.won_tolerance", "(0.0, 1.0)"),
+    (["env.eval_set=eval5"], "env.eval_set", "one of fixed"),
+    (["env.test_sets=[fixed,nowhere]"], "env.test_sets[1]", "one of fixed"),
+    (["episodes=10", "warmup_episodes=11"], "warmup_episodes", "[0, episodes=10]"),
+    (["buffer.capacity=10"], "agent.batch_size", "at most buffer.capacity=10"),
+    (["env=cfd", "env.cfd.solver.nx=7"], "env.cfd.solver.nx", "a multiple of 4"),
+    (["env=cfd", "env.cfd.solver.nx=16"], "env.cfd.solver.nx/env.cfd.solver.center_x", "contains the plate"),
+    (["env=cfd", "env.cfd.port=70000"], "env.cfd.port", "an integer in [1, 65535]"),
+    (["env.physics.chord=0.02"], "env.physics.chord", "equal to env.task.chord"),
+])
+def test_out_of_range_names_the_key_as_typed(compose_cfg, overrides, key, allowed):
+    msg = error_of(compose_cfg(*overrides))
+    assert msg.startswith(key + "="), msg
+    assert allowed in msg
+
+
+@pytest.mark.parametrize("override, key", [("env.test_sets=[]", "env.test_sets"), ("agent.hidden_sizes=[]", "agent.hidden_sizes"),
+                                           ("env.name=''", "env.name")])
+def test_empty_values_are_refused(compose_cfg, override, key):
+    msg = error_of(compose_cfg(override))
+    assert msg.startswith(key + "="), msg
+    assert "non-empty" in msg
+
+
+def test_too_large_buffer_is_refused_before_allocating(compose_cfg):
+    msg = error_of(compose_cfg("buffer.capacity=1e12"))
+    assert msg.startswith("buffer.capacity=1000000000000 is not allowed: the replay buffer would take"), msg
+    assert "of memory is available" in msg
+    # the arithmetic, against a given memory: 1000 transitions of one member fit in their bytes, not in one byte less
+    need = buffer_bytes(1000, 2)
+    assert need == 2 * 1000 * (2 * 6 + 1 + 2) * 4
+    cfg = compose_cfg("buffer.capacity=1000", "members=2")
+    validate(cfg, memory=need)
+    assert "at most 999 transitions per member" in error_of(cfg, memory=need - 1)
+
+
+@pytest.mark.parametrize("override, key", [("+foo=1", "foo"), ("+agent.foo=1", "agent.foo"), ("+env.task.foo=1", "env.task.foo"),
+                                           ("+env.cfd.solver.foo=1", "env.cfd.solver.foo")])
+def test_unknown_keys_are_refused(compose_cfg, override, key):
+    extra = ["env=cfd"] if "cfd" in override else []
+    msg = error_of(compose_cfg(*extra, override))
+    assert msg.startswith(f"{key} is not a configuration key: the keys"), msg
+
+
+def test_integers_written_as_floats_are_recorded_as_integers(compose_cfg):
+    cfg = compose_cfg("seed=1e3", "buffer.capacity=5e3", "agent.hidden_sizes=[16.0,8]")
+    validate(cfg)
+    assert cfg.seed == 1000 and type(cfg.seed) is int
+    assert type(cfg.buffer.capacity) is int and list(cfg.agent.hidden_sizes) == [16, 8]
+    assert all(type(h) is int for h in cfg.agent.hidden_sizes)
+
+
+def presets():
+    return sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("agent", ["sac", "td3", "ddpg"])
+@pytest.mark.parametrize("env", ["low_order", "low_order_variable", "cfd", "cfd_variable"])
+def test_every_key_of_conf_is_in_the_schema_and_its_defaults_pass(compose_cfg, agent, env):
+    cfg = compose_cfg(f"agent={agent}", f"env={env}")
+    assert unlisted(OmegaConf.to_container(cfg, resolve=True)) == []
+    validate(cfg)
+
+
+@pytest.mark.parametrize("preset", presets())
+def test_every_preset_passes_the_schema(compose_cfg, preset):
+    cfg = compose_cfg(f"+experiment={preset}")
+    assert unlisted(OmegaConf.to_container(cfg, resolve=True)) == []
+    validate(cfg)
+
+
+def test_unlisted_finds_a_key_the_schema_lacks(compose_cfg):
+    plain = OmegaConf.to_container(compose_cfg("+env.task.ring_r_min=1.6"), resolve=True)
+    assert unlisted(plain) == []  # listed
+    plain["env"]["task"]["brand_new"] = 1
+    plain["agent"]["members"] = 1  # a dataclass field that is not a key of the agent node
+    assert sorted(unlisted(plain)) == ["agent.members", "env.task.brand_new"]
+
+
+def test_a_dataclass_field_the_schema_does_not_list_is_checked_by_its_default(compose_cfg):
+    # CfdParams.plate_angle_deg is listed; a field only the dataclass has is checked by its default's kind
+    import dataclasses
+
+    from aerorl.config_schema import Node, Number
+
+    @dataclasses.dataclass
+    class Params:
+        listed: float = 1.0
+        extra: int = 3
+
+    node = Node({"listed": Number(0.0)}, fields=Params)
+    assert node({"listed": 2.0, "extra": 4}, "x") == {"listed": 2.0, "extra": 4}
+    with pytest.raises(ConfigError, match=r"^x\.extra='a' is not allowed: an integer"):
+        node({"extra": "a"}, "x")
+
+
+def test_short_run_lowers_warmup_with_a_note(compose_cfg):
+    cfg = compose_cfg("episodes=5")
+    note = clamp_warmup(cfg)
+    assert cfg.warmup_episodes == 4
+    assert "warmup_episodes=8" in note and "episodes=5" in note
+    validate(cfg)
+    cfg = compose_cfg("episodes=5", "warmup_episodes=5")  # explicit: left as given (5 random episodes is allowed)
+    assert clamp_warmup(cfg, explicit=True) is None and cfg.warmup_episodes == 5
+    cfg = compose_cfg("episodes=20")
+    assert clamp_warmup(cfg) is None and cfg.warmup_episodes == 8
+
+
+CLI_CASES = [
+    (["seed=-1"], "seed"), (["seed=abc"], "seed"), (["episodes=abc"], "episodes"), (["members=abc"], "members"),
+    (["buffer.capacity=abc"], "buffer.capacity"), (["agent.hidden_sizes=abc"], "agent.hidden_sizes"),
+    (['agent.actor_lr="0.001"'], "agent.actor_lr"), (["buffer.capacity=1e12"], "buffer.capacity"),
+    (["env.test_sets=[]"], "env.test_sets"), (["seed=1e30"], "seed"), (["env=cfd", "env.cfd.solver.nx=7"], "env.cfd.solver.nx"),
+    (["episodes=4", "warmup_episodes=9"], "warmup_episodes"),
+]
+
+IN_PROCESS = """
+import contextlib, io, json, sys
+from aerorl.train import main
+out = []
+for args in json.loads(sys.argv[1]):
+    sys.argv = ["aerorl.train", *args]
+    err = io.StringIO()
+    code = 0
+    with contextlib.redirect_stderr(err):
+        try:
+            main()
+        except SystemExit as e:
+            code = e.code
+    out.append([code, err.getvalue()])
+print(json.dumps(out))
+"""
+
+
+def test_cli_bad_inputs_exit_2_naming_the_key(tmp_path):
+    """The bad inputs of issue 21 through the CLI's entry point (Hydra's parsing included), in one
+    interpreter; one of them also as a process of its own, from another directory."""
+    # the arguments as a shell passes them: agent.actor_lr='"0.001"' arrives as agent.actor_lr="0.001"
+    runs = [[*args, "progress=false", f"hydra.run.dir={tmp_path / str(i)}"]
+            for i, (args, _) in enumerate(CLI_CASES)]
+    p = subprocess.run([sys.executable, "-c", IN_PROCESS, json.dumps(runs)], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0, p.stderr
+    for (args, key), (code, err) in zip(CLI_CASES, json.loads(p.stdout.splitlines()[-1])):
+        assert code == 2, (args, err)
+        assert err.startswith(f"configuration error: {key}="), (args, err)
+        assert "Traceback" not in err and "Error executing job" not in err, err
+    assert not any((tmp_path / str(i) / "checkpoint").exists() for i in range(len(runs)))
+    p = subprocess.run([sys.executable, "-m", "aerorl.train", "seed=abc", f"hydra.run.dir={tmp_path / 'own'}"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert p.returncode == 2
+    assert "configuration error: seed='abc' is not allowed: an integer in [0, 4294967295]; a string was given" in p.stderr
+    assert "Traceback" not in p.stderr
