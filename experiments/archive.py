@@ -39,14 +39,15 @@ import tarfile
 import time
 from pathlib import Path
 
+from aerorl import run_format as rf
 from experiments.paper import ROOT
 
 DEFAULT_ARCHIVE = ROOT / "docs" / "results" / "study" / "archive"
 UNFINISHED = "unfinished"
-CHECKPOINT = "checkpoint"  # aerorl.trainer.CHECKPOINT (not imported: the analysis needs no torch)
+CHECKPOINT = rf.CHECKPOINT
 CARRY_LIMIT_MB = 16.0
-TOP_FILES = ("config.yaml", ".hydra/overrides.yaml")
-TRIAL_FILES = ("results.json", "eval.csv", "test_trajectory.csv")
+TOP_FILES = (rf.CONFIG, ".hydra/overrides.yaml")
+TRIAL_FILES = (rf.RESULTS, rf.EVAL, rf.TEST_TRAJECTORY)
 
 
 def cell_archive(archive, preset: str, agent: str) -> Path:
@@ -188,16 +189,16 @@ def _run_dirs(cell: Path, results: list[Path]) -> list[Path]:
 
 def _carry_files(d: Path) -> list[Path]:
     ck = d / CHECKPOINT
-    if not (ck / "trainer.json").exists():  # no checkpoint, or one being written
+    if not (ck / rf.CHECKPOINT_META).exists():  # no checkpoint, or one being written
         return []
-    return sorted(f for f in ck.iterdir() if f.is_file()) + sorted(d.glob("eval.csv")) + sorted(d.glob("member_*/eval.csv"))
+    return sorted(f for f in ck.iterdir() if f.is_file()) + sorted(d.glob(rf.EVAL)) + sorted(d.glob(f"{rf.MEMBER_PREFIX}*/{rf.EVAL}"))
 
 
 def _read_checkpoint(d: Path, files: list[Path], tries: int = 5):
     """The bytes of ``files`` (under ``d``) as one checkpoint: a running trainer replaces its
     checkpoint directory as a whole, so the files are read again until trainer.json is the same
     before and after (no mix of two checkpoints); None if it kept changing."""
-    meta = d / CHECKPOINT / "trainer.json"
+    meta = d / CHECKPOINT / rf.CHECKPOINT_META
     for _ in range(tries):
         try:
             before = meta.read_bytes()
@@ -245,7 +246,7 @@ def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> 
         archived = _members(cell_archive(archive, preset, agent)) if trials else set()  # e.g. a smaller --seeds
         for d in trials:
             rel = d.relative_to(cell).as_posix()
-            if f"{rel}/results.json" in archived:  # restore() brings it back
+            if f"{rel}/{rf.RESULTS}" in archived:  # restore() brings it back
                 continue
             dest = unfinished_archive(archive, preset, agent, rel)
             files = _trial_files(d)
@@ -278,7 +279,7 @@ def restore_unfinished(archive, cells: dict) -> list[Path]:
             continue
         for d in _run_dirs(cell, results):
             src = unfinished_archive(archive, preset, agent, d.relative_to(cell).as_posix())
-            if src.exists() and not (d / CHECKPOINT).exists() and not (d / "results.json").exists():
+            if src.exists() and not (d / CHECKPOINT).exists() and not (d / rf.RESULTS).exists():
                 unpack(src, d)
                 restored.append(d)
     return restored

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.analysis import Trial, group, steps_to
+from experiments.runs import EPISODE, EVAL_RETURN, STEPS, Trial, group, steps_to
 from experiments.paper import AGENTS, CASE_NAMES
 
 
@@ -62,9 +62,9 @@ def ensemble_curve(trials: list[Trial], points: int = 200):
     hs = [t.history for t in trials if len(t.history) > 1]
     if not hs:
         return None
-    end = min(h[-1, 1] for h in hs)
+    end = min(h[-1, STEPS] for h in hs)
     grid = np.linspace(0.0, end, points)
-    ys = np.array([np.interp(grid, h[:, 1], h[:, 4]) for h in hs])
+    ys = np.array([np.interp(grid, h[:, STEPS], h[:, EVAL_RETURN]) for h in hs])
     return grid, ys.mean(0), ys.std(0), len(hs)
 
 
@@ -103,8 +103,8 @@ def history(trial: Trial, stem) -> Path | None:
         return None
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.plot(h[:, 0], h[:, 4], color="0.7", lw=0.6, zorder=1)
-    sc = ax.scatter(h[:, 0], h[:, 4], c=h[:, 0], s=5, cmap="viridis", zorder=2)
+    ax.plot(h[:, EPISODE], h[:, EVAL_RETURN], color="0.7", lw=0.6, zorder=1)
+    sc = ax.scatter(h[:, EPISODE], h[:, EVAL_RETURN], c=h[:, EPISODE], s=5, cmap="viridis", zorder=2)
     fig.colorbar(sc, ax=ax, label="episode")
     ax.set_xlabel("episode")
     ax.set_ylabel("evaluation return")

@@ -37,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from aerorl import run_format as rf
 from experiments.archive import CARRY_LIMIT_MB, DEFAULT_ARCHIVE
 from experiments.paper import (AGENTS, ALL_TABLES, CFD_EPISODES, CFD_OVERRIDES, CFD_TABLES, CONF_DIR, ROOT,
                                table_presets)
@@ -84,11 +85,11 @@ def run_dir(root, preset: str, agent: str, seed: int | None = None) -> Path:
 def expected_results(root, preset: str, agent: str, seeds: int, single: bool) -> dict:
     """{seed: path of its results.json} of one (preset, agent) in the study layout."""
     if single or is_cfd(preset):
-        return {s: run_dir(root, preset, agent, s) / "results.json" for s in range(seeds)}
+        return {s: run_dir(root, preset, agent, s) / rf.RESULTS for s in range(seeds)}
     d = run_dir(root, preset, agent)
     if seeds == 1:
-        return {0: d / "results.json"}
-    return {s: d / f"member_{s:02d}" / "results.json" for s in range(seeds)}
+        return {0: d / rf.RESULTS}
+    return {s: rf.member_dir(d, s, seeds) / rf.RESULTS for s in range(seeds)}
 
 
 def pending(root, preset, agent, seeds, single) -> list[int]:
@@ -112,7 +113,7 @@ def preset_warmup(preset: str) -> int:
 
 def episodes_done(results: Path) -> int:
     """Evaluated episodes of the run whose results.json would be ``results`` (lines of its eval.csv)."""
-    f = results.with_name("eval.csv")
+    f = results.with_name(rf.EVAL)
     if not f.exists():
         return 0
     with open(f, "rb") as fh:
@@ -366,7 +367,7 @@ def main(argv=None) -> int:
         _archive(args.archive, study_cells, carry_limit)
     if args.dry_run or args.no_analyse:
         return 1 if failed else 0
-    from experiments.analysis import analyse
+    from experiments.report import analyse
 
     out = args.out or root / "results"
     rows_by_table = {}
@@ -384,7 +385,7 @@ def main(argv=None) -> int:
         print(f"{t}: {len(ran)}/{len(res['rows'])} rows with runs ({res['trials']} trials under {root}); "
               f"flagged {sum(bool(r['flag']) for r in ran)}; {out / (t + '.md')}")
     if args.table == "all" and not presets:
-        from experiments.analysis import analyse_summary
+        from experiments.report import analyse_summary
 
         analyse_summary([root], out, table_rows_by_name=rows_by_table)  # with the rows kept (--keep-rows)
         print(f"summary of Tables 2-4: {out / 'summary.md'}")

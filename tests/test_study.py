@@ -17,7 +17,10 @@ import pytest
 # experiments/ is not part of the installed package: import it from the repository root
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from experiments import analysis as A  # noqa: E402
+from experiments import report as REP  # noqa: E402
+from experiments import runs as RUNS  # noqa: E402
+from experiments import stats as S  # noqa: E402
+from experiments import tables as T  # noqa: E402
 from experiments import reproduce as R  # noqa: E402
 from experiments.paper import AGENTS, METRICS, OOD_LABELS, TABLES, load_paper  # noqa: E402
 
@@ -56,7 +59,7 @@ def test_paper_results_cover_every_row():
 @pytest.mark.parametrize("k, n, lo, hi", [(19, 20, 0.7639, 0.9911), (20, 20, 0.8389, 1.0), (0, 20, 0.0, 0.1611),
                                           (10, 20, 0.2993, 0.7007), (9, 20, 0.2582, 0.6579)])
 def test_wilson_against_hand_computed(k, n, lo, hi):
-    got = A.wilson(k, n)
+    got = S.wilson(k, n)
     assert got[0] == pytest.approx(lo, abs=1e-4) and got[1] == pytest.approx(hi, abs=1e-4)
 
 
@@ -64,36 +67,36 @@ def test_fisher_matches_scipy():
     stats = pytest.importorskip("scipy.stats")
     for k1, n1, k2, n2 in [(19, 20, 9, 20), (20, 20, 20, 20), (0, 2, 19, 20), (12, 20, 15, 20), (3, 20, 17, 20)]:
         ref = stats.fisher_exact([[k1, n1 - k1], [k2, n2 - k2]])[1]
-        assert A.fisher_p(k1, n1, k2, n2) == pytest.approx(min(1.0, ref), rel=1e-6)
+        assert S.fisher_p(k1, n1, k2, n2) == pytest.approx(min(1.0, ref), rel=1e-6)
 
 
 def test_iqm():
-    assert A.iqm(np.arange(1, 9)) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
-    assert A.iqm([1, 2, 3, 4, 100]) == pytest.approx(3.0)  # fractional weights at the quartiles
-    assert A.iqm([7.0]) == 7.0
+    assert S.iqm(np.arange(1, 9)) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
+    assert S.iqm([1, 2, 3, 4, 100]) == pytest.approx(3.0)  # fractional weights at the quartiles
+    assert S.iqm([7.0]) == 7.0
 
 
 def test_stratified_bootstrap_resamples_within_settings():
     # every setting is constant: a stratified resample cannot move the pooled mean
-    pt, lo, hi = A.stratified_bootstrap({"a": [0.0, 0.0, 0.0], "b": [1.0, 1.0, 1.0]}, np.mean, n_boot=200)
+    pt, lo, hi = S.stratified_bootstrap({"a": [0.0, 0.0, 0.0], "b": [1.0, 1.0, 1.0]}, np.mean, n_boot=200)
     assert pt == lo == hi == 0.5
-    pt, lo, hi = A.stratified_bootstrap({"a": np.arange(20.0)}, np.mean, n_boot=500, seed=1)
+    pt, lo, hi = S.stratified_bootstrap({"a": np.arange(20.0)}, np.mean, n_boot=500, seed=1)
     assert pt == pytest.approx(9.5) and lo < 9.5 < hi and hi - lo < 8
 
 
 def test_probability_of_improvement():
     x, y = {"s1": [2.0, 3.0], "s2": [5.0, 6.0]}, {"s1": [0.0, 1.0], "s2": [4.0, 4.5]}
-    assert A.prob_improvement(x, y, n_boot=100) == (1.0, 1.0, 1.0)
-    assert A.prob_improvement(y, x, n_boot=100) == (0.0, 0.0, 0.0)
-    assert A.prob_improvement({"s": [1.0]}, {"s": [1.0]}, n_boot=10)[0] == 0.5
+    assert S.prob_improvement(x, y, n_boot=100) == (1.0, 1.0, 1.0)
+    assert S.prob_improvement(y, x, n_boot=100) == (0.0, 0.0, 0.0)
+    assert S.prob_improvement({"s": [1.0]}, {"s": [1.0]}, n_boot=10)[0] == 0.5
     # averaged over settings: better on s1, worse on s2
-    p = A.prob_improvement({"s1": [1.0], "s2": [0.0]}, {"s1": [0.0], "s2": [1.0]}, n_boot=10)[0]
+    p = S.prob_improvement({"s1": [1.0], "s2": [0.0]}, {"s1": [0.0], "s2": [1.0]}, n_boot=10)[0]
     assert p == 0.5
 
 
 # ------------------------------------------------------------------ synthetic runs
 def _settings(preset):
-    return {**A.preset_signatures()[preset][1], "device": "cpu"}
+    return {**RUNS.preset_signatures()[preset][1], "device": "cpu"}
 
 
 def fake_trial(d: Path, preset: str, agent: str, seed: int, won: bool, ret: float = 109.0, won_at: int = 5,
@@ -101,7 +104,7 @@ def fake_trial(d: Path, preset: str, agent: str, seed: int, won: bool, ret: floa
     """A run directory as the trainer writes it: results.json and eval.csv (10 episodes of 100
     steps; the evaluation is won from episode won_at on)."""
     d.mkdir(parents=True, exist_ok=True)
-    penv = env or A.preset_signatures()[preset][0]
+    penv = env or RUNS.preset_signatures()[preset][0]
     res = {"won": won, "test_return": ret, "test_set": test_set,
            "tests": tests or {"fixed": {"won": int(won), "total": 1, "all_won": won, "mean_return": ret,
                                         "returns": [ret]}},
@@ -128,25 +131,25 @@ def make_synthetic(root: Path):
 
 
 def test_identify_preset_from_settings():
-    sig = A.preset_signatures()
+    sig = RUNS.preset_signatures()
     assert set(sig) >= {"baseline", "rb_500", "c2_1000", "r_m1", "sigma_075", "f_fifth", "bvar_lo"}
     for p in sig:
-        assert A.identify_preset({"env": sig[p][0], "settings": _settings(p)}) == p
-    assert A.identify_preset({"env": "cfd", "settings": _settings("baseline")}) == "cfd"
-    assert A.identify_preset({"env": "cfd_variable", "settings": _settings("bvar_lo")}) == "bvar_cfd"
+        assert RUNS.identify_preset({"env": sig[p][0], "settings": _settings(p)}) == p
+    assert RUNS.identify_preset({"env": "cfd", "settings": _settings("baseline")}) == "cfd"
+    assert RUNS.identify_preset({"env": "cfd_variable", "settings": _settings("bvar_lo")}) == "bvar_cfd"
     odd = {**_settings("baseline"), "buffer_capacity": 1234}
-    assert A.identify_preset({"env": "low_order", "settings": odd}) == "custom(buffer_capacity=1234)"
+    assert RUNS.identify_preset({"env": "low_order", "settings": odd}) == "custom(buffer_capacity=1234)"
     # tiny runs shorten warm-up: the study layout names the preset
     short = {**_settings("p_80"), "warmup_episodes": 2}
-    assert A.identify_preset({"env": "low_order", "settings": short}, "/r/p_80/sac/member_00") == "p_80"
-    assert A.identify_preset({"env": "low_order", "settings": short}, "/r/rb_500/sac").startswith("custom(")
+    assert RUNS.identify_preset({"env": "low_order", "settings": short}, "/r/p_80/sac/member_00") == "p_80"
+    assert RUNS.identify_preset({"env": "low_order", "settings": short}, "/r/rb_500/sac").startswith("custom(")
 
 
 def test_table_counts_intervals_and_flags(tmp_path):
     make_synthetic(tmp_path)
-    trials = A.collect(tmp_path)
+    trials = RUNS.collect(tmp_path)
     assert len(trials) == 80
-    rows = {(r["preset"], r["agent"]): r for r in A.table_rows(trials, "table2")}
+    rows = {(r["preset"], r["agent"]): r for r in T.table_rows(trials, "table2")}
     assert len(rows) == 27
     sac = rows[("baseline", "sac")]
     assert (sac["won"], sac["n"]) == (19, 20)
@@ -171,13 +174,13 @@ def test_duplicates_are_counted_once(tmp_path):
     make_synthetic(tmp_path)
     fake_trial(tmp_path / "again" / "member_00", "baseline", "sac", 0, False)
     with pytest.warns(UserWarning, match="duplicate"):
-        trials = A.collect(tmp_path)
-    assert len(A.group(trials, "baseline", "sac")) == 20
+        trials = RUNS.collect(tmp_path)
+    assert len(RUNS.group(trials, "baseline", "sac")) == 20
 
 
 def test_reliability_statistics(tmp_path):
     make_synthetic(tmp_path)
-    rel = A.reliability(A.collect(tmp_path), TABLES["table2"], n_boot=300)
+    rel = T.reliability(RUNS.collect(tmp_path), TABLES["table2"], n_boot=300)
     sac, td3 = rel["agents"]["sac"], rel["agents"]["td3"]
     assert sac["win_rate"][0] == pytest.approx(19 / 20) and td3["win_rate"][0] == pytest.approx(15 / 20)
     assert td3["win_rate"][1] < 0.75 < td3["win_rate"][2]
@@ -188,7 +191,7 @@ def test_reliability_statistics(tmp_path):
     # baseline normalised over all 60 trials: min 60 (the losers), max 109.18 (SAC/DDPG seed 18)
     x = (np.array([109.0 + 0.01 * s for s in range(19)] + [60.0]) - 60.0) / (109.18 - 60.0)
     assert rel["agents"]["sac"]["norm_return_mean"][0] == pytest.approx(x.mean())
-    assert "left out, not run for every agent: RB^{500}." in "\n".join(A._reliability_lines(rel, "#"))
+    assert "left out, not run for every agent: RB^{500}." in "\n".join(REP._reliability_lines(rel, "#"))
     p = rel["prob_improvement"]["P(sac > td3)"]
     assert p[1] <= p[0] <= p[2] and p[0] > 0.5
 
@@ -210,25 +213,25 @@ def test_ood_and_random_metrics(tmp_path):
             w.writerow(["ood", j, tx, ty, 0, 0.0, 0.0, -10.0, 0.0, 0.0, 0.1])
             end = (tx + 1e-5, ty) if j in reached else (tx + 0.003, ty)
             w.writerow(["ood", j, tx, ty, 1, *end, -9.0, 0.0, 0.01, "nan"])
-    (t,) = A.collect(tmp_path)
-    assert A.trial_metric(t, "won_eval") is True and A.trial_metric(t, "won_random100") is False
-    wins = [A.trial_metric(t, "won_ood_" + y) for y in OOD_LABELS]
+    (t,) = RUNS.collect(tmp_path)
+    assert T.trial_metric(t, "won_eval") is True and T.trial_metric(t, "won_random100") is False
+    wins = [T.trial_metric(t, "won_ood_" + y) for y in OOD_LABELS]
     assert wins == [j in reached for j in range(6)]
-    rows = A.table_rows([t], "tableB1", ["bvar_lo"])
+    rows = T.table_rows([t], "tableB1", ["bvar_lo"])
     r = next(r for r in rows if r["agent"] == "sac" and r["metric"] == "won_ood_y=-0.6c")
     assert (r["won"], r["n"], r["paper_won"]) == (1, 1, 12)
     # a per-target list in results.json takes precedence
     res = json.loads((d / "results.json").read_text())
     res["tests"]["ood"]["won_each"] = [False] * 5 + [True]
     (d / "results.json").write_text(json.dumps(res))
-    (t,) = A.collect(tmp_path)
-    assert [A.trial_metric(t, "won_ood_" + y) for y in OOD_LABELS] == [False] * 5 + [True]
+    (t,) = RUNS.collect(tmp_path)
+    assert [T.trial_metric(t, "won_ood_" + y) for y in OOD_LABELS] == [False] * 5 + [True]
 
 
 def test_analyse_writes_markdown_csv_and_figures(tmp_path):
     make_synthetic(tmp_path / "runs")
     out = tmp_path / "out"
-    res = A.analyse("table2", [tmp_path / "runs"], out, n_boot=200)
+    res = REP.analyse("table2", [tmp_path / "runs"], out, n_boot=200)
     md = (out / "table2.md").read_text()
     assert "| Baseline | sac | 19/20 | [0.764, 0.991] | 20/20 | **!** |" in md
     assert "| RB^{500} | ddpg | 20/20 | [0.839, 1.000] | 9/20 | **!** |" in md
@@ -241,14 +244,14 @@ def test_analyse_writes_markdown_csv_and_figures(tmp_path):
         assert (out / "figures" / f"{name}.pdf").exists()
     assert len(res["figures"]) >= 4
     # the baseline is a row of Table 3 too, but its trials' own figures are drawn once, with Table 2
-    A.analyse("table3", [tmp_path / "runs"], out, n_boot=200)
+    REP.analyse("table3", [tmp_path / "runs"], out, n_boot=200)
     assert (out / "figures" / "table3_learning_curves.png").exists()
     assert not list((out / "figures").glob("table3_baseline_*"))
 
 
 def test_ensemble_curve_interpolates_on_common_grid(tmp_path):
     make_synthetic(tmp_path)
-    ts = [t for t in A.collect(tmp_path) if t.preset == "rb_500"]
+    ts = [t for t in RUNS.collect(tmp_path) if t.preset == "rb_500"]
     from experiments.figures import ensemble_curve
 
     grid, mean, std, n = ensemble_curve(ts, points=11)
@@ -323,7 +326,7 @@ def test_end_to_end_tiny_table_and_restart(tmp_path, capsys):
     assert R.main(args) == 0
     files = sorted(root.glob("baseline/*/member_*/results.json"))
     assert len(files) == 6
-    rows = [r for r in A.table_rows(A.collect(root), "table2") if r["preset"] == "baseline"]
+    rows = [r for r in T.table_rows(RUNS.collect(root), "table2") if r["preset"] == "baseline"]
     assert [r["n"] for r in rows] == [2, 2, 2]
     assert (out / "table2.md").exists() and (out / "figures" / "table2_learning_curves.png").exists()
     mtimes = [f.stat().st_mtime_ns for f in files]
@@ -378,7 +381,7 @@ def test_archive_packs_finished_cells_small_and_restores_them(tmp_path, capsys):
     with tarfile.open(arch / "baseline" / "sac.tar.xz") as tar:
         names = sorted(tar.getnames())
     assert names == ["config.yaml"] + [f"member_{s:02d}/{f}" for s in range(2) for f in ("eval.csv", "results.json")]
-    before = A.table_rows(A.collect(root), "table2", presets=["baseline"])
+    before = T.table_rows(RUNS.collect(root), "table2", presets=["baseline"])
     import shutil
 
     shutil.rmtree(root)  # the machine is lost
@@ -389,7 +392,7 @@ def test_archive_packs_finished_cells_small_and_restores_them(tmp_path, capsys):
     assert "restored 1 finished cell(s)" in out and "baseline/sac" in out and "archived" not in out
     assert (arch / "baseline" / "sac.tar.xz").read_bytes() == packed
     assert R.plan(["table2"], root, seeds=2, presets=["baseline"], agents=["sac"]) == []
-    after = A.table_rows(A.collect(root), "table2", presets=["baseline"])
+    after = T.table_rows(RUNS.collect(root), "table2", presets=["baseline"])
     assert [(r["agent"], r["n"], r["won"]) for r in after if r["agent"] == "sac"] == [("sac", 2, 1)]
     assert [r for r in before if r["agent"] == "sac"][0]["steps_to_won"] == [r for r in after if r["agent"] == "sac"][0]["steps_to_won"]
     with pytest.raises(FileNotFoundError, match="not finished"):
@@ -555,12 +558,12 @@ def test_analysis_keeps_earlier_rows_of_lost_cells(tmp_path):
     runs are recomputed; without the flag the lost cell reads 'not run'."""
     make_synthetic(tmp_path / "runs")
     out = tmp_path / "out"
-    first = {(r["preset"], r["agent"]): r for r in A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50)["rows"]}
+    first = {(r["preset"], r["agent"]): r for r in REP.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50)["rows"]}
     import shutil
 
     shutil.rmtree(tmp_path / "runs" / "singles")  # rb_500/ddpg lost
     fake_trial(tmp_path / "runs" / "new" / "member_00", "p_80", "sac", 0, True)  # a new cell
-    rows = {(r["preset"], r["agent"]): r for r in A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50,
+    rows = {(r["preset"], r["agent"]): r for r in REP.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50,
                                                           keep=True)["rows"]}
     assert rows[("rb_500", "ddpg")]["kept"] and rows[("rb_500", "ddpg")]["won"] == first[("rb_500", "ddpg")]["won"] == 20
     assert rows[("p_80", "sac")]["n"] == 1 and not rows[("p_80", "sac")].get("kept")
@@ -574,15 +577,15 @@ def test_analysis_keeps_earlier_rows_of_lost_cells(tmp_path):
     assert saved["earlier_reliability"]["left_out"] == ["rb_500"] and saved["reliability"]["left_out"] == ["p_80"]
     assert saved["earlier_reliability"]["agents"]["ddpg"]["trials"] == saved["reliability"]["agents"]["ddpg"]["trials"] == 20
     assert "Reliability of the earlier analysis" in md
-    drawn = A.analyse("table2", [tmp_path / "runs"], out, figures=True, n_boot=50, keep=True)
+    drawn = REP.analyse("table2", [tmp_path / "runs"], out, figures=True, n_boot=50, keep=True)
     assert any(Path(f).name == "table2_learning_curves.png" for f in drawn["figures"])
     caption = "the † rows are in the won/n heat map, which reads the rows, and in no other figure"
     assert caption in (out / "table2.md").read_text()
     listed = [line for line in (out / "table2.md").read_text().splitlines() if line.startswith("- [table2_")]
-    A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50, keep=True)  # figures kept as drawn
+    REP.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50, keep=True)  # figures kept as drawn
     md = (out / "table2.md").read_text()
     assert caption in md and [line for line in md.splitlines() if line.startswith("- [table2_")] == listed
-    again = {(r["preset"], r["agent"]): r for r in A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50)["rows"]}
+    again = {(r["preset"], r["agent"]): r for r in REP.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50)["rows"]}
     assert again[("rb_500", "ddpg")]["n"] == 0 and "†" not in (out / "table2.md").read_text()
     assert "earlier_reliability" not in json.loads((out / "table2.json").read_text())
 
@@ -592,12 +595,12 @@ def test_summary_takes_the_kept_rows_of_each_table(tmp_path):
     cells) it shows them; from the trials alone a lost cell reads 'not run'."""
     make_synthetic(tmp_path / "runs")
     out = tmp_path / "out"
-    A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50)
+    REP.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50)
     import shutil
 
     shutil.rmtree(tmp_path / "runs" / "singles")  # rb_500/ddpg lost
-    rows = A.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50, keep=True)["rows"]
-    with_kept = A.analyse_summary([tmp_path / "runs"], out, tables=("table2",), n_boot=50,
+    rows = REP.analyse("table2", [tmp_path / "runs"], out, figures=False, n_boot=50, keep=True)["rows"]
+    with_kept = REP.analyse_summary([tmp_path / "runs"], out, tables=("table2",), n_boot=50,
                                   table_rows_by_name={"table2": rows})
     cell = {(r["preset"], r["agent"]): r for r in with_kept["rows"]}
     assert cell[("rb_500", "ddpg")]["won"] == 20 and cell[("rb_500", "ddpg")]["kept"]
@@ -609,7 +612,7 @@ def test_summary_takes_the_kept_rows_of_each_table(tmp_path):
     assert got[("rb_500", "ddpg")] == "20"
     # every trial of the summary's reliability statistics is still under the roots
     assert with_kept["reliability"]["agents"]["ddpg"]["trials"] == 20
-    alone = {(r["preset"], r["agent"]): r for r in A.analyse_summary([tmp_path / "runs"], out, tables=("table2",),
+    alone = {(r["preset"], r["agent"]): r for r in REP.analyse_summary([tmp_path / "runs"], out, tables=("table2",),
                                                                      n_boot=50)["rows"]}
     assert alone[("rb_500", "ddpg")]["n"] == 0
 
@@ -623,7 +626,7 @@ def test_wins_grid_one_line_per_setting_and_metric(tmp_path):
                               "won_each": [True, False, True, False, True, False]}})
     from experiments import figures as F
 
-    rows = A.table_rows(A.collect(tmp_path), "tableB1", ["bvar_lo", "bvar_cfd"])
+    rows = T.table_rows(RUNS.collect(tmp_path), "tableB1", ["bvar_lo", "bvar_cfd"])
     labels, ours, paper, txt_o, txt_p = F.wins_grid(rows)
     assert len(labels) == 12 and labels[0].endswith(" y=+0.4c") and labels[5].endswith(" y=-0.8c")
     j = list(F.AGENTS).index("ddpg")
@@ -665,7 +668,7 @@ def test_task_comparison_flies_task_2_policies_to_task_1_target(tmp_path):
         fake_trial(d, "baseline", "ddpg", s, won)
         _write_trajectories(d, [("fixed", 0, -0.9 if won else 0.9)])
     fake_trial(tmp_path / "rb_500" / "sac" / "member_00", "rb_500", "sac", 0, True)  # no trajectories
-    trials = A.collect(tmp_path)
+    trials = RUNS.collect(tmp_path)
     bvar = [t for t in trials if t.preset == "bvar_lo"]
     base = [t for t in trials if t.preset == "baseline"]
     mid, dens, n = F.action_densities(bvar, "fixed")["sac"]

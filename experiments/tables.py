@@ -1,0 +1,176 @@
+"""The study's tables: one row per setting x agent x metric, our won/n beside the paper's,
+with interval estimates and the aggregate reliability statistics; as rows (dicts) and CSV.
+
+Knows the trials (experiments.runs), the statistics (experiments.stats) and the paper's numbers
+(experiments.paper); knows nothing of figures or Markdown (experiments.report).
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from experiments.paper import AGENTS, CASE_NAMES, CFD_TABLES, METRICS, OOD_LABELS, TABLES, load_paper
+from experiments.runs import Trial, _same, group, steps_to
+from experiments.stats import fisher_p, iqm, prob_improvement, stratified_bootstrap, wilson
+
+
+# ============================================================================ metrics
+def trial_metric(t: Trial, metric: str) -> bool | None:
+    """Whether a trial counts as won for a table metric (None: not available for this trial)."""
+    if metric in ("won", "won_eval"):
+        return t.won
+    if metric == "won_random100":
+        r = t.tests.get("random100")
+        return None if r is None else bool(r["all_won"])
+    if metric.startswith("won_ood_"):
+        w = t.point_wins("ood")
+        label = metric[len("won_ood_"):]
+        if w is None or label not in OOD_LABELS or OOD_LABELS.index(label) >= len(w):
+            return None
+        return bool(w[OOD_LABELS.index(label)])
+    raise ValueError(f"unknown metric {metric!r}")
+
+
+def default_reward(t: Trial) -> bool:
+    s = t.res.get("settings", {})
+    return (_same(s.get("c1", 100.0), 100.0) and _same(s.get("c2", 10.0), 10.0)
+            and s.get("dense_reward", "progress") == "progress" and s.get("target", "fixed") == "fixed")
+
+
+def _fmt_steps(v: np.ndarray) -> str:
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return "-"
+    q1, med, q3 = np.percentile(v, [25, 50, 75])
+    return f"{med / 1000:.1f}k [{q1 / 1000:.1f}k, {q3 / 1000:.1f}k]"
+
+
+def table_rows(trials, table: str, presets=None, paper=None) -> list[dict]:
+    """One row per preset x agent x metric of a table: our won/n with its Wilson interval beside
+    the paper's won/20, the flag (paper's rate outside our interval), Fisher's p, test returns,
+    and sample efficiency."""
+    paper = load_paper() if paper is None else paper
+    if presets is None:
+        presets = TABLES[table] + CFD_TABLES.get(table, [])
+    rows = []
+    for preset in presets:
+        for agent in AGENTS:
+            ts = group(trials, preset, agent)
+            for metric in METRICS[table]:
+                vals = [v for v in (trial_metric(t, metric) for t in ts) if v is not None]
+                n, k = len(vals), int(sum(vals))
+                lo, hi = wilson(k, n) if n else (float("nan"), float("nan"))
+                pk, pn = paper.get((table, preset, agent, metric), (None, None))
+                row = {"table": table, "preset": preset, "case": CASE_NAMES.get(preset, preset), "agent": agent,
+                       "metric": metric, "n": n, "won": k if n else None, "rate": k / n if n else None,
+                       "ci_lo": lo if n else None, "ci_hi": hi if n else None,
+                       "paper_won": pk, "paper_of": pn}
+                if n and pk is not None:
+                    prate = pk / pn
+                    row["flag"] = bool(prate < lo - 1e-12 or prate > hi + 1e-12)
+                    row["fisher_p"] = fisher_p(k, n, pk, pn)
+                else:
+                    row["flag"], row["fisher_p"] = None, None
+                rets = np.array([t.test_return for t in ts])
+                row["return_mean"] = float(rets.mean()) if n else None
+                row["return_iqm"] = iqm(rets) if n else None
+                s_won = np.array([steps_to(t, "won") for t in ts])
+                row["steps_to_won"] = _fmt_steps(s_won) if n else "-"
+                row["reached_won"] = int(np.isfinite(s_won).sum()) if n else None
+                if n and all(default_reward(t) for t in ts):
+                    s_ret = np.array([steps_to(t, "return") for t in ts])
+                    row["steps_to_105"] = _fmt_steps(s_ret)
+                    row["reached_105"] = int(np.isfinite(s_ret).sum())
+                else:
+                    row["steps_to_105"], row["reached_105"] = "-", None
+                rows.append(row)
+    return rows
+
+
+def normalised_returns(trials, presets) -> dict:
+    """{agent: {preset: test returns min-max normalised per preset over every agent's trials}}."""
+    out = {a: {} for a in AGENTS}
+    for p in presets:
+        ts = group(trials, p)
+        if not ts:
+            continue
+        r = np.array([t.test_return for t in ts])
+        lo, span = r.min(), r.max() - r.min()
+        for a in AGENTS:
+            x = np.array([t.test_return for t in ts if t.agent == a])
+            if len(x):
+                out[a][p] = (x - lo) / span if span > 0 else np.ones_like(x)
+    return out
+
+
+def reliability(trials, presets, n_boot: int = 2000, seed: int = 0) -> dict:
+    """Aggregate interval estimates per agent over the settings (stratified bootstrap, 95%):
+    win rate, mean and IQM of the per-setting min-max normalised test return; and P(X > Y) of
+    the raw test return for each pair of agents.
+
+    Only the settings that every agent with trials has run enter ("settings"; the others are
+    "left_out"), so that the agents are compared on the same settings and each setting's min-max
+    normalisation spans every agent (over one agent's trials alone it would stretch their spread,
+    winners included, to [0, 1])."""
+    presets = [p for p in presets if group(trials, p)]
+    agents = [a for a in AGENTS if any(group(trials, p, a) for p in presets)]
+    left_out = [p for p in presets if not all(group(trials, p, a) for a in agents)]
+    presets = [p for p in presets if p not in left_out]
+    norm = normalised_returns(trials, presets)
+    per_agent = {}
+    for a in AGENTS:
+        wins = {p: np.array([float(t.won) for t in group(trials, p, a)]) for p in presets}
+        wins = {p: v for p, v in wins.items() if len(v)}
+        if not wins:
+            continue
+        per_agent[a] = {
+            "settings": len(wins), "trials": int(sum(len(v) for v in wins.values())),
+            "win_rate": stratified_bootstrap(wins, np.mean, n_boot, seed),
+            "norm_return_mean": stratified_bootstrap(norm[a], np.mean, n_boot, seed),
+            "norm_return_iqm": stratified_bootstrap(norm[a], iqm, n_boot, seed),
+        }
+    raw = {a: {p: np.array([t.test_return for t in group(trials, p, a)]) for p in presets} for a in AGENTS}
+    pairs = {}
+    for i, x in enumerate(AGENTS):
+        for y in AGENTS:
+            if x != y and x in per_agent and y in per_agent:
+                pairs[f"P({x} > {y})"] = prob_improvement(raw[x], raw[y], n_boot, seed)
+    return {"agents": per_agent, "prob_improvement": pairs, "settings": presets, "left_out": left_out}
+
+
+# ============================================================================ outputs
+CSV_FIELDS = ["table", "preset", "case", "agent", "metric", "n", "won", "rate", "ci_lo", "ci_hi", "paper_won",
+              "paper_of", "flag", "fisher_p", "return_mean", "return_iqm", "steps_to_won", "reached_won",
+              "steps_to_105", "reached_105", "kept"]
+
+
+def write_csv(rows, path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else (f"{r[k]:.4f}" if isinstance(r[k], float) else r[k]))
+                        for k in CSV_FIELDS})
+
+
+def keep_earlier_rows(rows, prev: dict) -> dict | None:
+    """Rows without trials take the row of an earlier analysis (``prev``: its TABLE.json, parsed) where
+    that one had trials, marked ``kept``: the runs of a cell can be lost while its published
+    numbers stand. The reliability statistics cannot be recomputed without every trial, so the
+    earlier analysis's statistics are returned (the oldest ones that still stand, when that
+    analysis kept rows itself) to be shown beside the new ones; None if no row was kept."""
+    if not prev:
+        return None
+    old = {(r["preset"], r["agent"], r["metric"]): r for r in prev["rows"] if r.get("n")}
+    kept = 0
+    for i, r in enumerate(rows):
+        o = old.get((r["preset"], r["agent"], r["metric"]))
+        if not r["n"] and o is not None:
+            rows[i] = {**o, "kept": True}
+            kept += 1
+    return (prev.get("earlier_reliability") or prev.get("reliability")) if kept else None
