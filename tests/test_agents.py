@@ -289,9 +289,9 @@ def test_sac_target_actions_from_next_states(E, monkeypatch):
     seen = []
     orig = ag.sample
 
-    def spy(obs):
+    def spy(obs, *args, **kwargs):
         seen.append(obs.detach().clone())
-        return orig(obs)
+        return orig(obs, *args, **kwargs)
 
     monkeypatch.setattr(ag, "sample", spy)
     batch = make_batch(E, seed=5)
@@ -342,9 +342,28 @@ def test_ddpg_deterministic_and_exploration():
 
 
 # ----------------------------------------------------------------------------------------- MemberAdam
+def flat_params(*tensors):
+    """Parameters with the values of ``tensors``, as consecutive views of one flat tensor (what
+    MemberAdam requires, and what an EnsembleMLP allocates)."""
+    flat = torch.cat([t.reshape(-1) for t in tensors])
+    return [torch.nn.Parameter(v.view(t.shape)) for v, t in zip(flat.split([t.numel() for t in tensors]), tensors)]
+
+
+def test_member_adam_requires_one_flat_tensor():
+    g = torch.Generator().manual_seed(0)
+    separate = [torch.nn.Parameter(torch.randn(3, 4, generator=g)), torch.nn.Parameter(torch.randn(3, 2, generator=g))]
+    with pytest.raises(ValueError, match="consecutive views of one flat tensor"):
+        MemberAdam(separate, 3)
+    views = flat_params(*separate)
+    opt = MemberAdam(views, 3)
+    assert opt.flat.data_ptr() == views[0].data_ptr() and opt.flat.numel() == 18
+    opt.step(grads=[torch.ones(3, 4), torch.ones(3, 2)])  # the step moves the parameters themselves
+    assert torch.all(views[0].detach() < separate[0].detach()) and torch.all(views[1].detach() < separate[1].detach())
+
+
 def test_member_adam_equals_torch_adam():
     g = torch.Generator().manual_seed(0)
-    p1 = [torch.nn.Parameter(torch.randn(3, 4, 5, generator=g)), torch.nn.Parameter(torch.randn(3, 1, 5, generator=g))]
+    p1 = flat_params(torch.randn(3, 4, 5, generator=g), torch.randn(3, 1, 5, generator=g))
     p2 = [torch.nn.Parameter(p.detach().clone()) for p in p1]
     mine, ref = MemberAdam(p1, 3, lr=1e-2), torch.optim.Adam(p2, lr=1e-2)
     for _ in range(6):
@@ -362,7 +381,7 @@ def test_member_adam_dead_weights(masked):
     """Entries whose gradient is always 0 (a dead ReLU unit: second moment exactly 0) stay put, and
     the others follow torch.optim.Adam, with and without a mask (the sqrt floor changes nothing)."""
     g = torch.Generator().manual_seed(2)
-    p1 = [torch.nn.Parameter(torch.randn(2, 6, 3, generator=g))]
+    p1 = flat_params(torch.randn(2, 6, 3, generator=g))
     p2 = [torch.nn.Parameter(p1[0].detach().clone())]
     mine, ref = MemberAdam(p1, 2, lr=1e-2), torch.optim.Adam(p2, lr=1e-2)
     start = p1[0].detach().clone()
@@ -379,7 +398,7 @@ def test_member_adam_dead_weights(masked):
 
 def test_member_adam_mask():
     g = torch.Generator().manual_seed(1)
-    p1 = [torch.nn.Parameter(torch.randn(3, 4, 2, generator=g))]
+    p1 = flat_params(torch.randn(3, 4, 2, generator=g))
     solo = [torch.nn.Parameter(p1[0].detach()[0:1].clone())]
     mine, ref = MemberAdam(p1, 3, lr=1e-2), torch.optim.Adam(solo, lr=1e-2)
     masks = [[True, False, True], [True, False, False], [True, False, True]]
@@ -489,3 +508,46 @@ def test_algorithm_specific_bad_config():
         SAC(OBS, ACT, init_alpha=0.0)
     with pytest.raises(ConfigError, match="exploration_noise"):
         SAC(OBS, ACT, exploration_noise=0.1)  # not a SAC option
+
+
+# ----------------------------------------------------------------------------------------- flat parameters
+def views_of(module):
+    """Whether the module's parameters are consecutive views of its ``flat`` tensor, all of it."""
+    flat, off = module.flat, 0
+    for p in module.parameters():
+        if p.data_ptr() != flat.data_ptr() + off * flat.element_size():
+            return False
+        off += p.numel()
+    return off == flat.numel()
+
+
+@pytest.mark.parametrize("cls,E", cases())
+def test_networks_own_one_flat_tensor(cls, E, tmp_path):
+    """Every network's parameters are views of its own flat tensor, the one its optimiser steps and
+    the Polyak average moves; after load (copies into it) and deepcopy (the copy owns its own)."""
+    a = make(cls, E, seed=1)
+    nets = [a.actor, a.critic, a.critic_target] + ([a.actor_target] if cls is not SAC else [])
+    assert all(views_of(m) for m in nets)
+    assert len({m.flat.data_ptr() for m in nets}) == len(nets)
+    assert a.actor_optimizer.flat.data_ptr() == a.actor.flat.data_ptr()
+    assert a.critic_optimizer.flat.data_ptr() == a.critic.flat.data_ptr()
+    for k in range(2):
+        a.update(make_batch(E, seed=k))
+    a.save(tmp_path / "a.pt")
+    b = make(cls, E, seed=2)
+    b.load(tmp_path / "a.pt")
+    assert all(views_of(m) for m in (b.actor, b.critic, b.critic_target))
+    assert torch.equal(b.actor.flat, a.actor.flat) and torch.equal(b.critic_target.flat, a.critic_target.flat)
+    c = copy.deepcopy(a.critic)
+    assert views_of(c) and c.flat.data_ptr() != a.critic.flat.data_ptr() and torch.equal(c.flat, a.critic.flat)
+    with torch.no_grad():
+        c.flat.add_(1.0)
+    assert torch.equal(c.net.layers[0].bias, a.critic.net.layers[0].bias + 1.0)
+
+
+def test_conversion_keeps_parameters_views_of_flat():
+    a = make(DDPG, 3)
+    params = list(a.actor.parameters())
+    a.actor.double()
+    assert a.actor.flat.dtype == torch.float64 and views_of(a.actor)
+    assert all(p is q for p, q in zip(params, a.actor.parameters()))  # the same Parameter objects

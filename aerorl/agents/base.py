@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from aerorl.agents.networks import Critics, EnsembleMLP, layer_params, mlp_backward, mlp_forward_saving
-from aerorl.agents.optim import MemberAdam, MemberExpander, aliases, flatten_into
+from aerorl.agents.optim import MemberAdam
 from aerorl.errors import require
 
 
@@ -64,28 +64,18 @@ class AgentConfig:
 
 
 def _flat_params(module: torch.nn.Module, members: int | None = None):
-    """(flat buffer the module's parameters are views of, its MemberExpander for E members or None).
+    """(the flat tensor that owns the module's parameters, its MemberExpander for E members or None).
 
-    Cached on the module; rebuilt if a parameter was rebound since."""
-    cache = module.__dict__.get("_aerorl_flat")
-    if cache is None or not aliases(cache[0], cache[1]):
-        params = list(module.parameters())
-        cache = (params, flatten_into(params), {})
-        module.__dict__["_aerorl_flat"] = cache
-    if members is None:
-        return cache[1], None
-    index = cache[2].get(members)
-    if index is None:
-        index = cache[2][members] = MemberExpander(cache[0], members)
-    return cache[1], index
+    ``module``: an EnsembleMLP or Critics (see aerorl.agents.networks)."""
+    return module.flat, None if members is None else module.member_expander(members)
 
 
 def polyak_update(online: torch.nn.Module, target: torch.nn.Module, tau: float, mask: torch.Tensor | None = None) -> None:
     """theta_target <- theta_target + tau (theta - theta_target), per member where ``mask``.
 
     A parameter of leading size k * E holds member e in rows e*k .. e*k + k - 1 (twin critics).
-    Both modules' parameters live in one flat buffer each (see :func:`aerorl.agents.optim.flatten_into`),
-    so this is a single kernel.
+    Both modules' parameters are views of one flat tensor each (see aerorl.agents.networks), so this
+    is a single kernel.
     """
     with torch.no_grad():
         E = None if mask is None or mask.numel() == 1 else mask.numel()

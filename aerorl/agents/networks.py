@@ -3,24 +3,41 @@
 Every weight carries the member axis first, ``(E, in, out)``, and a forward pass is one batched
 matrix product per layer (``torch.baddbmm``), so that E seeds train in one process for the cost of
 little more than one. With E = 1 these are ordinary MLPs. Members never share a parameter.
+
+An EnsembleMLP owns one flat tensor, ``flat``, and allocates its parameters as consecutive views
+of it (layer 0's weight, its bias, layer 1's weight, ..., the order of ``parameters()``), so that
+an optimiser step or a Polyak average is one kernel over ``flat`` (see aerorl.agents.optim).
+``.to()``/``.double()`` and ``copy.deepcopy`` keep the parameters views of the (new) flat tensor;
+``load_state_dict`` copies into it (``assign=True`` would break the views: not supported).
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Sequence
 
 import torch
 from torch import nn
 
+from aerorl.agents.optim import MemberExpander
+
 
 class EnsembleLinear(nn.Module):
-    """``y[e] = x[e] @ W[e] + b[e]`` for each member e; x is (E, B, in)."""
+    """``y[e] = x[e] @ W[e] + b[e]`` for each member e; x is (E, B, in).
 
-    def __init__(self, members: int, in_features: int, out_features: int, generator: torch.Generator | None = None):
+    ``storage``: a flat tensor of ``members * (in_features + 1) * out_features`` elements that the
+    weight and then the bias are views of (an EnsembleMLP's ``flat``); default, their own.
+    """
+
+    def __init__(self, members: int, in_features: int, out_features: int, generator: torch.Generator | None = None,
+                 storage: torch.Tensor | None = None):
         super().__init__()
-        self.weight = nn.Parameter(torch.empty(members, in_features, out_features))
-        self.bias = nn.Parameter(torch.empty(members, 1, out_features))
+        n_weight = members * in_features * out_features
+        if storage is None:
+            storage = torch.empty(n_weight + members * out_features)
+        self.weight = nn.Parameter(storage[:n_weight].view(members, in_features, out_features))
+        self.bias = nn.Parameter(storage[n_weight:].view(members, 1, out_features))
         # The default initialisation of torch.nn.Linear: U(-1/sqrt(in), 1/sqrt(in)) for both.
         bound = 1.0 / math.sqrt(in_features)
         with torch.no_grad():
@@ -32,13 +49,53 @@ class EnsembleLinear(nn.Module):
 
 
 class EnsembleMLP(nn.Module):
-    """ReLU hidden layers, then a linear output layer (activation applied by the caller)."""
+    """ReLU hidden layers, then a linear output layer (activation applied by the caller).
+
+    ``flat``: the one tensor all parameters are views of (see the module docstring).
+    """
 
     def __init__(self, members: int, in_dim: int, out_dim: int, hidden_sizes: Sequence[int],
                  generator: torch.Generator | None = None):
         super().__init__()
         sizes = [in_dim, *hidden_sizes, out_dim]
-        self.layers = nn.ModuleList(EnsembleLinear(members, a, b, generator) for a, b in zip(sizes[:-1], sizes[1:]))
+        shapes = list(zip(sizes[:-1], sizes[1:]))
+        counts = [members * (a + 1) * b for a, b in shapes]
+        self.flat = torch.empty(sum(counts))
+        self.layers = nn.ModuleList(EnsembleLinear(members, a, b, generator, storage)
+                                    for (a, b), storage in zip(shapes, self.flat.split(counts)))
+        self._expanders = {}
+
+    def member_expander(self, members: int) -> MemberExpander:
+        """Spreads per-member factors over ``flat`` (E = ``members``; cached)."""
+        if members not in self._expanders:
+            self._expanders[members] = MemberExpander(list(self.parameters()), members)
+        return self._expanders[members]
+
+    def _views(self, flat: torch.Tensor) -> list:
+        """Views of ``flat`` shaped like the parameters, in their order."""
+        return [v.view(p.shape) for v, p in zip(flat.split([p.numel() for p in self.parameters()]), self.parameters())]
+
+    def _apply(self, fn, recurse=True):
+        # .to(), .double(), .cuda(): convert the flat tensor, and the parameters become views of it
+        flat = fn(self.flat)
+        if flat is not self.flat:
+            for p, view in zip(self.parameters(), self._views(flat)):
+                p.data = view
+                if p.grad is not None:
+                    p.grad = fn(p.grad)
+            self.flat = flat
+        return self
+
+    def __deepcopy__(self, memo):
+        # a copy of the flat tensor, and Parameters that are views of it, are what the copy holds
+        flat = self.flat.clone()
+        memo[id(self.flat)] = flat
+        for p, view in zip(self.parameters(), self._views(flat)):
+            memo[id(p)] = nn.Parameter(view, requires_grad=p.requires_grad)
+        new = type(self).__new__(type(self))
+        memo[id(self)] = new
+        new.__dict__.update(copy.deepcopy(self.__dict__, memo))
+        return new
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # The layer math inline (no nn.Module call per layer): this is the hot path of training.
@@ -73,6 +130,14 @@ class Critics(nn.Module):
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return self.net.forward(self.inputs(obs, act)).view(obs.shape[0], self.n, -1)
+
+    @property
+    def flat(self) -> torch.Tensor:
+        """The flat tensor the critics' parameters are views of (the stacked network's)."""
+        return self.net.flat
+
+    def member_expander(self, members: int) -> MemberExpander:
+        return self.net.member_expander(members)
 
 
 # ----------------------------------------------------------------------------------------- by hand

@@ -9,11 +9,11 @@ it is the textbook Adam (Kingma & Ba 2015), the same as ``torch.optim.Adam`` wit
 A parameter's leading axis is the member axis or a multiple of it: a parameter of leading size
 ``k * E`` (e.g. twin critics, k = 2) holds member e in rows ``e*k .. e*k + k - 1``.
 
-Speed: the optimiser keeps all its parameters in one flat buffer (each parameter's ``.data``
-becomes a view into it; the Parameter objects stay the same), and its moments in two more, so a
-step is a handful of element-wise kernels over one tensor instead of a dozen multi-tensor ops
-over every parameter. ``exp_avg``/``exp_avg_sq`` remain lists of per-parameter tensors (views of
-the flat moments), as before. Without a mask and while all members share one step count (always,
+Speed: the parameters must be consecutive views of one flat tensor (an EnsembleMLP's ``flat``,
+which owns them; or a single contiguous tensor), and the optimiser keeps its moments and a
+gradient buffer in flat tensors of the same layout, so a step is a handful of element-wise
+kernels over one tensor instead of a dozen multi-tensor ops over every parameter.
+``exp_avg``/``exp_avg_sq`` are lists of per-parameter tensors (views of the flat moments). Without a mask and while all members share one step count (always,
 unless a masked step happened), the bias corrections are host floats, as in ``torch.optim.Adam``.
 """
 
@@ -24,29 +24,8 @@ from typing import Iterable, Sequence
 import torch
 
 
-def flatten_into(params: Sequence[torch.Tensor], flat: torch.Tensor | None = None) -> torch.Tensor:
-    """Make every tensor of ``params`` a view into one flat buffer (a copy of their values); return it.
-
-    The tensor objects are kept (their ``.data`` is rebound), so modules, optimisers and autograd
-    see the same parameters. A single contiguous tensor is its own flat buffer.
-    """
-    if len(params) == 1 and params[0].is_contiguous():
-        return params[0].detach().view(-1)
-    existing = shared_flat(params)
-    if existing is not None:
-        return existing
-    with torch.no_grad():
-        flat = torch.cat([p.detach().reshape(-1) for p in params])
-        off = 0
-        for p in params:
-            n = p.numel()
-            p.data = flat[off:off + n].view(p.shape)
-            off += n
-    return flat
-
-
 def shared_flat(params: Sequence[torch.Tensor]) -> torch.Tensor | None:
-    """The flat buffer ``params`` already are consecutive views of (e.g. an optimiser's), else None."""
+    """The flat tensor ``params`` are consecutive views of (e.g. an EnsembleMLP's ``flat``), else None."""
     p0 = params[0]
     if not all(p.is_contiguous() and p.dtype == p0.dtype and p.device == p0.device for p in params):
         return None
@@ -59,17 +38,6 @@ def shared_flat(params: Sequence[torch.Tensor]) -> torch.Tensor | None:
     flat = torch.empty(0, dtype=p0.dtype, device=p0.device)
     flat.set_(p0.untyped_storage(), p0.storage_offset(), (off,))
     return flat
-
-
-def aliases(params: Sequence[torch.Tensor], flat: torch.Tensor) -> bool:
-    """Whether ``params`` are still the consecutive views of ``flat`` made by :func:`flatten_into`."""
-    ptr, size = flat.data_ptr(), flat.element_size()
-    off = 0
-    for p in params:
-        if p.data_ptr() != ptr + off * size or not p.is_contiguous():
-            return False
-        off += p.numel()
-    return off == flat.numel()
 
 
 class MemberExpander:
@@ -127,7 +95,10 @@ class MemberAdam:
             if rows % members:
                 raise ValueError(f"MemberAdam: a parameter of shape {tuple(p.shape)} has no leading member axis "
                                  f"of {members} (or a multiple of it)")
-        self._flatten()
+        self.flat = shared_flat(self.params)
+        if self.flat is None:
+            raise ValueError("MemberAdam: the parameters must be consecutive views of one flat tensor "
+                             "(an EnsembleMLP's parameters, or a single contiguous tensor)")
         total = self.flat.numel()
         self._exp_avg = torch.zeros(total, device=dev, dtype=self.flat.dtype)
         self._exp_avg_sq = torch.zeros(total, device=dev, dtype=self.flat.dtype)
@@ -140,9 +111,6 @@ class MemberAdam:
         self._expander = MemberExpander(self.params, members)
         self._host_t = 0  # the common step count of all members while known on the host, else None
 
-    def _flatten(self) -> None:
-        self.flat = flatten_into(self.params)
-
     def _views(self, flat: torch.Tensor) -> list:
         out, off = [], 0
         for p in self.params:
@@ -150,11 +118,6 @@ class MemberAdam:
             out.append(flat[off:off + n].view(p.shape))
             off += n
         return out
-
-    def _check_aliasing(self) -> None:
-        """Re-flatten if something rebound a parameter (e.g. ``module.load_state_dict(assign=True)``)."""
-        if not aliases(self.params, self.flat):
-            self._flatten()
 
     def zero_grad(self) -> None:
         for p in self.params:
@@ -168,7 +131,6 @@ class MemberAdam:
         of ``torch.autograd.grad``), or one flat tensor of all of them (e.g. ``self.grad_flat``,
         filled through ``self.grad_views``).
         """
-        self._check_aliasing()
         if grads is None:
             grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in self.params]
         if isinstance(grads, torch.Tensor):

@@ -133,25 +133,23 @@ class SAC(OffPolicyAgent):
         mean, log_std = self.actor.forward(obs).chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
-    def sample(self, obs):
+    def sample(self, obs, for_backward: bool = False):
         """Reparameterised a = tanh(mean + std * eps) and its log-probability (E, B).
 
         The log-probability is :func:`squashed_gaussian_log_prob` with its standardised residual
         (u - mean) / std written as the noise eps it equals (same value and gradient, fewer ops).
         With autograd on, the whole computation is one graph node with a hand-written backward
-        (:class:`_SquashedGaussianSample`).
+        (:class:`_SquashedGaussianSample`). With ``for_backward``: no graph, and a third result,
+        what :meth:`soft_actor_step` needs to differentiate the sample by hand.
         """
-        params = [t for pair in layer_params(self.actor) for t in pair]
-        eps_shape = obs.shape[:-1] + (self.act_dim,)
-        eps = torch.randn(eps_shape, generator=self.generator, device=obs.device)
-        if torch.is_grad_enabled() and (obs.requires_grad or any(p.requires_grad for p in params)):
-            return _SquashedGaussianSample.apply(obs, eps, *params)
+        layers = layer_params(self.actor)
+        eps = torch.randn(obs.shape[:-1] + (self.act_dim,), generator=self.generator, device=obs.device)
+        if not for_backward and torch.is_grad_enabled() and (
+                obs.requires_grad or any(t.requires_grad for pair in layers for t in pair)):
+            return _SquashedGaussianSample.apply(obs, eps, *(t for pair in layers for t in pair))
         with torch.no_grad():
-            layers = layer_pairs(params)
             a, logp, saved = _sample_forward(layers, obs, eps)
-        # kept for the update's hand-written actor gradient (see soft_actor_step)
-        self._last_sample = (a, eps, layers, saved)
-        return a, logp
+        return (a, logp, (layers, eps, saved)) if for_backward else (a, logp)
 
     def policy(self, obs, deterministic):
         if deterministic:
@@ -161,35 +159,28 @@ class SAC(OffPolicyAgent):
         eps = torch.randn(mean.shape, generator=self.generator, device=mean.device)
         return torch.tanh(torch.addcmul(mean, torch.exp(log_std), eps))
 
-    def soft_actor_step(self, s, a_pi, logp, alpha, mask):
+    def soft_actor_step(self, s, a_pi, logp, saved, alpha, mask):
         """One actor step on the loss mean(alpha log pi - min_k Q_k(s, a_pi)); returns it (E,).
 
-        The gradient is computed by hand (see aerorl.agents.networks): dLoss/da_pi through the
-        critics with respect to their input only, then, if (a_pi, log pi) is the last no-grad
-        :meth:`sample`, through the squashed Gaussian and the actor (else autograd takes it from
-        (a_pi, log pi) to the actor's parameters).
+        ``(a_pi, logp, saved)`` is ``self.sample(s, for_backward=True)``. The gradient is computed
+        by hand (see aerorl.agents.networks): dLoss/da_pi through the critics with respect to their
+        input only, then through the squashed Gaussian and the actor.
         """
         with torch.no_grad():
             E, n, B = self.members, self.critic.n, s.shape[1]
             layers = layer_params(self.critic.net)
-            q, inputs = mlp_forward_saving(layers, self.critic.inputs(s, a_pi.detach()))
+            q, inputs = mlp_forward_saving(layers, self.critic.inputs(s, a_pi))
             q = q.view(E, n, B)
             q_min, which = q.min(dim=1)
-            actor_loss = (alpha * logp.detach() - q_min).mean(dim=-1)
+            actor_loss = (alpha * logp - q_min).mean(dim=-1)
             dq = torch.zeros_like(q).scatter_(1, which.unsqueeze(1), -1.0 / B)  # min's gradient
             dx = mlp_backward(layers, inputs, dq.view(E * n, B, 1), input_grad=True)
             d_a = dx.view(E, n, B, -1)[..., self.obs_dim:].sum(dim=1)
             d_logp = (alpha / B).expand(E, B)
-        opt = self.actor_optimizer
-        last = self.__dict__.pop("_last_sample", None)
-        if last is not None and last[0] is a_pi:
-            with torch.no_grad():
-                _, eps, layers, saved = last
-                _sample_backward(layers, saved, a_pi, eps, d_a, d_logp, opt.grad_views)
+            opt = self.actor_optimizer
+            actor_layers, eps, forward_saved = saved
+            _sample_backward(actor_layers, forward_saved, a_pi, eps, d_a, d_logp, opt.grad_views)
             opt.step(mask, opt.grad_flat)
-        else:
-            grads = torch.autograd.grad((a_pi, logp), opt.params, (d_a, d_logp))
-            opt.step(mask, grads)
         return actor_loss
 
     def update(self, batch, mask=None):
@@ -201,16 +192,15 @@ class SAC(OffPolicyAgent):
             y = self.td_target(r, d, q_next)
         critic_loss, q = self.critic_step(batch, y, mask)
 
-        # SAC's own sample() is drawn without a graph: soft_actor_step differentiates it by hand
-        with torch.set_grad_enabled(type(self).sample is not SAC.sample):
-            a_pi, logp = self.sample(s)
-        actor_loss = self.soft_actor_step(s, a_pi, logp, alpha, mask)  # (E,)
+        # drawn without a graph: soft_actor_step differentiates it by hand
+        a_pi, logp, saved = self.sample(s, for_backward=True)
+        actor_loss = self.soft_actor_step(s, a_pi, logp, saved, alpha, mask)  # (E,)
 
         metrics = {"critic_loss": critic_loss, "actor_loss": actor_loss, "q": q.mean(dim=(1, 2)),
-                   "entropy": -logp.detach().mean(dim=-1)}
+                   "entropy": -logp.mean(dim=-1)}
         if self.cfg.learn_alpha:
             # alpha_loss = -(log_alpha * (logp + target_entropy)).mean(-1); its gradient, by hand:
-            grad = (logp.detach().mean(dim=-1) + self.target_entropy).neg_()
+            grad = (logp.mean(dim=-1) + self.target_entropy).neg_()
             self.alpha_optimizer.step(mask, [grad])
         metrics["alpha"] = self.log_alpha.detach().exp()
         polyak_update(self.critic, self.critic_target, self.cfg.tau, mask)
