@@ -49,7 +49,7 @@ def call(sock, msg):
 
 
 def hello(sock, params=TINY):
-    r = call(sock, {"type": "hello", "version": P.PROTOCOL_VERSION, "params": params})
+    r = call(sock, {"type": "hello", "version": 1, "params": params})
     assert r["type"] == "ready", r
     return r
 
@@ -80,11 +80,11 @@ def test_nan_cannot_be_sent():
 def test_handshake_reset_step_close_round_trip(server):
     with raw_connect(server) as s:
         r = hello(s)
-        assert r["version"] == P.PROTOCOL_VERSION and r["control_dt"] == pytest.approx(2e-5)
+        assert r["version"] == 1 and r["control_dt"] == pytest.approx(2e-5)
         assert r["params"]["cells_per_chord"] == 16 and r["params"]["reynolds"] == 300.0
         st = call(s, {"type": "reset", "state": STATE0, "target": [-0.02, 0.002]})
         assert st["type"] == "state" and st["step"] == 0 and st["state"] == STATE0
-        assert st["force"][0] > 0 and st["force"][1] == pytest.approx(0, abs=1e-12)  # drag of the initial flow
+        assert st["force"][0] > 0 and abs(st["force"][1]) < 1e-4 * st["force"][0]  # drag of the initial flow (float32 fields)
         st = call(s, {"type": "step", "pitch_rate": -200.0})
         assert st["type"] == "state" and st["step"] == 1
         x, y, u, v, beta = st["state"]
@@ -302,7 +302,7 @@ def test_cfd_env_passes_the_gymnasium_checker_and_stops_its_server(cache):
         assert info["beta"] == pytest.approx(-500.0 * 2e-5)
         assert info["force"].shape == (2,) and info["force"][0] > 0
         assert r == pytest.approx(100 * (1 - math.hypot(info["x"] + 0.02, info["y"] - 0.002) / math.hypot(0.02, 0.002)), rel=1e-6)
-        proc = env.physics.plates[0].server.proc
+        proc = env.physics.server.proc
     finally:
         env.close()
     assert proc.wait(timeout=10) is not None
@@ -319,18 +319,22 @@ def test_cfd_env_rejects_inconsistent_config():
         CfdGliderEnv(cfd={"solver": {**TINY, "nx": 30}})
 
 
-def test_make_cfd_physics_shares_one_server(cache):
+def test_make_cfd_physics_carries_all_plates_on_one_connection(cache):
+    from aerorl.cfd.client import CfdBatchPhysics
     from aerorl.envs.cfd import make_cfd_physics
 
-    solver = {**TINY, "gravity": 0.0}
+    solver = {**TINY, "gravity": 0.0, "precision": "float64"}
     phys = make_cfd_physics({"physics_model": "cfd", "task": {}, "cfd": {"solver": solver, "cache_dir": cache}}, 2)
     try:
-        assert phys.plates[0].server is phys.plates[1].server
-        phys.reset(np.array([STATE0, STATE0]))
+        assert isinstance(phys, CfdBatchPhysics) and phys.batched and phys.n == 2
+        assert phys.server_info["version"] == 2 and phys.server_info["plates"] == 2
+        st = phys.reset(np.array([STATE0, STATE0]))
+        assert st.shape == (2, 5)
         st = phys.advance(np.array([100.0, -100.0]))
         assert st[0, 4] == pytest.approx(-st[1, 4])
         assert st[0, 1] != 0 and st[0, 1] == pytest.approx(-st[1, 1], rel=1e-6)  # mirror-symmetric flights
-        proc = phys.plates[0].server.proc
+        assert phys.last_forces.shape == (2, 2) and phys.last_forces[0, 1] == pytest.approx(-phys.last_forces[1, 1], rel=1e-6)
+        proc = phys.server.proc
     finally:
         phys.close()
     assert proc.wait(timeout=10) is not None

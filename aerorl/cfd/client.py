@@ -1,11 +1,18 @@
-"""Client side of the CFD coupling: a *physics* object for :class:`aerorl.envs.glider.GliderEnv`.
+"""Client side of the CFD coupling: *physics* objects for :mod:`aerorl.envs.glider` and :mod:`aerorl.envs.batch`.
 
-``CfdClientPhysics`` speaks the protocol of docs/cfd_protocol.md to a CFD server. By default it
-starts its own server (``python -m aerorl.cfd.server --port 0``) as a subprocess on a free
-loopback port and stops it on ``close()``; with ``host``/``port`` it connects to a running server
-instead (ours, or any other code implementing the protocol). Every wait is bounded: a server
-that dies, hangs or answers nonsense raises :class:`CfdServerError` (or its subclass
-:class:`CfdTimeoutError`) with a message saying what happened, instead of blocking.
+``CfdBatchPhysics`` speaks version 2 of the protocol of docs/cfd_protocol.md: N plates on one
+connection, advanced by the server in one array computation; each control step is one request
+frame carrying all N pitch rates and one reply carrying all N states (no serial round trips).
+``CfdClientPhysics`` is its one-plate case (used by :class:`aerorl.envs.cfd.CfdGliderEnv`).
+
+By default a client starts its own server (``python -m aerorl.cfd.server --port 0``, with the
+running interpreter) as a subprocess on a free loopback port and stops it on ``close()``; with
+``host``/``port`` it connects to a running server instead (ours, or any other code implementing
+the protocol). Every request has a deadline over the whole exchange (connect, send, the whole
+reply frame): a server that dies, hangs, drips bytes or answers nonsense raises
+:class:`CfdServerError` (or its subclass :class:`CfdTimeoutError`) with a message saying what
+happened, instead of blocking. Clients are context managers; ``close()`` says goodbye to the
+server, while garbage collection only drops the socket (no network I/O in ``__del__``).
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import weakref
 
 import numpy as np
 
@@ -31,6 +39,19 @@ class CfdServerError(RuntimeError):
 
 class CfdTimeoutError(CfdServerError, TimeoutError):
     """The CFD server did not answer within the configured timeout."""
+
+
+class CfdDivergedError(CfdServerError):
+    """The flow solution of some plates blew up; ``plates`` lists them (reset them to go on)."""
+
+    def __init__(self, message: str, plates: list[int]):
+        super().__init__(message)
+        self.plates = plates
+
+
+def _terminate(proc) -> None:
+    if proc.poll() is None:
+        proc.terminate()
 
 
 class ServerProcess:
@@ -50,13 +71,12 @@ class ServerProcess:
         env = dict(os.environ)
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env[var] = str(int(threads))
-        root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self._stderr = tempfile.TemporaryFile()
         # a session of its own: a kill or Ctrl-C meant for the trainer's process group leaves the solver
         # answering while the trainer checkpoints; the server exits with its parent (--exit-with-parent)
         self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=self._stderr, stdin=subprocess.DEVNULL, env=env,
                                      start_new_session=True)
+        self._finalizer = weakref.finalize(self, _terminate, self.proc)
         try:
             self.host, self.port = self._wait_listening(float(start_timeout))
         except BaseException:
@@ -132,36 +152,60 @@ class ServerProcess:
             self._stderr = None
 
 
-class CfdClientPhysics:
-    """Physics over a socket: ``reset(state (1, 5))``, ``advance(beta_dot (1,))``, ``close()``.
+
+
+TOKEN_ENV = "AERORL_CFD_TOKEN"
+
+
+class CfdBatchPhysics:
+    """N plates over one socket (protocol version 2): the batched physics interface of
+    :mod:`aerorl.envs.batch`: ``reset(state (n, 5), idx)`` and ``advance(beta_dot (N,), mask)``
+    return the full (N, 5) state; ``last_forces`` (N, 2) holds the fluid forces [N].
 
     Args:
+        plates: N.
         params: CFD parameters sent in the handshake (keys of :class:`aerorl.cfd.solver.CfdParams`).
         host, port: connect to this server; ``host=None`` uses ``server`` or starts a local one.
         server: a shared :class:`ServerProcess` to connect to (acquired, released on close).
-        connect_timeout: seconds for the TCP connection and the handshake (which builds the
-            solver's operators on a new grid).
-        step_timeout: seconds to wait for the answer to one control step.
-        reset_timeout: seconds to wait for a reset (the first reset on a new grid computes and
+        connect_timeout: deadline [s] for the TCP connection and the handshake together (which
+            builds the solver's operators on a new grid).
+        step_timeout: deadline [s] for one control step of all N plates (request and whole reply).
+        reset_timeout: deadline [s] for a reset (the first reset on a new grid computes and
             caches the initial flow: about a minute at the default resolution).
+        token: the server's shared secret (default ``$AERORL_CFD_TOKEN``; none if unset).
         start_timeout, cache_dir, threads, server_cmd: of a server started by this client.
+
+    A plate whose flow diverges raises :class:`CfdDivergedError` naming it after the others'
+    states are taken in; reset it to go on.
     """
 
-    def __init__(self, params: dict | None = None, host: str | None = None, port: int | None = None,
+    batched = True
+    VERSION = 2
+
+    def __init__(self, plates: int = 1, params: dict | None = None, host: str | None = None, port: int | None = None,
                  server: ServerProcess | None = None, start_timeout: float = 60.0, connect_timeout: float = 120.0,
                  step_timeout: float = 60.0, reset_timeout: float = 1800.0, cache_dir: str | None = None,
-                 server_cmd=None, threads: int = 1):
-        for key, v in (("connect_timeout", connect_timeout), ("step_timeout", step_timeout), ("reset_timeout", reset_timeout)):
-            require(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0, "env.cfd." + key, "a positive number of seconds", v)
-        if host is not None:
-            require(isinstance(port, int) and 0 < port < 65536, "env.cfd.port", "a TCP port in 1..65535 when env.cfd.host is set", port)
-        self.params = dict(params or {})
-        self.timeouts = {"connect": float(connect_timeout), "step": float(step_timeout), "reset": float(reset_timeout)}
+                 server_cmd=None, threads: int = 1, token: str | None = None):
         self.sock = None
         self.server = None
-        self.last_forces = None
-        self.state = None
+        require(isinstance(plates, (int, np.integer)) and not isinstance(plates, bool) and plates >= 1, "plates",
+                "a positive number of plates", plates)
+        for key, v in (("connect_timeout", connect_timeout), ("step_timeout", step_timeout), ("reset_timeout", reset_timeout)):
+            require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0, "env.cfd." + key,
+                    "a positive number of seconds", v)
+        if host is not None:
+            require(isinstance(port, int) and not isinstance(port, bool) and 0 < port < 65536, "env.cfd.port",
+                    "a TCP port in 1..65535 when env.cfd.host is set", port)
+        token = os.environ.get(TOKEN_ENV) if token is None else token
+        require(token is None or isinstance(token, str), "env.cfd.token", "a string", token)
+        self.n = int(plates)
+        self.params = dict(params or {})
+        self.token = token or None
+        self.timeouts = {"connect": float(connect_timeout), "step": float(step_timeout), "reset": float(reset_timeout)}
         self.server_info = None
+        self.state = np.full((self.n, 5), np.nan)
+        self.last_forces = np.full((self.n, 2), np.nan)
+        self.status = ["not_reset"] * self.n
         if host is None:
             if server is None:
                 server = ServerProcess(cache_dir, start_timeout, threads, server_cmd)
@@ -176,37 +220,49 @@ class CfdClientPhysics:
         return f"CFD server at {self.host}:{self.port}" + (self.server.describe() if self.server is not None else "")
 
     def _connect(self):
+        deadline = time.monotonic() + self.timeouts["connect"]
         try:
             self.sock = socket.create_connection((self.host, self.port), timeout=self.timeouts["connect"])
             self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         except socket.timeout:
             where = self._where()
             self.close()
-            raise CfdTimeoutError(f"could not connect to the {where} within {self.timeouts['connect']:.0f} s") from None
+            raise CfdTimeoutError(f"could not connect to the {where} within {self.timeouts['connect']:g} s "
+                                  "(env.cfd.connect_timeout)") from None
         except OSError as e:
             where = self._where()
             self.close()
             raise CfdServerError(f"could not connect to the {where}: {e}") from None
+        hello = {"type": "hello", "version": self.VERSION, "params": self.params}
+        if self.VERSION >= 2:
+            hello["plates"] = self.n
+        if self.token:
+            hello["token"] = self.token
         try:
-            self.server_info = self.request({"type": "hello", "version": P.PROTOCOL_VERSION, "params": self.params},
-                                            "connect", expect="ready")
+            self.server_info = self.request(hello, "connect", expect="ready", deadline=deadline)
         except Exception:
             self.close()
             raise
 
-    def request(self, msg: dict, timeout: str, expect: str) -> dict:
-        """Send ``msg`` and wait (at most timeouts[timeout] s) for a reply of type ``expect``."""
+    def request(self, msg: dict, timeout: str, expect: str, deadline: float | None = None) -> dict:
+        """Send ``msg`` and read a reply of type ``expect``, all before timeouts[timeout] s have passed
+        (or before ``deadline``, a time.monotonic() instant)."""
         if self.sock is None:
             raise CfdServerError(f"the connection to the {self._where()} is closed")
         name = msg["type"]
+        limit = self.timeouts[timeout]
+        if deadline is None:
+            deadline = time.monotonic() + limit
         try:
-            self.sock.settimeout(self.timeouts[timeout])
-            P.send_message(self.sock, msg)
-            reply = P.recv_message(self.sock)
-        except socket.timeout:
+            P.send_message(self.sock, msg, deadline)
+            reply = P.recv_message(self.sock, deadline)
+        except TimeoutError as e:
             self._drop()
-            raise CfdTimeoutError(f"the {self._where()} did not answer {name!r} within {self.timeouts[timeout]:.0f} s "
-                                  f"(env.cfd.{timeout}_timeout)") from None
+            got = getattr(e, "received", 0)
+            exp = getattr(e, "expected", None)
+            part = (f"; {got} of {exp} bytes of the reply had arrived" if exp else f"; {got} bytes of the reply had arrived") if got else ""
+            raise CfdTimeoutError(f"the {self._where()} did not answer {name!r} within {limit:g} s (env.cfd.{timeout}_timeout)"
+                                  f"{part}") from None
         except (P.ConnectionClosed, OSError) as e:
             self._drop()
             time.sleep(0.05)  # let a dying server process be reaped, for the message
@@ -215,6 +271,8 @@ class CfdClientPhysics:
             self._drop()
             raise CfdServerError(f"the {self._where()} sent an invalid reply to {name!r}: {e}") from None
         if reply["type"] == "error":
+            if reply.get("code") in P.CLOSING_CODES:
+                self._drop()
             raise CfdServerError(f"the {self._where()} refused {name!r}: [{reply.get('code')}] {reply.get('message')}")
         if reply["type"] != expect:
             self._drop()
@@ -229,47 +287,107 @@ class CfdClientPhysics:
                 pass
             self.sock = None
 
-    def _parse_state(self, reply: dict) -> np.ndarray:
+    def _take(self, reply: dict) -> None:
+        """Take the N states, forces and statuses of a ``states`` reply."""
+        n = self.n
         try:
-            st = P.vector(reply, "state", 5)
-            force = P.vector(reply, "force", 2)
+            status = reply.get("status")
+            states, forces = reply.get("states"), reply.get("forces")
+            if not (isinstance(status, list) and isinstance(states, list) and isinstance(forces, list)
+                    and len(status) == len(states) == len(forces) == n):
+                raise P.ProtocolError("bad_value", f"'status', 'states' and 'forces' must be lists of {n}")
+            for i in range(n):
+                if status[i] not in ("ok", "idle", "diverged", "not_reset"):
+                    raise P.ProtocolError("bad_value", f"unknown status {status[i]!r} of plate {i}")
+                if states[i] is None:
+                    self.state[i] = np.nan
+                    self.last_forces[i] = np.nan
+                else:
+                    self.state[i] = P.vector(reply, f"states[{i}]", 5, value=states[i])
+                    self.last_forces[i] = P.vector(reply, f"forces[{i}]", 2, value=forces[i])
         except P.ProtocolError as e:
-            raise CfdServerError(f"the {self._where()} sent a malformed state: {e}") from None
-        self.last_forces = np.array([force])
-        self.state = np.array([st])
-        return self.state.copy()
+            raise CfdServerError(f"the {self._where()} sent a malformed 'states' reply: {e}") from None
+        self.status = list(status)
 
     # ------------------------------------------------------------------ physics interface
-    def reset(self, state: np.ndarray, target=None, body_params: dict | None = None) -> np.ndarray:
-        s = np.asarray(state, dtype=np.float64).reshape(-1, 5)
-        require(len(s) == 1, "state", "a single plate (the CFD physics has N = 1)", s.shape)
-        msg = {"type": "reset", "state": [float(v) for v in s[0]]}
-        if target is not None:
-            msg["target"] = [float(v) for v in np.asarray(target).reshape(-1)[:2]]
-        if body_params:
-            msg["params"] = dict(body_params)
-        return self._parse_state(self.request(msg, "reset", expect="state"))
+    def _indices(self, idx, what="idx") -> list[int]:
+        if idx is None:
+            return list(range(self.n))
+        out = [int(i) for i in np.atleast_1d(np.asarray(idx)).reshape(-1)]
+        require(len(out) > 0 and len(set(out)) == len(out) and all(0 <= i < self.n for i in out), what,
+                f"distinct plate indices in [0, {self.n - 1}]", idx)
+        return out
 
-    def advance(self, beta_dot) -> np.ndarray:
-        rate = float(np.asarray(beta_dot, dtype=np.float64).reshape(-1)[0])
-        require(math.isfinite(rate), "beta_dot", "a finite pitch rate", rate)
-        return self._parse_state(self.request({"type": "step", "pitch_rate": rate}, "step", expect="state"))
+    def reset(self, state, idx=None, body_params: list | None = None) -> np.ndarray:
+        """Place plates ``idx`` (default all) at ``state`` (len(idx), 5), each in the converged flow
+        of its steady motion; ``body_params``: one dict (density_ratio, thickness_ratio) or None
+        per plate. Returns the full (N, 5) state."""
+        plates = self._indices(idx)
+        s = np.asarray(state, dtype=np.float64).reshape(-1, 5)
+        require(len(s) == len(plates), "state", f"{len(plates)} rows of (x, y, u, v, beta)", s.shape)
+        require(bool(np.isfinite(s).all()), "state", "finite numbers", s)
+        msg = {"type": "reset", "plates": plates, "states": [[float(v) for v in row] for row in s]}
+        if body_params is not None:
+            require(isinstance(body_params, (list, tuple)) and len(body_params) == len(plates), "body_params",
+                    f"a list of {len(plates)} dicts or None", body_params)
+            msg["params"] = [None if b is None else dict(b) for b in body_params]
+        self._take(self.request(msg, "reset", expect="states"))
+        return self.state.copy()
+
+    def advance(self, beta_dot, mask=None) -> np.ndarray:
+        """One control step of the plates in ``mask`` (default all) at pitch rates ``beta_dot`` (N,)."""
+        rate = np.asarray(beta_dot, dtype=np.float64).reshape(-1)
+        require(rate.size == self.n, "beta_dot", f"{self.n} pitch rates", rate.shape)
+        active = np.ones(self.n, bool) if mask is None else np.asarray(mask, dtype=bool).reshape(-1)
+        require(active.size == self.n, "mask", f"{self.n} booleans", active.shape)
+        require(bool(np.isfinite(rate[active]).all()), "beta_dot", "finite pitch rates", rate)
+        msg = {"type": "step", "pitch_rates": [float(r) if a else 0.0 for r, a in zip(rate, active)],
+               "active": [bool(a) for a in active]}
+        self._take(self.request(msg, "step", expect="states"))
+        bad = [int(i) for i in np.flatnonzero(active) if self.status[i] == "diverged"]
+        if bad:
+            raise CfdDivergedError(f"the flow solution of plate(s) {bad} diverged on the {self._where()}; reset them", bad)
+        missing = [int(i) for i in np.flatnonzero(active) if self.status[i] == "not_reset"]
+        if missing:
+            raise CfdServerError(f"plate(s) {missing} were stepped before a reset")
+        return self.state.copy()
 
     def close(self) -> None:
+        """Say goodbye to the server (bounded wait) and stop a server this client started."""
         if self.sock is not None:
             try:
-                self.sock.settimeout(2.0)
-                P.send_message(self.sock, {"type": "close"})
-                P.recv_message(self.sock)
-            except Exception:
+                deadline = time.monotonic() + 2.0
+                P.send_message(self.sock, {"type": "close"}, deadline)
+                P.recv_message(self.sock, deadline)
+            except Exception:  # noqa: BLE001 - closing: a dead server needs no goodbye
                 pass
             self._drop()
         if self.server is not None:
             server, self.server = self.server, None
             server.release()
 
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
     def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass
+        # no network I/O here: only drop the socket (a server this client started stops at collection)
+        sock = getattr(self, "sock", None)
+        if sock is not None:
+            try:
+                sock.close()
+            except OSError:
+                pass
+
+
+class CfdClientPhysics(CfdBatchPhysics):
+    """One plate over a socket: ``reset(state (1, 5))``, ``advance(beta_dot (1,))``, ``close()``.
+
+    The N = 1 case of :class:`CfdBatchPhysics` (same arguments, without ``plates``).
+    """
+
+    def __init__(self, params: dict | None = None, **kwargs):
+        super().__init__(1, params, **kwargs)

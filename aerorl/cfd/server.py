@@ -1,219 +1,481 @@
 """The CFD solver as a socket server: ``python -m aerorl.cfd.server --port 5555``.
 
-Serves one client at a time over TCP with the protocol of docs/cfd_protocol.md. A malformed
-message gets an error reply and the connection goes on; a client that disconnects (even in the
-middle of an episode) only ends its connection, and the server waits for the next one. With
-``--port 0`` the operating system picks a free port; the server always prints one line
+Serves clients over TCP with the protocol of docs/cfd_protocol.md, each connection in its own
+thread with its own session: one plate (protocol version 1) or N plates advanced together on one
+:class:`~aerorl.cfd.solver.PlateSolver` (version 2). A malformed message gets an error reply and
+the connection goes on; a client that disconnects (even in the middle of an episode) only ends
+its connection. With ``--port 0`` the operating system picks a free port; the server always
+prints one line
 
     AERORL_CFD_SERVER LISTENING <host> <port>
 
 on stdout once it accepts connections, which is how a parent process learns the port.
+
+Resources are bounded (docs/cfd_protocol.md, *Limits*): grid and plate counts (``LIMITS`` of
+the solver and ``SERVER_LIMITS`` here), connections (``--max-connections``), the time a
+connection may stay silent (``--idle-timeout``) or take to deliver a started frame
+(``--frame-timeout``), and the operator sets kept with no session using them
+(``OperatorCache.max_idle``, least recently used dropped first).
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
+import hmac
+import ipaddress
 import logging
 import math
 import os
+import select
 import socket
 import sys
 import threading
 import time
 import traceback
+from collections import OrderedDict
 
 import numpy as np
 
 from aerorl.cfd import protocol as P
-from aerorl.cfd.solver import CfdParams, PlateSolver, initial_flow
+from aerorl.cfd.flow_cache import initial_flow
+from aerorl.cfd.solver import LIMITS, CfdParams, Operators, PlateSolver
 from aerorl.errors import ConfigError
 
 log = logging.getLogger("aerorl.cfd.server")
 PARAM_FIELDS = {f.name for f in dataclasses.fields(CfdParams)}
-# parameters that change only the plate's dynamics, not the flow: allowed in "reset"
+# parameters that change only the plate's dynamics, not the flow: allowed in a version-1 "reset"
 BODY_FIELDS = {"density_ratio", "gravity", "thickness_ratio", "span"}
+# per-plate parameters of a version-2 "reset" (the plate's mass); gravity and span are per session
+PLATE_FIELDS = {"density_ratio", "thickness_ratio"}
 SERVER_NAME = "aerorl-ibpm"
+TOKEN_ENV = "AERORL_CFD_TOKEN"
+
+# Limits of this server beyond the solver's LIMITS (refused with bad_value / busy).
+SERVER_LIMITS = {
+    # grid nodes (all levels) x max(plates, 2 x markers): the largest field stack a session or an
+    # operator build allocates (2^27 nodes: 1 GiB per float64 field set)
+    "node_plates": 1 << 27,
+    "connections": 32,  # default of --max-connections
+    "idle_timeout": 3600.0,  # default of --idle-timeout [s]
+    "frame_timeout": 60.0,  # default of --frame-timeout [s]
+    "idle_operator_sets": 4,  # operator sets kept with no session using them
+}
+
+
+class ClientGone(Exception):
+    """The client closed its connection while the server was working for it."""
+
+
+# ------------------------------------------------------------------------------ shared operators
+class _Entry:
+    def __init__(self):
+        self.lock = threading.Lock()  # held while this key's operators are built
+        self.ops: Operators | None = None
+        self.users = 0
+
+
+def build_operators(p: CfdParams) -> Operators:
+    """Operators of ``p``'s grid with the force-system factorisations of its base step built."""
+    ops = Operators(p)
+    n = max(p.substeps, ops.substeps_for_diffusion())
+    ops.factor(n, None)  # prescribed motion (the initial flow)
+    ops.factor(n, p.mass_per_span)  # free flight
+    return ops
 
 
 class OperatorCache:
-    """Solvers with built operators, one per parameter set, shared by the connections."""
+    """Grid operators shared by the sessions, one set per flow-parameter key.
 
-    def __init__(self):
-        self.lock = threading.Lock()
-        self.templates: dict[str, PlateSolver] = {}
+    ``acquire`` builds a missing set holding only that key's lock (clients on other grids go on);
+    ``release`` ends a session's use. Sets in use are kept; of the unused ones at most
+    ``max_idle`` stay, the least recently used dropped first.
+    """
 
-    def solver(self, p: CfdParams) -> PlateSolver:
-        key = p.key({"body": [p.density_ratio, p.gravity, p.thickness_ratio, p.span]})
-        with self.lock:
-            if key not in self.templates:
-                t0 = time.perf_counter()
-                s = PlateSolver(p)
-                s._factor(True)
-                s._factor(False)
-                self.templates[key] = s
-                log.info("built solver %s in %.2f s", key, time.perf_counter() - t0)
-            template = self.templates[key]
-        s = copy.copy(template)
-        s.share_operators(template)
-        s.reset_flow()
-        return s
+    def __init__(self, max_idle: int = SERVER_LIMITS["idle_operator_sets"], build=build_operators):
+        self.max_idle = int(max_idle)
+        self.build = build
+        self._lock = threading.Lock()  # guards the table only; never held while building
+        self._entries: OrderedDict[str, _Entry] = OrderedDict()
+
+    def acquire(self, p: CfdParams) -> tuple[str, Operators]:
+        key = p.key()
+        with self._lock:
+            e = self._entries.get(key)
+            if e is None:
+                e = self._entries[key] = _Entry()
+            e.users += 1
+            self._entries.move_to_end(key)
+        try:
+            with e.lock:
+                if e.ops is None:
+                    t0 = time.perf_counter()
+                    e.ops = self.build(p)
+                    log.info("built operators %s in %.2f s", key, time.perf_counter() - t0)
+        except BaseException:
+            self.release(key)
+            raise
+        return key, e.ops
+
+    def release(self, key: str) -> None:
+        with self._lock:
+            e = self._entries.get(key)
+            if e is not None:
+                e.users -= 1
+                if e.ops is None and e.users <= 0:
+                    del self._entries[key]  # a failed build
+            self._evict()
+
+    def _evict(self) -> None:
+        idle = [k for k, e in self._entries.items() if e.users <= 0]
+        for k in idle[: max(0, len(idle) - self.max_idle)]:
+            del self._entries[k]
+            log.info("dropped unused operators %s", k)
+
+    def keys(self) -> list[str]:
+        with self._lock:
+            return list(self._entries)
+
+    def users(self, key: str) -> int:
+        with self._lock:
+            e = self._entries.get(key)
+            return 0 if e is None else e.users
+
+
+# ------------------------------------------------------------------------------ sessions
+def _params(values, allowed: set, where: str) -> dict:
+    if values is None:
+        return {}
+    if not isinstance(values, dict):
+        raise P.ProtocolError("bad_value", f"field '{where}' must be an object")
+    unknown = sorted(set(values) - allowed)
+    if unknown:
+        raise P.ProtocolError("bad_value", f"unknown parameters {unknown} in '{where}'; allowed: {sorted(allowed)}")
+    return values
+
+
+def _make_params(base: CfdParams | None, values: dict) -> CfdParams:
+    try:
+        return CfdParams(**values) if base is None else dataclasses.replace(base, **values)
+    except (ConfigError, TypeError, ValueError, OverflowError) as e:
+        raise P.ProtocolError("bad_value", str(e)) from None
 
 
 class Session:
-    """The solver state behind one connection."""
+    """The solver state behind one connection: one plate (version 1) or N plates (version 2)."""
 
-    def __init__(self, cache_dir=None, operators: OperatorCache | None = None):
+    def __init__(self, cache_dir=None, operators: OperatorCache | None = None, token: str | None = None, alive=None):
         self.cache_dir = cache_dir
         self.operators = operators or OperatorCache()
+        self.token = token
+        self.alive = alive  # callable: False once the client has gone (long resets stop then)
+        self.version = None  # set by hello
         self.solver: PlateSolver | None = None
         self.params: CfdParams | None = None
-        self.ready = False  # hello done on this connection
-        self.running = False  # an episode is in progress
-        self.steps = 0
+        self.op_key = None
+        self.n = 0
 
-    # ------------------------------------------------------------------ handlers
+    @property
+    def ready(self) -> bool:
+        return self.version is not None
+
+    def close(self) -> None:
+        """End the session: its operators may be dropped."""
+        if self.op_key is not None:
+            self.operators.release(self.op_key)
+            self.op_key = None
+        self.solver = None
+        self.version = None
+
+    # ------------------------------------------------------------------ dispatch
     def handle(self, msg: dict) -> dict:
         kind = msg["type"]
         handler = getattr(self, "on_" + kind, None)
         if handler is None:
-            raise P.ProtocolError("bad_message", f"unknown message type {kind!r}; expected hello, reset, step, ping or close")
+            raise P.ProtocolError("bad_message", f"unknown message type {P._short(kind)}; expected hello, reset, step, ping or close")
         return handler(msg)
 
     def on_ping(self, msg):
-        return {"type": "pong", "version": P.PROTOCOL_VERSION}
+        return {"type": "pong", "version": self.version or 1, "versions": list(P.PROTOCOL_VERSIONS)}
 
+    def on_close(self, msg):
+        return {"type": "bye"}
+
+    # ------------------------------------------------------------------ hello
     def on_hello(self, msg):
+        if self.token is not None:
+            given = msg.get("token")
+            if not isinstance(given, str) or not hmac.compare_digest(given.encode("utf-8", "replace"), self.token.encode()):
+                raise P.ProtocolError("auth", "this server requires a valid 'token' in 'hello'; closing the connection")
         version = msg.get("version")
-        if version != P.PROTOCOL_VERSION:
-            raise P.ProtocolError("version", f"protocol version {version!r} is not supported; this server speaks {P.PROTOCOL_VERSION}")
-        params = msg.get("params", {})
-        if not isinstance(params, dict):
-            raise P.ProtocolError("bad_value", "field 'params' must be an object")
-        unknown = sorted(set(params) - PARAM_FIELDS)
-        if unknown:
-            raise P.ProtocolError("bad_value", f"unknown parameters {unknown}; known: {sorted(PARAM_FIELDS)}")
-        try:
-            p = CfdParams(**params)
-        except (ConfigError, TypeError) as e:
-            raise P.ProtocolError("bad_value", str(e)) from None
-        if self.params is None or p != self.params:
-            self.solver = self.operators.solver(p)
-        self.params = p
-        self.ready = True
-        self.running = False
-        return {"type": "ready", "version": P.PROTOCOL_VERSION, "server": SERVER_NAME, "control_dt": p.control_dt,
-                "params": dataclasses.asdict(p)}
+        if isinstance(version, bool) or not isinstance(version, int):
+            raise P.ProtocolError("bad_value", f"field 'version' must be an integer, got {P._short(version)}")
+        if version not in P.PROTOCOL_VERSIONS:
+            raise P.ProtocolError("version", f"protocol version {version} is not supported; this server speaks {list(P.PROTOCOL_VERSIONS)}")
+        if version == 1:
+            n = P.integer(msg, "plates", 1, 1, default=1)
+        else:
+            n = P.integer(msg, "plates", 1, LIMITS["plates"], default=1)
+        p = _make_params(None, _params(msg.get("params"), PARAM_FIELDS, "params"))
+        nodes = (p.nx + 1) * (p.ny + 1) * p.levels
+        work = nodes * max(n, 2 * p.cells_per_chord)
+        if work > SERVER_LIMITS["node_plates"]:
+            raise P.ProtocolError("bad_value", f"grid nodes x max(plates, 2 cells_per_chord) = {nodes} x "
+                                  f"{max(n, 2 * p.cells_per_chord)} = {work} is above this server's limit of {SERVER_LIMITS['node_plates']}")
+        key, ops = self.operators.acquire(p)  # before releasing the old set: a re-hello on one grid reuses it
+        self.close()
+        self.op_key = key
+        self.solver = PlateSolver(p, n, ops)
+        self.params, self.n, self.version = p, n, version
+        self.running = np.zeros(n, bool)  # reset since hello, not diverged since
+        self.diverged = np.zeros(n, bool)
+        self.steps = np.zeros(n, int)
+        self.state = np.full((n, 5), np.nan)  # last finite state of each plate
+        self.force = np.full((n, 2), np.nan)  # its fluid force [N] (for the span)
+        self.time = np.zeros(n)
+        self.substeps = np.zeros(n, int)
+        reply = {"type": "ready", "version": version, "server": SERVER_NAME, "control_dt": p.control_dt,
+                 "params": dataclasses.asdict(p)}
+        if version >= 2:
+            reply.update(plates=n, limits={**LIMITS, "node_plates": SERVER_LIMITS["node_plates"]})
+        return reply
 
     def _require_ready(self):
         if not self.ready:
             raise P.ProtocolError("not_ready", "send 'hello' first")
 
+    # ------------------------------------------------------------------ reset
     def on_reset(self, msg):
         self._require_ready()
-        state = P.vector(msg, "state", 5)
-        P.vector(msg, "target", 2, required=False)  # informational; the physics does not need it
-        body = msg.get("params", {})
-        if not isinstance(body, dict) or set(body) - BODY_FIELDS:
-            raise P.ProtocolError("bad_value", f"reset 'params' may only set {sorted(BODY_FIELDS)}")
-        if body:
-            try:
-                p = dataclasses.replace(self.params, **body)
-            except (ConfigError, TypeError) as e:
-                raise P.ProtocolError("bad_value", str(e)) from None
-            if p != self.params:
-                self.solver.p = self.params = p
-                self.solver.body_changed()
-        x, y, u, v, beta = state
-        if math.hypot(u, v) > 10 * self.params.speed0:
-            raise P.ProtocolError("bad_value", f"speed {math.hypot(u, v)} is above 10 speed0")
+        if self.version == 1:
+            state = P.vector(msg, "state", 5)
+            P.vector(msg, "target", 2, required=False)  # informational; the physics does not need it
+            body = _params(msg.get("params"), BODY_FIELDS, "params")
+            p = _make_params(self.params, body) if body else self.params
+            self._check_speed(state, 0)
+            if p != self.params:  # gravity and span are the session's; the flow parameters are unchanged
+                self.params = self.solver.p = p
+            self._reset([0], [state], [p.mass_per_span])
+            return self._state_v1()
+        plates = msg.get("plates")
+        if (not isinstance(plates, list) or not plates or len(plates) > self.n
+                or not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < self.n for i in plates)
+                or len(set(plates)) != len(plates)):
+            raise P.ProtocolError("bad_value", f"field 'plates' must be a non-empty list of distinct plate indices in "
+                                  f"[0, {self.n - 1}], got {P._short(plates)}")
+        states = msg.get("states")
+        if not isinstance(states, list) or len(states) != len(plates):
+            raise P.ProtocolError("bad_value", f"field 'states' must be a list of {len(plates)} states (one per plate), got {P._short(states)}")
+        states = [P.vector(msg, f"states[{j}]", 5, value=s) for j, s in enumerate(states)]
+        targets = msg.get("targets")
+        if targets is not None:
+            if not isinstance(targets, list) or len(targets) != len(plates):
+                raise P.ProtocolError("bad_value", f"field 'targets' must be a list of {len(plates)} targets, got {P._short(targets)}")
+            for j, t in enumerate(targets):
+                P.vector(msg, f"targets[{j}]", 2, value=t)
+        body = msg.get("params")
+        if body is not None and (not isinstance(body, list) or len(body) != len(plates)):
+            raise P.ProtocolError("bad_value", f"field 'params' must be a list of {len(plates)} objects (or null), got {P._short(body)}")
+        masses = []
+        for j in range(len(plates)):
+            b = _params(None if body is None else body[j], PLATE_FIELDS, f"params[{j}]")
+            masses.append((_make_params(self.params, b) if b else self.params).mass_per_span)
+            self._check_speed(states[j], j)
+        self._reset(plates, states, masses)
+        return self._states(np.isin(np.arange(self.n), plates))
+
+    def _check_speed(self, state, j):
+        speed = math.hypot(state[2], state[3])
+        if speed > 10 * self.params.speed0:
+            raise P.ProtocolError("bad_value", f"state {j}: speed {speed:g} m/s is above 10 speed0 = {10 * self.params.speed0:g}")
+
+    def _reset(self, plates, states, masses):
         s = self.solver
         t0 = time.perf_counter()
-        flow = initial_flow(s, vel=[u, v], beta=beta, cache=self.cache_dir, log=log.info)
-        s.reset_flow()
-        s.set_flow(flow)  # with the force of the converged initial flow
-        s.set_body([x, y], [u, v], beta)
-        s.t = 0.0
-        log.info("reset in %.2f s", time.perf_counter() - t0)
-        self.running = True
-        self.steps = 0
-        return self._state()
+        flows = {}
+        for i, (x, y, u, v, beta), m in zip(plates, states, masses):
+            key = (u, v, beta)
+            if key not in flows:
+                flows[key] = initial_flow(s, vel=[u, v], beta=beta, cache=self.cache_dir, log_fn=self._progress)
+            s.reset_flow([i])
+            s.set_flow(flows[key], [i])  # with the force of the converged initial flow
+            s.set_body([x, y], [u, v], beta, [i])
+            s.set_mass(m, [i])
+            s.t[i] = 0.0
+        idx = np.asarray(plates)
+        self.running[idx], self.diverged[idx], self.steps[idx], self.substeps[idx] = True, False, 0, 0
+        self._record(idx)
+        log.info("reset of %d plate(s) in %.2f s", len(plates), time.perf_counter() - t0)
 
+    def _progress(self, text):
+        log.info(text)
+        if self.alive is not None and not self.alive():
+            raise ClientGone("the client closed its connection during a reset")
+
+    def _record(self, idx):
+        s = self.solver
+        self.state[idx] = np.column_stack([s.xy[idx], s.vel[idx], s.beta[idx]])
+        self.force[idx] = s.force[idx] * self.params.span
+        self.time[idx] = s.t[idx]
+
+    # ------------------------------------------------------------------ step
     def on_step(self, msg):
         self._require_ready()
-        if not self.running:
-            raise P.ProtocolError("not_ready", "send 'reset' before 'step' (or after a diverged step)")
-        rate = P.number(msg, "pitch_rate")
-        s = self.solver
-        s.advance(rate, free=True)
-        self.steps += 1
-        if not (np.all(np.isfinite(s.vel)) and np.all(np.isfinite(s.xy)) and np.all(np.isfinite(s.force))
-                and np.hypot(*s.vel) < 100 * self.params.speed0):
-            self.running = False
-            raise P.ProtocolError("diverged", f"the flow solution diverged at step {self.steps}; send 'reset'")
-        return self._state()
+        if self.version == 1:
+            if not self.running[0]:
+                raise P.ProtocolError("not_ready", "send 'reset' before 'step' (or after a diverged step)")
+            rates = np.array([P.number(msg, "pitch_rate")])
+            go = np.ones(1, bool)
+        else:
+            rates = np.array(P.vector(msg, "pitch_rates", self.n))
+            active = msg.get("active")
+            if active is None:
+                active = [True] * self.n
+            if not isinstance(active, list) or len(active) != self.n or not all(isinstance(a, bool) for a in active):
+                raise P.ProtocolError("bad_value", f"field 'active' must be a list of {self.n} booleans, got {P._short(active)}")
+            go = np.array(active, bool) & self.running
+        if go.any():
+            try:
+                with np.errstate(all="ignore"):
+                    self.solver.advance(np.where(go, rates, 0.0), free=True, active=go)
+            except Exception:
+                self.running[go] = False  # their states are not trusted any more: reset them
+                self.diverged[go] = True
+                raise
+            ok = go & self.solver.finite()
+            bad = go & ~ok
+            self.running[bad], self.diverged[bad] = False, True
+            self.steps[ok] += 1
+            self.substeps[:] = np.where(go, self.solver.last_substeps, 0)
+            self._record(np.flatnonzero(ok))
+        else:
+            self.substeps[:] = 0
+        if self.version == 1:
+            if self.diverged[0]:
+                raise P.ProtocolError("diverged", f"the flow solution diverged at step {self.steps[0] + 1}; send 'reset'")
+            return self._state_v1()
+        return self._states(go)
 
-    def on_close(self, msg):
-        self.running = False
-        return {"type": "bye"}
+    # ------------------------------------------------------------------ replies
+    def _state_v1(self):
+        return {"type": "state", "step": int(self.steps[0]), "time": float(self.time[0]),
+                "state": [float(v) for v in self.state[0]], "force": [float(v) for v in self.force[0]],
+                "substeps": int(self.substeps[0])}
 
-    def _state(self):
-        s = self.solver
-        return {"type": "state", "step": self.steps, "time": s.t,
-                "state": [float(s.xy[0]), float(s.xy[1]), float(s.vel[0]), float(s.vel[1]), float(s.beta)],
-                "force": [float(f) * self.params.span for f in s.force]}
+    def _states(self, done: np.ndarray):
+        status, states, forces = [], [], []
+        for i in range(self.n):
+            if self.diverged[i]:
+                status.append("diverged")
+            elif not self.running[i]:
+                status.append("not_reset")
+            else:
+                status.append("ok" if done[i] else "idle")
+            fresh = self.running[i] or self.diverged[i]
+            states.append([float(v) for v in self.state[i]] if fresh and np.isfinite(self.state[i]).all() else None)
+            forces.append([float(v) for v in self.force[i]] if fresh and np.isfinite(self.force[i]).all() else None)
+        return {"type": "states", "status": status, "step": [int(k) for k in self.steps], "time": [float(t) for t in self.time],
+                "states": states, "forces": forces, "substeps": [int(k) for k in self.substeps]}
 
 
-def serve_connection(conn: socket.socket, session: Session, idle_timeout: float | None) -> None:
-    """Answer messages until the client closes, sends 'close', or breaks the framing."""
-    conn.settimeout(idle_timeout)
-    session.ready = False
-    session.running = False
+# ------------------------------------------------------------------------------ connections
+def _peer_gone(conn: socket.socket) -> bool:
+    """True if the peer has closed (a readable socket with nothing to read); pending requests are kept."""
+    try:
+        r, _, _ = select.select([conn], [], [], 0)
+        return bool(r) and conn.recv(1, socket.MSG_PEEK) == b""
+    except (OSError, ValueError):
+        return True
+
+
+def serve_connection(conn: socket.socket, session: Session, idle_timeout: float | None,
+                     frame_timeout: float = SERVER_LIMITS["frame_timeout"]) -> None:
+    """Answer messages until the client closes, sends 'close', breaks the framing, stays silent
+    longer than ``idle_timeout`` or takes longer than ``frame_timeout`` to deliver a started frame."""
+    session.alive = lambda: not _peer_gone(conn)
     while True:
+        r, _, _ = select.select([conn], [], [], idle_timeout)
+        if not r:
+            log.info("closing a connection idle for %.0f s", idle_timeout)
+            return
         try:
-            msg = P.recv_message(conn)
+            msg = P.recv_message(conn, time.monotonic() + frame_timeout)
+        except P.Deadline as e:
+            log.info("closing a connection whose frame did not arrive within %.0f s (%d bytes came)", frame_timeout, e.received)
+            return
         except P.ProtocolError as e:
-            P.send_message(conn, P.error(e.code, str(e)))
+            P.send_message(conn, P.error(e.code, str(e)), time.monotonic() + frame_timeout)
             continue
         except P.FramingError as e:
-            P.send_message(conn, P.error("too_large", str(e) + "; closing the connection"))
+            P.send_message(conn, P.error("too_large", str(e) + "; closing the connection"), time.monotonic() + frame_timeout)
             return
         try:
             reply = session.handle(msg)
         except P.ProtocolError as e:
             reply = P.error(e.code, str(e))
+        except ClientGone:
+            raise
         except Exception as e:  # a bug must not kill the server
             log.error("internal error: %s", traceback.format_exc())
-            session.running = False
-            reply = P.error("internal", f"{type(e).__name__}: {e}")
-        P.send_message(conn, reply)
-        if msg["type"] == "close":
+            reply = P.error("internal", f"{type(e).__name__}: {P._short(str(e), 300)}")
+        try:
+            data = P.encode(reply)
+        except ValueError as e:  # a reply that cannot be JSON (a non-finite value)
+            log.error("unencodable reply %s: %s", reply.get("type"), e)
+            data = P.encode(P.error("internal", f"the reply could not be encoded: {e}"))
+        conn.settimeout(frame_timeout)
+        conn.sendall(data)
+        if msg["type"] == "close" or (reply["type"] == "error" and reply["code"] in P.CLOSING_CODES):
             return
 
 
-def _client_thread(conn, addr, session, idle_timeout, done: threading.Event | None):
+def _client_thread(conn, addr, session, idle_timeout, frame_timeout, done):
     log.info("client %s:%d connected", *addr[:2])
     with conn:
         try:
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            serve_connection(conn, session, idle_timeout)
-        except (P.ConnectionClosed, OSError) as e:
+            serve_connection(conn, session, idle_timeout, frame_timeout)
+        except (P.ConnectionClosed, P.Deadline, ClientGone, OSError) as e:
             log.info("client %s:%d gone: %s", addr[0], addr[1], e)
+        finally:
+            session.close()
     log.info("client %s:%d done", *addr[:2])
-    if done is not None:
-        done.set()
+    done()
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def serve(host: str = "127.0.0.1", port: int = 0, once: bool = False, cache_dir=None,
-          idle_timeout: float | None = 3600.0, exit_with_parent: bool = False) -> None:
-    """Listen on host:port and serve each client in its own thread (each with its own solver state).
+          idle_timeout: float | None = SERVER_LIMITS["idle_timeout"], exit_with_parent: bool = False,
+          max_connections: int = SERVER_LIMITS["connections"], frame_timeout: float = SERVER_LIMITS["frame_timeout"],
+          token: str | None = None) -> None:
+    """Listen on host:port and serve each client in its own thread (each with its own session).
 
     ``once``: serve a single client, then return. ``exit_with_parent``: return when the process
-    that started this one dies (so a killed trainer leaves no server behind).
+    that started this one dies (so a killed trainer leaves no server behind). At most
+    ``max_connections`` clients at a time; one more is answered ``busy`` and closed. ``token``:
+    the shared secret every ``hello`` must carry (None: none required).
     """
+    if not is_loopback(host):
+        print(f"WARNING: the CFD server listens on {host}, not on loopback: any host that reaches it can use it"
+              + ("" if token else " (no --token is set)") + "; the stream is plaintext: tunnel it (e.g. ssh -L) across networks",
+              file=sys.stderr, flush=True)
     operators = OperatorCache()
     parent = os.getppid()
+    count_lock = threading.Lock()
+    open_count = [0]
+
+    def done():
+        with count_lock:
+            open_count[0] -= 1
+
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as srv:
         srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         srv.bind((host, port))
@@ -230,23 +492,62 @@ def serve(host: str = "127.0.0.1", port: int = 0, once: bool = False, cache_dir=
                     log.info("parent process %d is gone; exiting", parent)
                     return
                 continue
+            with count_lock:
+                full = open_count[0] >= max_connections
+                if not full:
+                    open_count[0] += 1
+            if full:
+                log.warning("refusing %s:%d: %d connections open (the limit)", addr[0], addr[1], max_connections)
+                try:
+                    conn.settimeout(1.0)
+                    P.send_message(conn, P.error("busy", f"the server has {max_connections} connections open (its limit); "
+                                                 "try again later"))
+                except OSError:
+                    pass
+                conn.close()
+                continue
             conn.settimeout(None)
-            done = threading.Event() if once else None
-            th = threading.Thread(target=_client_thread, args=(conn, addr, Session(cache_dir, operators), idle_timeout, done),
-                                  daemon=True)
+            finished = threading.Event()
+
+            def release(finished=finished):
+                done()
+                finished.set()
+
+            session = Session(cache_dir, operators, token)
+            th = threading.Thread(target=_client_thread, args=(conn, addr, session, idle_timeout, frame_timeout, release), daemon=True)
             th.start()
             if once:
                 th.join()
                 return
 
 
+def _positive(text: str) -> float:
+    v = float(text)
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive number")
+    return v
+
+
+def _count(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer")
+    return v
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m aerorl.cfd.server", description=__doc__.split("\n")[0])
-    ap.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    ap.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; others are warned about)")
     ap.add_argument("--port", type=int, default=5555, help="TCP port; 0 picks a free one (default 5555)")
     ap.add_argument("--once", action="store_true", help="exit after the first client disconnects")
     ap.add_argument("--cache-dir", default=None, help="initial-flow cache (default $AERORL_CFD_CACHE or ~/.cache/aerorl/cfd)")
-    ap.add_argument("--idle-timeout", type=float, default=3600.0, help="drop a client silent for this long [s]")
+    ap.add_argument("--idle-timeout", type=_positive, default=SERVER_LIMITS["idle_timeout"],
+                    help="close a connection silent for this long [s] (default %(default)s)")
+    ap.add_argument("--frame-timeout", type=_positive, default=SERVER_LIMITS["frame_timeout"],
+                    help="close a connection whose started frame is not complete after this long [s] (default %(default)s)")
+    ap.add_argument("--max-connections", type=_count, default=SERVER_LIMITS["connections"],
+                    help="clients served at a time; one more is answered 'busy' (default %(default)s)")
+    ap.add_argument("--token", default=None, help=f"shared secret required in 'hello' (default ${TOKEN_ENV}; none if unset)")
     ap.add_argument("--exit-with-parent", action="store_true", help="exit when the parent process dies")
     ap.add_argument("--threads", type=int, default=1, help="threads for numpy/scipy (default 1)")
     ap.add_argument("--log-level", default="INFO")
@@ -254,8 +555,9 @@ def main(argv=None) -> None:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, str(a.threads))
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr, format="%(asctime)s cfd-server %(levelname)s %(message)s")
+    token = a.token if a.token is not None else (os.environ.get(TOKEN_ENV) or None)
     try:
-        serve(a.host, a.port, a.once, a.cache_dir, a.idle_timeout, a.exit_with_parent)
+        serve(a.host, a.port, a.once, a.cache_dir, a.idle_timeout, a.exit_with_parent, a.max_connections, a.frame_timeout, token)
     except KeyboardInterrupt:
         pass
 

@@ -3,15 +3,18 @@
 ``CfdGliderEnv`` is :class:`~aerorl.envs.glider.GliderEnv` whose physics is a
 :class:`~aerorl.cfd.client.CfdClientPhysics`: each control step is a round trip to a CFD server
 speaking the protocol of docs/cfd_protocol.md. By default the environment starts its own server
-(a subprocess on a free loopback port) and stops it on ``close()``; ``cfd={"host": ..., "port":
-...}`` connects to a running server instead (ours, or another code implementing the protocol).
+(a subprocess on a free loopback port) and stops it on ``close()`` (or at the end of a ``with``
+block); ``cfd={"host": ..., "port": ...}`` connects to a running server instead (ours, or
+another code implementing the protocol). ``make_cfd_physics`` gives the trainer N plates on one
+connection (:class:`~aerorl.cfd.client.CfdBatchPhysics`): one request and one reply per tick.
 
 The ``cfd`` mapping (also ``env.cfd`` in the Hydra config):
 
     solver:           CfdParams fields (grid, Reynolds number, density ratio, ...); chord and
                       speed0 default to the task's and must agree with it
     host, port:       a running server; host null starts one
-    start_timeout, connect_timeout, step_timeout, reset_timeout:  seconds (see CfdClientPhysics)
+    start_timeout, connect_timeout, step_timeout, reset_timeout:  seconds (see CfdBatchPhysics)
+    token:            the server's shared secret (default $AERORL_CFD_TOKEN)
     cache_dir:        initial-flow cache of a started server (default ~/.cache/aerorl/cfd)
     threads:          numpy/BLAS threads of a started server
 """
@@ -20,14 +23,15 @@ from __future__ import annotations
 
 import dataclasses
 
-from aerorl.cfd.client import CfdClientPhysics, ServerProcess
+from aerorl.cfd.client import CfdBatchPhysics, CfdClientPhysics
 from aerorl.cfd.solver import CfdParams
 from aerorl.envs import _plain
 from aerorl.envs.glider import GliderEnv
 from aerorl.envs.task import TaskConfig
 from aerorl.errors import require
 
-CFD_KEYS = ("solver", "host", "port", "start_timeout", "connect_timeout", "step_timeout", "reset_timeout", "cache_dir", "threads")
+CFD_KEYS = ("solver", "host", "port", "start_timeout", "connect_timeout", "step_timeout", "reset_timeout", "cache_dir", "threads",
+            "token")
 _SOLVER_FIELDS = {f.name for f in dataclasses.fields(CfdParams)}
 
 
@@ -47,30 +51,15 @@ def _client_kwargs(cfd: dict, task: TaskConfig) -> tuple[dict, dict]:
     return solver, cfd
 
 
-def make_cfd_physics(env_cfg, n: int):
-    """``n`` CFD plates (one solver state each) as one N-plate physics object (``PlateList``).
+def make_cfd_physics(env_cfg, n: int) -> CfdBatchPhysics:
+    """``n`` CFD plates on one connection to one server (protocol version 2): the server advances
+    them in one array computation, and each tick is one request and one reply.
 
-    All plates share one server: the one at ``env.cfd.host:port``, or one started here.
+    The server is the one at ``env.cfd.host:port``, or one started here (stopped on ``close()``).
     """
-    from aerorl.envs.batch import PlateList
-
     task = TaskConfig(**_plain(env_cfg.get("task")))
     solver, conn = _client_kwargs(_plain(env_cfg.get("cfd")), task)
-    server = None
-    if conn.get("host") is None:
-        server = ServerProcess(conn.get("cache_dir"), conn.get("start_timeout", 60.0), conn.get("threads", 1))
-    conn = {k: v for k, v in conn.items() if k not in ("start_timeout", "threads", "cache_dir") and v is not None}
-    plates = []
-    try:
-        for _ in range(int(n)):
-            plates.append(CfdClientPhysics(solver, server=server, **conn))
-    except BaseException:
-        for p in plates:
-            p.close()
-        if server is not None and server.users <= 0:
-            server.stop()
-        raise
-    return PlateList(plates)
+    return CfdBatchPhysics(int(n), solver, **{k: v for k, v in conn.items() if v is not None})
 
 
 class CfdGliderEnv(GliderEnv):
