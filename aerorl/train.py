@@ -1,6 +1,8 @@
-"""Train an agent: ``python -m aerorl.train [agent=sac|td3|ddpg] [env=...] [+experiment=...] [key=value ...]``.
+"""Train an agent: ``aerorl-train`` or ``python -m aerorl.train [agent=sac|td3|ddpg] [env=...] [+experiment=...] [key=value ...]``.
 
-Hydra composes the configuration from ``conf/`` (see docs/configuration.md). Each run writes its
+Hydra composes the configuration from ``conf/`` (see docs/configuration.md): the package's
+``aerorl/conf`` in an installed wheel (the build maps the repository's ``conf/`` there), else the
+repository's ``conf/`` beside the package (a clone, or an editable install). Each run writes its
 outputs into Hydra's run directory; rerunning the same command with ``hydra.run.dir=<that dir>``
 (or a multirun with the same ``hydra.sweep.dir``) resumes killed runs from their last checkpoint
 and skips finished ones.
@@ -16,7 +18,18 @@ from omegaconf import DictConfig
 
 from aerorl.errors import ConfigError, FileFormatError
 
-CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+
+
+def config_dir() -> str:
+    """The folder of the Hydra configuration: ``aerorl/conf`` (installed wheel), else the clone's ``conf/``."""
+    here = Path(__file__).resolve().parent
+    for d in (here / "conf", here.parent / "conf"):
+        if (d / "config.yaml").is_file():
+            return str(d)
+    return str(here / "conf")  # Hydra then names the folder it could not find
+
+
+CONF_DIR = config_dir()
 
 
 def summary(results: list[dict]) -> str:
@@ -30,7 +43,7 @@ def summary(results: list[dict]) -> str:
 
 
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
-def main(cfg: DictConfig) -> float:
+def train(cfg: DictConfig) -> float:
     from hydra.core.hydra_config import HydraConfig
 
     from aerorl.trainer import Trainer
@@ -47,6 +60,11 @@ def main(cfg: DictConfig) -> float:
     print(summary(results))
     print(f"outputs in {run_dir}")
     return float(sum(r["won"] for r in results))
+
+
+def main() -> float:
+    """The command line (``aerorl-train``, ``python -m aerorl.train``): Hydra's, arguments in ``sys.argv``."""
+    return train()
 
 
 if __name__ == "__main__":
