@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from aerorl.cfd.grid import NestedGrid
-from aerorl.cfd.solver import CfdParams, PlateSolver, initial_flow
+from aerorl.cfd.flow_cache import initial_flow
+from aerorl.cfd.solver import CfdParams, PlateSolver
 from aerorl.errors import ConfigError
 from aerorl.quasi_steady import PlateParams, QuasiSteadyPhysics
 
@@ -52,55 +53,79 @@ def test_nested_grids_give_the_free_space_velocity_of_a_vortex():
         assert u[i0, j] == pytest.approx(exact, rel=0.02)
 
 
-def test_added_mass_of_a_plate_accelerated_normal_to_itself():
-    """Validation 3: early-time force of a plate accelerated from rest ~ (pi/4) rho c^2 a, within 10%."""
-    p = CfdParams(**C32)
-    s = PlateSolver(p)
+def impulsive_response(cpc: int, **kw) -> tuple[float, float]:
+    """First-step ratios to potential flow of a plate started from rest (finest level ~4c x 2.6c):
+    the force of a normal acceleration over (pi/4) rho c^2 a, and the moment of an angular
+    acceleration over (pi/128) rho c^4 dOmega/dt. With explicit diffusion the first step's
+    vorticity comes from the no-slip solve alone, so both are the inviscid impulsive response."""
+    p = CfdParams(cells_per_chord=cpc, nx=4 * cpc, ny=int(round(2.6 * cpc / 4)) * 4, precision="float64", **kw)
+    s = PlateSolver(p, plates=2)
     s.set_body([0, 0], [0, 0], 0.0)
-    acc = 1e4
+    acc, ang = 1e4, 1e6
+    s.substep(np.array([0.0, ang * p.dt]), [[0.0, acc * p.dt], [0.0, 0.0]])  # the grid frame accelerates with the plate
     ma = math.pi / 4 * p.fluid_density * p.chord ** 2 * acc
-    ratios = []
-    for _ in range(5):
-        s.substep(0.0, [0.0, acc * (s.t + s.dt)])  # the grid frame accelerates with the plate
-        ratios.append(-s.force[1] / ma)
-    assert ratios[0] == pytest.approx(1.0, abs=0.1)
-    assert abs(s.force[0]) < 1e-6 * ma  # no force along the chord
-    assert ratios[-1] > ratios[0]  # the viscous part grows with time
+    inertia = math.pi / 128 * p.fluid_density * p.chord ** 4 * ang
+    assert abs(s.force[0, 0]) < 1e-9 * ma  # no force along the chord
+    assert np.hypot(*s.force[1]) < 1e-3 * inertia / p.chord  # a pitching symmetric plate feels ~no net force
+    return -s.force[0, 1] / ma, -s.moment[1] / inertia
 
 
-def test_added_moment_of_inertia_of_a_pitching_plate():
-    """The rotating frame: angular acceleration from rest gives the moment -(pi/128) rho c^4 dOmega/dt."""
-    p = CfdParams(**C32)
-    s = PlateSolver(p)
-    s.set_body([0, 0], [0, 0], 0.0)
-    acc = 1e6
-    s.substep(acc * s.dt, [0.0, 0.0])
-    inertia = math.pi / 128 * p.fluid_density * p.chord ** 4
-    assert -s.moment / (inertia * acc) == pytest.approx(1.0, abs=0.1)
-    assert np.hypot(*s.force) < 1e-3 * inertia * acc / p.chord  # a pitching symmetric plate feels no net force
+def extrapolate(h, q):
+    """Observed order and h -> 0 value of a quantity q on three grids h[0] > h[1] > h[2]."""
+    e1, e2 = q[0] - q[1], q[1] - q[2]
+    r = h[0] / h[1]
+    assert r == pytest.approx(h[1] / h[2])
+    order = math.log(e1 / e2) / math.log(r)
+    return order, q[2] - e2 / (r ** order - 1)
+
+
+def test_added_mass_and_inertia_converge_to_potential_flow():
+    """Verification (docs/cfd.md, study 3). The regularised delta smears the plate's edges over a few
+    h, so the discrete plate responds like a potential-flow plate of an effective length L(h):
+    added mass (pi/4) rho L^2, added moment of inertia (pi/128) rho L^4. On c/16, c/24, c/36 both
+    give an L(h) that is longer than c, converges at about first order, and extrapolates to the
+    chord within 1% (measured: 0.9996 c and 0.997 c)."""
+    cpcs = (16, 24, 36)
+    rm, ri = zip(*(impulsive_response(n) for n in cpcs))
+    for q in (np.sqrt(rm), np.array(ri) ** 0.25):
+        assert q[0] > q[1] > q[2] > 1.0
+        order, q0 = extrapolate([1 / n for n in cpcs], q)
+        assert 0.6 < order < 1.5
+        assert q0 == pytest.approx(1.0, abs=0.01)
 
 
 def test_no_slip_is_enforced_in_the_moving_rotating_frame():
-    p = CfdParams(**C24)
+    p = CfdParams(precision="float64", **C24)
     s = PlateSolver(p)
     s.set_body([0, 0], [-10.0, 0.0], 0.0)
     for _ in range(20):
         s.substep(300.0, None)
-    assert s.slip() < 1e-9
+    assert s.slip()[0] < 1e-9
 
 
-def test_zero_incidence_drag_and_no_lift():
-    """alpha = 0: no lift by symmetry; friction drag between Blasius (0.153) and 1.5x it on a coarse grid."""
-    p = CfdParams(**C24)
+def zero_incidence_drag(cpc: int) -> tuple[float, float]:
+    """(mean cD over 2..4 c/U0, largest |cL|) of a plate started impulsively at U0 along its chord."""
+    p = CfdParams(cells_per_chord=cpc, nx=4 * cpc, ny=int(round(2.6 * cpc / 4)) * 4, precision="float64")
     s = PlateSolver(p)
     s.set_body([0, 0], [-10.0, 0.0], 0.0)
-    n = int(4 * p.chord / p.speed0 / s.dt)
-    cd = []
-    for _ in range(n):
-        s.substep(0.0, [-10.0, 0.0])
-        cd.append(s.coefficients()[1])
-    assert abs(s.coefficients()[0]) < 1e-10
-    assert 0.153 < np.mean(cd[n // 2:]) < 0.153 * 1.5
+    n = int(4 * p.chord / p.speed0 / p.dt)
+    cl, cd = np.empty(n), np.empty(n)
+    for i in range(n):
+        s.advance(0.0, free=False)
+        (cl[i],), (cd[i],) = s.coefficients()
+    return float(cd[n // 2:].mean()), float(np.abs(cl).max())
+
+
+def test_zero_incidence_drag_converges_above_blasius_and_there_is_no_lift():
+    """alpha = 0: no lift by symmetry (float64: to round-off). The drag is skin friction, whose
+    regularised-boundary error is the largest of all forces: it falls monotonically with h on
+    c/16, c/24, c/36 (measured 0.267, 0.234, 0.219), and its h -> 0 extrapolation lies between
+    Blasius (0.153 at Re = 300) and 1.5x it (measured 0.207, over this short 2..4 c/U0 window)."""
+    cd, cl = zip(*(zero_incidence_drag(n) for n in (16, 24, 36)))
+    assert max(cl) < 1e-10
+    assert cd[0] > cd[1] > cd[2] > 0.153
+    _, cd0 = extrapolate([1 / 16, 1 / 24, 1 / 36], cd)
+    assert 0.153 < cd0 < 1.5 * 0.153
 
 
 @pytest.mark.parametrize("alpha", [40])
@@ -109,11 +134,11 @@ def test_fixed_plate_mean_forces_against_the_paper_fit(alpha):
     p = CfdParams(plate_angle_deg=-alpha, **C32)
     s = PlateSolver(p)
     s.set_body([0, 0], [-10.0, 0.0], math.radians(-alpha))
-    n = int(20 * p.chord / p.speed0 / s.dt)
+    n = int(20 * p.chord / p.speed0 / p.dt)
     cl, cd = np.empty(n), np.empty(n)
     for i in range(n):
-        s.substep(0.0, [-10.0, 0.0])
-        cl[i], cd[i] = s.coefficients()
+        s.substep(0.0, [[-10.0, 0.0]])
+        (cl[i],), (cd[i],) = s.coefficients()
     fl, fd = fit(alpha)
     assert cl[n // 2:].mean() == pytest.approx(fl, rel=0.12)
     assert cd[n // 2:].mean() == pytest.approx(fd, rel=0.12)
@@ -131,10 +156,10 @@ def test_heavy_plate_falls_freely_whatever_its_pitch_rate():
     s.set_body([0, 0], v0, 0.3)
     for _ in range(10):
         s.advance(400.0)
-    t = s.t
-    assert s.vel == pytest.approx([v0[0], v0[1] - p.gravity * t], rel=1e-3)
-    assert s.xy == pytest.approx([v0[0] * t, v0[1] * t - 0.5 * p.gravity * t * t], rel=1e-3)
-    assert s.beta == pytest.approx(0.3 + 400.0 * t)
+    t = s.t[0]
+    assert s.vel[0] == pytest.approx([v0[0], v0[1] - p.gravity * t], rel=1e-3)
+    assert s.xy[0] == pytest.approx([v0[0] * t, v0[1] * t - 0.5 * p.gravity * t * t], rel=1e-3)
+    assert s.beta[0] == pytest.approx(0.3 + 400.0 * t)
 
 
 @pytest.mark.parametrize("ratio", [30.0, 5.0])
@@ -155,11 +180,11 @@ def test_free_flight_is_stable_below_the_added_mass(ratio, tmp_path):
     for _ in range(150):
         s.advance(0.0)
         lo = q.advance(np.array([0.0]))[0]
-    assert np.all(np.isfinite(s.vel)) and np.all(np.isfinite(s.xy))
-    assert -10.0 < s.vel[0] < 0.0 and abs(s.vel[1]) < 0.5
-    lost_cfd, lost_lo = 10.0 + s.vel[0], 10.0 + lo[2]
+    assert s.finite()[0]
+    assert -10.0 < s.vel[0, 0] < 0.0 and abs(s.vel[0, 1]) < 0.5
+    lost_cfd, lost_lo = 10.0 + s.vel[0, 0], 10.0 + lo[2]
     assert 0.7 * lost_lo < lost_cfd < 1.6 * lost_lo
-    assert s.slip() < 1e-9
+    assert s.slip()[0] < 1e-5  # float32 fields
 
 
 def test_initial_flow_is_cached_on_disk(tmp_path):
@@ -193,9 +218,92 @@ def test_time_step_adapts_to_the_courant_number():
         subs = []
         for _ in range(50):
             s.advance(0.0, free=False)
-            subs.append(s.last_substeps)
-        runs[name] = (s.coefficients(), subs)
+            subs.append(int(s.last_substeps[0]))
+        runs[name] = (tuple(c[0] for c in s.coefficients()), subs)
     (cl_a, cd_a), subs_a = runs["adaptive"]
     (cl_f, cd_f), _ = runs["fixed"]
     assert max(subs_a) > 2 and min(subs_a) >= 2
     assert cl_a == pytest.approx(cl_f, rel=0.03) and cd_a == pytest.approx(cd_f, rel=0.03)
+
+
+# ------------------------------------------------------------------------------ many plates
+C16 = {"cells_per_chord": 16, "nx": 64, "ny": 44, "precision": "float64", "substeps": 1, "max_cfl": 0.36}
+
+
+def test_a_batch_advances_each_plate_exactly_as_alone(tmp_path):
+    """Four plates in one solver, each with its own pitch-rate sequence (so its own CFL choice of
+    substeps), one that stops stepping (terminated) and one reset mid-batch, against the same
+    plates each alone: identical to 1e-12 (float64) over 150 control steps."""
+    p = CfdParams(warmup_convective=0.5, **C16)
+    rng = np.random.default_rng(0)
+    rates = np.stack([np.zeros(150), 500 * np.sin(0.2 * np.arange(150)), rng.uniform(-500, 500, 150),
+                      np.full(150, -300.0)], axis=1)
+    stop_at, reset_at = 60, 80
+    batch = PlateSolver(p, plates=4)
+    flow = initial_flow(batch, cache=tmp_path)
+    batch.set_flow(flow)
+    batch.set_body([0, 0], [-10.0, 0.0], 0.0)
+    mixed = 0
+    for k in range(150):
+        active = np.ones(4, bool)
+        active[2] = k < stop_at
+        if k == reset_at:
+            batch.set_flow(flow, [3])
+            batch.set_body([0, 0], [-10.0, 0.0], 0.0, [3])
+            batch.t[3] = 0.0
+        batch.advance(rates[k], active=active)
+        mixed += len(set(batch.last_substeps[active])) > 1
+    assert mixed > 0  # some control steps advanced plates with different numbers of substeps
+    for i in range(4):
+        alone = PlateSolver(p, plates=1, operators=batch.ops)
+        alone.set_flow(flow)
+        alone.set_body([0, 0], [-10.0, 0.0], 0.0)
+        for k in range(stop_at if i == 2 else 150):
+            if i == 3 and k == reset_at:
+                alone.set_flow(flow)
+                alone.set_body([0, 0], [-10.0, 0.0], 0.0)
+                alone.t[0] = 0.0
+            alone.advance(rates[k, i : i + 1])
+        for name in ("xy", "vel", "beta", "force", "t"):
+            a, b = getattr(batch, name)[i], getattr(alone, name)[0]
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max(), err_msg=f"plate {i}: {name}")
+        np.testing.assert_allclose(batch.omega[0][i], alone.omega[0][0], rtol=0, atol=1e-12 * np.abs(alone.omega[0]).max())
+
+
+def test_a_plate_that_diverges_leaves_the_others_untouched():
+    """A pitch rate of 1e5 rad/s blows one plate's flow up; the batch flags it (finite() False) and
+    steps the others exactly as alone."""
+    p = CfdParams(**C16)
+    batch = PlateSolver(p, plates=3)
+    batch.set_body([0, 0], [-10.0, 0.0], 0.0)
+    alone = PlateSolver(p, plates=1, operators=batch.ops)
+    alone.set_body([0, 0], [-10.0, 0.0], 0.0)
+    ok = np.ones(3, bool)
+    with np.errstate(all="ignore"):
+        for k in range(40):
+            batch.advance(np.array([200.0, 1e5, 200.0]), active=ok)
+            ok &= batch.finite()
+            alone.advance(np.array([200.0]))
+    assert list(ok) == [True, False, True]
+    for i in (0, 2):
+        np.testing.assert_allclose(batch.xy[i], alone.xy[0], rtol=1e-12)
+        np.testing.assert_allclose(batch.force[i], alone.force[0], rtol=1e-12)
+
+
+def test_float32_fields_follow_float64_over_an_episode():
+    """The fast path (float32 fields; force solve and plate state in float64) against float64:
+    over 150 free-flight control steps of a pitching plate the force history stays within 0.5% of
+    its RMS and the final position within 5% of the win tolerance (0.01 rho0 = 2e-4 m)."""
+    out = {}
+    for prec in ("float32", "float64"):
+        s = PlateSolver(CfdParams(**{**C16, "precision": prec}))
+        s.set_body([0, 0], [-10.0, 0.0], 0.0)
+        f = []
+        for k in range(150):
+            s.advance(400 * math.sin(0.15 * k))
+            f.append(s.force[0].copy())
+        out[prec] = (np.array(f), s.xy[0].copy())
+    (f32, x32), (f64, x64) = out["float32"], out["float64"]
+    rms = np.sqrt((f64 ** 2).mean(axis=0))
+    assert np.all(np.abs(f32 - f64).max(axis=0) < 0.005 * rms)
+    assert np.hypot(*(x32 - x64)) < 0.05 * 2e-4

@@ -16,7 +16,9 @@ away, in the inertial frame); every finer level takes its boundary values from t
 level by 4-point cubic interpolation along the edge. Where a finer level covers a coarser one,
 the coarse values are replaced by the full-weighting average of the fine ones (``restrict``).
 
-Everything is plain numpy on whole arrays, so it maps one-to-one onto torch tensors.
+Every field may carry leading batch axes (N plates on the same grid: shape (N, nx + 1, ny + 1));
+every operation acts on the last two axes. Everything is plain numpy on whole arrays, so it maps
+one-to-one onto torch tensors.
 """
 
 from __future__ import annotations
@@ -60,10 +62,11 @@ class NestedGrid:
         s = np.sin(np.pi * mx / (2 * nx)) ** 2 + np.sin(np.pi * my / (2 * ny)) ** 2
         self.lam = [-4.0 * s / hk ** 2 for hk in self.hs]
         self.inv_lam = [1.0 / lam for lam in self.lam]
+        self._inv_lam_cast = {}
 
     # ------------------------------------------------------------------ fields
-    def zeros(self) -> list[np.ndarray]:
-        return [np.zeros((self.nx + 1, self.ny + 1)) for _ in range(self.levels)]
+    def zeros(self, batch: tuple = (), dtype=np.float64) -> list[np.ndarray]:
+        return [np.zeros((*batch, self.nx + 1, self.ny + 1), dtype=dtype) for _ in range(self.levels)]
 
     def shape(self):
         return (self.nx + 1, self.ny + 1)
@@ -72,51 +75,42 @@ class NestedGrid:
     @staticmethod
     def laplacian(a: np.ndarray, h: float) -> np.ndarray:
         """5-point Laplacian at the interior nodes, shape (nx - 1, ny - 1)."""
-        return (a[2:, 1:-1] + a[:-2, 1:-1] + a[1:-1, 2:] + a[1:-1, :-2] - 4.0 * a[1:-1, 1:-1]) / (h * h)
-
-    @staticmethod
-    def boundary_term(a: np.ndarray, h: float) -> np.ndarray:
-        """Contribution of the boundary values of ``a`` to the Laplacian at the interior nodes."""
-        b = np.zeros((a.shape[0] - 2, a.shape[1] - 2))
-        b[0, :] += a[0, 1:-1]
-        b[-1, :] += a[-1, 1:-1]
-        b[:, 0] += a[1:-1, 0]
-        b[:, -1] += a[1:-1, -1]
-        return b / (h * h)
+        return (a[..., 2:, 1:-1] + a[..., :-2, 1:-1] + a[..., 1:-1, 2:] + a[..., 1:-1, :-2]
+                - 4.0 * a[..., 1:-1, 1:-1]) / (h * h)
 
     @staticmethod
     def add_boundary_term(out: np.ndarray, a: np.ndarray, c: float) -> None:
         """out += c * (boundary values of ``a`` next to each interior node), in place."""
-        out[0, :] += c * a[0, 1:-1]
-        out[-1, :] += c * a[-1, 1:-1]
-        out[:, 0] += c * a[1:-1, 0]
-        out[:, -1] += c * a[1:-1, -1]
+        out[..., 0, :] += c * a[..., 0, 1:-1]
+        out[..., -1, :] += c * a[..., -1, 1:-1]
+        out[..., :, 0] += c * a[..., 1:-1, 0]
+        out[..., :, -1] += c * a[..., 1:-1, -1]
 
     # ------------------------------------------------------------------ level coupling
     @staticmethod
     def _refine_line(seg: np.ndarray) -> np.ndarray:
         """Values at fine nodes along an edge from coarse values ``seg`` (one extra at each end)."""
-        n = 2 * (len(seg) - 3) + 1
-        out = np.empty(n)
-        out[0::2] = seg[1:-1]
-        out[1::2] = (9.0 * (seg[1:-2] + seg[2:-1]) - (seg[:-3] + seg[3:])) / 16.0
+        n = 2 * (seg.shape[-1] - 3) + 1
+        out = np.empty((*seg.shape[:-1], n), dtype=seg.dtype)
+        out[..., 0::2] = seg[..., 1:-1]
+        out[..., 1::2] = (9.0 * (seg[..., 1:-2] + seg[..., 2:-1]) - (seg[..., :-3] + seg[..., 3:])) / 16.0
         return out
 
     def set_boundary_from_coarse(self, fine: np.ndarray, coarse: np.ndarray) -> None:
         """Fill the boundary nodes of a level from the next coarser level (in place)."""
         nx, ny = self.nx, self.ny
         i0, i1, j0, j1 = nx // 4, 3 * nx // 4, ny // 4, 3 * ny // 4
-        fine[:, 0] = self._refine_line(coarse[i0 - 1:i1 + 2, j0])
-        fine[:, -1] = self._refine_line(coarse[i0 - 1:i1 + 2, j1])
-        fine[0, :] = self._refine_line(coarse[i0, j0 - 1:j1 + 2])
-        fine[-1, :] = self._refine_line(coarse[i1, j0 - 1:j1 + 2])
+        fine[..., :, 0] = self._refine_line(coarse[..., i0 - 1:i1 + 2, j0])
+        fine[..., :, -1] = self._refine_line(coarse[..., i0 - 1:i1 + 2, j1])
+        fine[..., 0, :] = self._refine_line(coarse[..., i0, j0 - 1:j1 + 2])
+        fine[..., -1, :] = self._refine_line(coarse[..., i1, j0 - 1:j1 + 2])
 
     def restrict(self, fine: np.ndarray, coarse: np.ndarray) -> None:
         """Overwrite the coarse nodes strictly inside the fine level by full weighting (in place)."""
         nx, ny = self.nx, self.ny
-        s = 0.25 * (fine[:-2, :] + fine[2:, :]) + 0.5 * fine[1:-1, :]
-        t = 0.25 * (s[:, :-2] + s[:, 2:]) + 0.5 * s[:, 1:-1]
-        coarse[nx // 4 + 1:3 * nx // 4, ny // 4 + 1:3 * ny // 4] = t[1::2, 1::2]
+        s = 0.25 * (fine[..., :-2, :] + fine[..., 2:, :]) + 0.5 * fine[..., 1:-1, :]
+        t = 0.25 * (s[..., :, :-2] + s[..., :, 2:]) + 0.5 * s[..., :, 1:-1]
+        coarse[..., nx // 4 + 1:3 * nx // 4, ny // 4 + 1:3 * ny // 4] = t[..., 1::2, 1::2]
 
     def restrict_all(self, fields: list[np.ndarray]) -> None:
         for k in range(1, self.levels):
@@ -126,21 +120,28 @@ class NestedGrid:
     def poisson(self, omega: list[np.ndarray], psi: list[np.ndarray] | None = None) -> list[np.ndarray]:
         """Solve -L psi = omega on every level, coarse to fine (psi = 0 on the outer boundary)."""
         if psi is None:
-            psi = self.zeros()
+            psi = [np.zeros_like(w) for w in omega]
         for k in range(self.levels - 1, -1, -1):
             p = psi[k]
             if k == self.levels - 1:
-                p[0, :] = p[-1, :] = 0.0
-                p[:, 0] = p[:, -1] = 0.0
+                p[..., 0, :] = p[..., -1, :] = 0.0
+                p[..., :, 0] = p[..., :, -1] = 0.0
             else:
                 self.set_boundary_from_coarse(p, psi[k + 1])
-            rhs = -omega[k][1:-1, 1:-1]
+            rhs = -omega[k][..., 1:-1, 1:-1]
             self.add_boundary_term(rhs, p, -1.0 / self.hs[k] ** 2)
-            p[1:-1, 1:-1] = dst2(dst2(rhs) * self.inv_lam[k])
+            p[..., 1:-1, 1:-1] = dst2(dst2(rhs) * self.inv_lam_of(k, rhs.dtype))
         return psi
+
+    def inv_lam_of(self, k: int, dtype) -> np.ndarray:
+        """1 / eigenvalues of level k's Laplacian in the field precision (kept per dtype)."""
+        key = (k, np.dtype(dtype).str)
+        if key not in self._inv_lam_cast:
+            self._inv_lam_cast[key] = self.inv_lam[k].astype(dtype)
+        return self._inv_lam_cast[key]
 
     # ------------------------------------------------------------------ velocities
     @staticmethod
     def edge_velocities(psi: np.ndarray, h: float):
-        """(u on x-normal... ) edge velocities: u (nx+1, ny) at (i, j+1/2), v (nx, ny+1) at (i+1/2, j)."""
-        return (psi[:, 1:] - psi[:, :-1]) / h, -(psi[1:, :] - psi[:-1, :]) / h
+        """Edge velocities: u (nx+1, ny) at (i, j+1/2), v (nx, ny+1) at (i+1/2, j)."""
+        return (psi[..., :, 1:] - psi[..., :, :-1]) / h, -(psi[..., 1:, :] - psi[..., :-1, :]) / h

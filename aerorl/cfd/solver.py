@@ -1,4 +1,4 @@
-"""Immersed-boundary projection solver for a free-flying flat plate (2-D, incompressible).
+"""Immersed-boundary projection solver for N free-flying flat plates (2-D, incompressible).
 
 Method (see docs/cfd.md for the derivation): the discrete streamfunction-vorticity ("nullspace")
 form of the immersed-boundary projection method of Taira & Colonius (2007) on the nested grids of
@@ -8,18 +8,28 @@ Colonius & Taira (2008), written in the frame that translates and rotates with t
   plate-fixed coordinates. Its equation there is
       d omega/dt + div((u - U_g - Omega x r) omega) = nu lap(omega) + curl(f)
   where u = curl(psi), -lap(psi) = omega, psi = 0 far away (fluid at rest at infinity), U_g is
-  the plate velocity in the grid axes and Omega its pitch rate. The base flow -U_g - Omega x r
-  only advects; it has no curl-producing part because omega is the inertial vorticity, so no
-  fictitious frame forces appear and the Lagrange multipliers f are the physical force density
-  the plate exerts on the fluid: the fluid force on the plate is F = -rho sum_k f_k ds.
-* Time stepping: Crank-Nicolson diffusion, 2nd-order Adams-Bashforth advection, implicit
+  the plate velocity in the grid axes and Omega its pitch rate. No fictitious frame forces
+  appear, and the Lagrange multipliers f are the physical force density the plate exerts on the
+  fluid: the fluid force on the plate is F = -rho sum_k f_k ds.
+* Time stepping: second-order Adams-Bashforth for advection and, by default, for diffusion too
+  (``diffusion="explicit"``; ``"crank_nicolson"`` treats it implicitly), and implicit
   (backward-Euler) no-slip forcing, all diagonal in sine transforms on each level.
-* No-slip: E u^{n+1} = U_g^{n+1} + Omega x r_k at the plate's Lagrangian points. The plate never
-  moves on the grid, so the map f -> E u(f) is a fixed matrix M, built and LU-factorised once.
+* No-slip: E u^{n+1} = U_g^{n+1} + Omega x r_k at the markers. The plate never moves on the grid,
+  so the map f -> E u(f) is a fixed matrix M, built and LU-factorised once per time step size.
 * Free flight (strong coupling): m' (V^{n+1} - V^n)/dt = R F^{n+1} + m' g is solved together with
   the no-slip constraint; eliminating V^{n+1} gives (M + (rho ds dt / m') J J^T) f = rhs, a
-  rank-2 update of M, factorised once too. This is stable for any density ratio, including the
-  plate's mass per span 0.6 rho c^2 < added mass pi/4 rho c^2, where explicit coupling fails.
+  rank-2 update of M, factorised once too: stable for any density ratio.
+
+**Many plates.** A :class:`PlateSolver` advances N plates on identical grids (an ensemble's
+training plates and its evaluation plates) in one array computation per time step: every field
+has a leading plate axis, the sine transforms, stencils and the force solve act on all plates at
+once, and the operators (M and its factorisations, one per step size) are shared. Each plate
+keeps its own flow, state, time step (CFL choice) and Adams-Bashforth history; plates that take
+the same number of substeps in a control step advance together. A plate advances exactly as it
+would alone (tested to 1e-12 in float64).
+
+Fields are stored in ``precision`` (float32 by default: the sine transforms take about half the
+time); the force solve, the plate's state and the forces are always float64.
 
 Angles: beta is the plate's pitch (counter-clockwise, from the -x axis, as in the task); the chord
 direction is e1 = (cos beta, sin beta). The plate lies in the grid at angle ``plate_angle`` (phi),
@@ -28,43 +38,57 @@ so the grid axes are rotated by theta = beta - phi from the inertial axes.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
-import os
 import threading
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from time import perf_counter
 
 import numpy as np
 import scipy.linalg as sla
-import scipy.sparse as sp
 
+from aerorl.cfd.body import PlateMarkers, roma_delta  # noqa: F401  (roma_delta: part of the public API)
 from aerorl.cfd.grid import NestedGrid, dst2
 from aerorl.errors import require
 
-SOLVER_VERSION = 1  # bump when the discretisation changes: invalidates cached initial flows
+SOLVER_VERSION = 2  # bump when the discretisation changes: invalidates cached initial flows
+
+# The largest diffusion number nu dt / h^2 that explicit (AB2) diffusion may use. The 5-point
+# Laplacian's most negative eigenvalue is -8 / h^2 and AB2 is stable on the real axis for
+# lambda dt in (-1, 0]: 8 nu dt / h^2 <= 1/2 keeps diffusion at half that limit, leaving the rest
+# of AB2's stability region to the advection (whose Courant number ``max_cfl`` bounds).
+MAX_DIFFUSION_NUMBER = 1.0 / 16.0
+
+# Resource limits of one solver (refused beyond, in the configuration and by the server).
+LIMITS = {"nx": 4096, "ny": 4096, "levels": 12, "cells": 1 << 24, "cells_per_chord": 1024,
+          "substeps": 1000, "max_substeps": 1000, "plates": 256}
 
 
 @dataclass
 class CfdParams:
-    """Physical and numerical parameters of the CFD plate. Defaults: validated default resolution.
+    """Physical and numerical parameters of the CFD plate. Defaults: the validated default grid.
 
     Attributes:
         chord [m], speed0 [m/s] (reference speed U0), reynolds (U0 c / nu), fluid_density
         [kg/m^3], span [m] (forces are reported for this span), thickness_ratio (t/c, for the
         mass only: the plate is a zero-thickness line in the flow), density_ratio, gravity
         [m/s^2, towards -y].
-        control_dt [s]: one control step; substeps: time steps per control step.
+        control_dt [s]: one control step; substeps: the fewest time steps per control step.
         cells_per_chord: c / h on the finest level. nx, ny: cells per level.
         levels: nested grids (each doubles the spacing). center_x, center_y: centre of the grids
         relative to mid-chord, in chords (x points downstream at beta = 0).
         plate_angle_deg: angle of the plate in the grid frame (0 for flight; -alpha aligns the
         grid with the free stream for fixed-plate studies).
         warmup_convective: length of the computation of the initial flow, in c / U0.
-        ib_retraction: the immersed-boundary points span the chord less this many cells at each
-            edge (the regularised plate is effectively ~2h longer than its points; see docs/cfd.md).
+        markers: ``midpoint`` (one marker at the centre of each of c/h segments) or ``ends``
+            (markers from edge to edge); see :mod:`aerorl.cfd.body`.
+        ib_retraction: the marker span ends this many cells inside each edge (0 by default; 2
+            with ``ends`` is the first-generation solver's setting).
+        diffusion: ``explicit`` (AB2, with the diffusion-number limit MAX_DIFFUSION_NUMBER) or
+            ``crank_nicolson``.
+        precision: ``float32`` or ``float64`` for the vorticity and streamfunction fields.
         max_cfl: a control step uses more than ``substeps`` time steps (up to ``max_substeps``)
             when the Courant number of the flow at its start would exceed this; 0 disables.
     """
@@ -87,28 +111,45 @@ class CfdParams:
     center_y: float = 0.0
     plate_angle_deg: float = 0.0
     warmup_convective: float = 20.0
-    ib_retraction: float = 2.0
+    markers: str = "midpoint"
+    ib_retraction: float = 0.0
+    diffusion: str = "explicit"
+    precision: str = "float32"
     max_cfl: float = 0.75
     max_substeps: int = 24
 
     def __post_init__(self):
         p = "cfd."
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(f.default, str):
+                require(isinstance(v, str), p + f.name, "a string", v)
+            elif isinstance(f.default, int):
+                require(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and int(v) == v,
+                        p + f.name, "an integer", v)
+                setattr(self, f.name, int(v))
+            else:
+                require(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v),
+                        p + f.name, "a finite number", v)
+                setattr(self, f.name, float(v))
         for key in ("chord", "speed0", "reynolds", "fluid_density", "span", "thickness_ratio", "density_ratio", "control_dt"):
-            v = getattr(self, key)
-            require(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, p + key, "a positive number", v)
+            require(getattr(self, key) > 0, p + key, "a positive number", getattr(self, key))
         require(self.gravity >= 0, p + "gravity", "a number >= 0 (m/s^2, towards -y)", self.gravity)
-        require(isinstance(self.max_cfl, (int, float)) and 0 <= self.max_cfl <= 1.5, p + "max_cfl",
+        require(0 <= self.max_cfl <= 1.5, p + "max_cfl",
                 "a Courant number in [0, 1.5] (0: always `substeps` time steps per control step)", self.max_cfl)
         for key, lo in (("substeps", 1), ("cells_per_chord", 4), ("levels", 1), ("max_substeps", 1)):
             v = getattr(self, key)
-            require(int(v) == v and v >= lo, p + key, f"an integer >= {lo}", v)
-            setattr(self, key, int(v))
+            require(lo <= v <= LIMITS[key], p + key, f"an integer in [{lo}, {LIMITS[key]}]", v)
         for key in ("nx", "ny"):
             v = getattr(self, key)
-            require(int(v) == v and v >= 8 and int(v) % 4 == 0, p + key, "a multiple of 4, at least 8", v)
-            setattr(self, key, int(v))
+            require(8 <= v <= LIMITS[key] and v % 4 == 0, p + key, f"a multiple of 4 in [8, {LIMITS[key]}]", v)
+        cells = (self.nx + 1) * (self.ny + 1) * self.levels
+        require(cells <= LIMITS["cells"], p + "nx/ny/levels", f"at most {LIMITS['cells']} grid nodes in all levels", cells)
+        require(self.markers in ("midpoint", "ends"), p + "markers", "'midpoint' or 'ends'", self.markers)
+        require(self.diffusion in ("explicit", "crank_nicolson"), p + "diffusion", "'explicit' or 'crank_nicolson'", self.diffusion)
+        require(self.precision in ("float32", "float64"), p + "precision", "'float32' or 'float64'", self.precision)
         require(0 <= self.ib_retraction < 0.25 * self.cells_per_chord, p + "ib_retraction", "a distance in [0, c/4) in cells", self.ib_retraction)
-        require(self.warmup_convective >= 0, p + "warmup_convective", "a time >= 0 in c/U0", self.warmup_convective)
+        require(0 <= self.warmup_convective <= 1000, p + "warmup_convective", "a time in [0, 1000] c/U0", self.warmup_convective)
         half_w = self.nx / (2 * self.cells_per_chord)
         half_h = self.ny / (2 * self.cells_per_chord)
         require(abs(self.center_x) + 0.5 + 2.0 / self.cells_per_chord < half_w, p + "nx/center_x",
@@ -132,25 +173,18 @@ class CfdParams:
     def mass_per_span(self) -> float:
         return self.density_ratio * self.fluid_density * self.chord * self.chord * self.thickness_ratio
 
+    def flow_dict(self) -> dict:
+        """The parameters that determine a computed flow (not the plate's mass or the step control)."""
+        skip = ("span", "thickness_ratio", "density_ratio", "gravity", "max_cfl", "max_substeps")
+        return {k: v for k, v in asdict(self).items() if k not in skip}
+
     def key(self, extra: dict | None = None) -> str:
         """Hash of everything that determines a computed flow (for the on-disk cache)."""
-        skip = ("span", "thickness_ratio", "density_ratio", "gravity", "max_cfl", "max_substeps")  # no effect on the flow
-        d = {k: v for k, v in asdict(self).items() if k not in skip}
+        d = self.flow_dict()
         d["version"] = SOLVER_VERSION
         if extra:
             d.update(extra)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def roma_delta(r: np.ndarray) -> np.ndarray:
-    """The 3-point regularised delta function of Roma, Peskin & Berger (1999), in units of h."""
-    r = np.abs(r)
-    out = np.zeros_like(r)
-    a = r <= 0.5
-    out[a] = (1.0 + np.sqrt(1.0 - 3.0 * r[a] ** 2)) / 3.0
-    b = (r > 0.5) & (r <= 1.5)
-    out[b] = (5.0 - 3.0 * r[b] - np.sqrt(np.maximum(0.0, 1.0 - 3.0 * (1.0 - r[b]) ** 2))) / 6.0
-    return out
 
 
 def rot(theta: float) -> np.ndarray:
@@ -161,240 +195,344 @@ def rot(theta: float) -> np.ndarray:
 def advection(om, psi, h, x, y, U1, U2, Om):
     """-div(u_rel omega) at the interior nodes, u_rel = curl(psi) + (-U1 + Om y, -U2 - Om x).
 
+    ``om``, ``psi``: (N, nx + 1, ny + 1); ``U1``, ``U2``, ``Om``: (N,) in the fields' precision.
     Fluxes on the cell faces between nodes: x-flux at (i+1/2, j) with u averaged from its four
     x-edges, omega from its two nodes; likewise in y. Written with few temporaries (the factor
     1/2 of the omega average is folded into the velocity).
     """
     q = 0.125 / h
-    sx = psi[:-1, :] + psi[1:, :]
-    F = sx[:, 2:] - sx[:, :-2]
+    sx = psi[:, :-1, :] + psi[:, 1:, :]
+    F = sx[:, :, 2:] - sx[:, :, :-2]
     F *= q
-    F += (0.5 * (Om * y[1:-1] - U1))[None, :]
-    F *= om[:-1, 1:-1] + om[1:, 1:-1]
-    sy = psi[:, :-1] + psi[:, 1:]
-    G = sy[:-2, :] - sy[2:, :]
+    F += (0.5 * (Om[:, None] * y[None, 1:-1] - U1[:, None]))[:, None, :]
+    F *= om[:, :-1, 1:-1] + om[:, 1:, 1:-1]
+    sy = psi[:, :, :-1] + psi[:, :, 1:]
+    G = sy[:, :-2, :] - sy[:, 2:, :]
     G *= q
-    G += (0.5 * (-Om * x[1:-1] - U2))[:, None]
-    G *= om[1:-1, :-1] + om[1:-1, 1:]
-    out = F[:-1, :] - F[1:, :]
-    out += G[:, :-1]
-    out -= G[:, 1:]
+    G += (0.5 * (-Om[:, None] * x[None, 1:-1] - U2[:, None]))[:, :, None]
+    G *= om[:, 1:-1, :-1] + om[:, 1:-1, 1:]
+    out = F[:, :-1, :] - F[:, 1:, :]
+    out += G[:, :, :-1]
+    out -= G[:, :, 1:]
     out *= 1.0 / h
     return out
 
 
-class PlateSolver:
-    """A flat plate in 2-D incompressible flow, prescribed or free to translate.
+class Operators:
+    """What all plates on one grid share: the grid, the markers, and per time-step size the
+    implicit-diffusion factors, M and the LU factorisations of the force system. Thread-safe."""
 
-    State: the vorticity on all levels, the plate position ``xy`` [m], inertial velocity ``vel``
-    [m/s], pitch ``beta`` [rad] and time ``t`` [s]. ``force`` is the fluid force on the plate per
-    unit span [N/m] in inertial axes after the last step, ``moment`` its moment about mid-chord
-    per unit span [N m / m], counter-clockwise.
-    """
-
-    def __init__(self, params: CfdParams | None = None, **overrides):
-        self.p = params if params is not None else CfdParams(**overrides)
-        p = self.p
+    def __init__(self, p: CfdParams):
+        self.p = p
         c, h = p.chord, p.h
         self.grid = NestedGrid(p.nx, p.ny, h, p.levels, (p.center_x * c, p.center_y * c))
-        self.nu = p.nu
-        self._ops = {}  # per number of substeps: Crank-Nicolson factors, M and its LU factors
-        self.n_sub = None
-        self.set_substeps(p.substeps)
-        # Lagrangian points along the chord, spacing ~h
-        half = 0.5 * c - p.ib_retraction * h
-        nseg = max(1, int(round(2 * half / h)))
-        nb, s = nseg + 1, np.linspace(-half, half, nseg + 1)
-        self.nb = nb
-        self.phi = math.radians(p.plate_angle_deg)
-        self.s = s
-        self.ds = 2 * half / nseg
-        self.bx, self.by = s * math.cos(self.phi), s * math.sin(self.phi)
-        g0x, g0y = self.grid.x[0], self.grid.y[0]
-        self.Eu = self._interp_matrix(g0x, g0y[:-1] + 0.5 * h)  # u at (x_i, y_j+1/2)
-        self.Ev = self._interp_matrix(g0x[:-1] + 0.5 * h, g0y)  # v at (x_i+1/2, y_j)
+        self.body = PlateMarkers(self.grid, c, math.radians(p.plate_angle_deg), p.markers, p.ib_retraction)
+        self.dtype = np.dtype(p.precision)
+        self._by_n: dict[int, dict] = {}
+        self._lock = threading.RLock()
+        self.xs = [x.astype(self.dtype) for x in self.grid.x]
+        self.ys = [y.astype(self.dtype) for y in self.grid.y]
+
+    def dt(self, n: int) -> float:
+        return self.p.control_dt / n
+
+    def cn(self, n: int):
+        """1 / (1 - nu dt / 2 lambda) per level (Crank-Nicolson), in the field precision."""
+        ops = self._ops(n)
+        if "cn" not in ops:
+            a = 0.5 * self.p.nu * self.dt(n)
+            ops["cn"] = [(1.0 / (1.0 - a * lam)).astype(self.dtype) for lam in self.grid.lam]
+        return ops["cn"]
+
+    def _ops(self, n: int) -> dict:
+        with self._lock:
+            return self._by_n.setdefault(n, {})
+
+    def force_vorticity(self, f: np.ndarray, n: int, dtype=None) -> np.ndarray:
+        """Interior vorticity change on level 0 of multipliers f (N, 2 nb): dt A^-1 curl(E^T f)."""
+        src = self.body.curl_of_spread(f).astype(dtype or self.dtype)
+        if self.p.diffusion == "crank_nicolson":
+            cn0 = self.cn(n)[0]
+            return self.dt(n) * dst2(dst2(src) * (cn0 if dtype is None else cn0.astype(dtype)))
+        return self.dt(n) * src
+
+    def response_matrix(self, n: int) -> np.ndarray:
+        """M: velocity at the markers per unit multiplier (through all levels), float64."""
+        ops = self._ops(n)
+        with self._lock:
+            if "M" not in ops:
+                g, n2 = self.grid, 2 * self.body.nb
+                om = g.zeros((n2,))
+                om[0][:, 1:-1, 1:-1] = self.force_vorticity(np.eye(n2), n, np.float64)
+                g.restrict_all(om)
+                ops["M"] = np.ascontiguousarray(self.body.velocity(g.poisson(om)[0]).T)
+            return ops["M"]
+
+    def factor(self, n: int, mass: float | None):
+        """LU factors of the force system: fixed motion (mass None) or free flight with mass m' per span."""
+        ops = self._ops(n)
+        key = ("lu", None if mass is None else float(mass))
+        with self._lock:
+            if key not in ops:
+                M = self.response_matrix(n).copy()
+                if mass is not None:
+                    nb = self.body.nb
+                    k = self.p.fluid_density * self.body.ds * self.dt(n) / mass
+                    M[:nb, :nb] += k
+                    M[nb:, nb:] += k
+                ops[key] = sla.lu_factor(M)
+            return ops[key]
+
+    def substeps_for_diffusion(self) -> int:
+        """The fewest time steps per control step that explicit diffusion allows on the finest level."""
+        if self.p.diffusion != "explicit":
+            return 1
+        d = self.p.nu * self.p.control_dt / self.p.h ** 2
+        return max(1, math.ceil(d / MAX_DIFFUSION_NUMBER - 1e-12))
+
+
+_STATE = ("has_prev", "dt_prev", "t", "xy", "vel", "beta", "force", "moment", "rate", "f", "mass", "last_substeps")
+_FIELDS = ("omega", "psi", "nl_prev")
+
+
+class PlateSolver:
+    """N flat plates in 2-D incompressible flow on identical grids, prescribed or free to translate.
+
+    State per plate (arrays with a leading plate axis): the vorticity ``omega`` and streamfunction
+    ``psi`` on all levels (lists of (N, nx + 1, ny + 1)), the position ``xy`` [m] (N, 2),
+    inertial velocity ``vel`` [m/s] (N, 2), pitch ``beta`` [rad] (N,), time ``t`` [s] (N,).
+    ``force`` (N, 2) is the fluid force per unit span [N/m] in inertial axes after the last step,
+    ``moment`` (N,) its moment about mid-chord per unit span, counter-clockwise; ``mass`` (N,) the
+    plate mass per span (``set_mass`` changes one plate's).
+
+    Args:
+        params: the grid and physics, shared by all plates (or keyword overrides of CfdParams).
+        plates: N.
+        operators: an :class:`Operators` of the same parameters to share (built here if None).
+    """
+
+    def __init__(self, params: CfdParams | None = None, plates: int = 1, operators: Operators | None = None, **overrides):
+        self.p = params if params is not None else CfdParams(**overrides)
+        require(not isinstance(plates, bool) and isinstance(plates, int) and 1 <= plates <= LIMITS["plates"],
+                "plates", f"an integer in [1, {LIMITS['plates']}]", plates)
+        if operators is not None and operators.p.flow_dict() != self.p.flow_dict():
+            raise ValueError("operators were built for other flow parameters")
+        self.ops = operators or Operators(self.p)
+        self.grid, self.body = self.ops.grid, self.ops.body
+        self.N = plates
+        self.nu = self.p.nu
+        self.dtype = self.ops.dtype
         self.timers = None  # a defaultdict(float) here collects the time per part of a step
         self.reset_flow()
 
-    # ------------------------------------------------------------------ body operators
-    def _interp_matrix(self, xe, ye):
-        h = self.p.h
-        wx = roma_delta((xe[None, :] - self.bx[:, None]) / h)
-        wy = roma_delta((ye[None, :] - self.by[:, None]) / h)
-        dense = (wx[:, :, None] * wy[:, None, :]).reshape(self.nb, -1)
-        return sp.csr_matrix(dense)
-
-    def body_velocity(self, psi0: np.ndarray) -> np.ndarray:
-        """Fluid velocity interpolated at the Lagrangian points, (u_1..u_nb, v_1..v_nb)."""
-        u, v = NestedGrid.edge_velocities(psi0, self.p.h)
-        return np.concatenate([self.Eu @ u.ravel(), self.Ev @ v.ravel()])
-
-    def force_vorticity(self, f: np.ndarray) -> np.ndarray:
-        """Interior vorticity change dt A^-1 curl(E^T f) on level 0 for multipliers f (2 nb)."""
-        p, g = self.p, self.grid
-        h = p.h
-        w = self.ds / (h * h)
-        fx = (self.Eu.T @ f[:self.nb]).reshape(g.nx + 1, g.ny) * w
-        fy = (self.Ev.T @ f[self.nb:]).reshape(g.nx, g.ny + 1) * w
-        src = (fy[1:, 1:-1] - fy[:-1, 1:-1]) / h - (fx[1:-1, 1:] - fx[1:-1, :-1]) / h
-        return self.dt * dst2(dst2(src) * self._cn[0])
-
-    def _response_matrix(self) -> np.ndarray:
-        """M: velocity at the Lagrangian points per unit multiplier (through all levels)."""
-        g = self.grid
-        n2 = 2 * self.nb
-        M = np.empty((n2, n2))
-        for j in range(n2):
-            e = np.zeros(n2)
-            e[j] = 1.0
-            om = g.zeros()
-            om[0][1:-1, 1:-1] = self.force_vorticity(e)
-            g.restrict_all(om)
-            M[:, j] = self.body_velocity(g.poisson(om)[0])
-        return M
-
-    def set_substeps(self, n: int) -> None:
-        """Use time steps of control_dt / n (operators built on first use, then kept)."""
-        if n == self.n_sub:
+    # ------------------------------------------------------------------ state
+    def reset_flow(self, idx=None) -> None:
+        """Fluid at rest and the plate at the origin moving at (-U0, 0), for plates ``idx`` (default all)."""
+        if idx is None:
+            g, N = self.grid, self.N
+            self.omega = g.zeros((N,), self.dtype)
+            self.psi = g.zeros((N,), self.dtype)
+            self.nl_prev = [np.zeros((N, g.nx - 1, g.ny - 1), self.dtype) for _ in range(g.levels)]
+            self.has_prev = np.zeros(N, bool)
+            self.dt_prev = np.full(N, self.p.dt)
+            self.t = np.zeros(N)
+            self.xy = np.zeros((N, 2))
+            self.vel = np.tile([-self.p.speed0, 0.0], (N, 1))
+            self.beta = np.zeros(N)
+            self.force = np.zeros((N, 2))
+            self.moment = np.zeros(N)
+            self.rate = np.zeros(N)
+            self.f = np.zeros((N, 2 * self.body.nb))
+            self.mass = np.full(N, self.p.mass_per_span)
+            self.last_substeps = np.zeros(N, int)
             return
-        ops = self._ops.setdefault(n, {})
-        self.n_sub, self.dt = n, self.p.control_dt / n
-        if "cn" not in ops:
-            a = 0.5 * self.nu * self.dt
-            ops["cn"] = [1.0 / (1.0 - a * lam) for lam in self.grid.lam]
-        self._cn, self._lu = ops["cn"], ops
+        fresh = PlateSolver(self.p, len(np.atleast_1d(idx)), self.ops)
+        fresh.mass = self.mass[idx].copy()
+        self._put(idx, fresh)
 
-    def share_operators(self, other: "PlateSolver") -> None:
-        """Reuse the operators already built by ``other`` (same grid and parameters)."""
-        self._ops = {n: dict(o) for n, o in other._ops.items()}
-        self.n_sub = None
-        self.set_substeps(self.p.substeps)
+    def set_body(self, xy, vel, beta, idx=None) -> None:
+        """Position, inertial velocity and pitch of plates ``idx`` (default all), broadcast."""
+        sel = slice(None) if idx is None else idx
+        self.xy[sel] = np.asarray(xy, dtype=float)
+        self.vel[sel] = np.asarray(vel, dtype=float)
+        self.beta[sel] = np.asarray(beta, dtype=float)
 
-    def body_changed(self) -> None:
-        """Forget the factorisations that depend on the plate's mass (after changing self.p)."""
-        for o in self._ops.values():
-            o.pop(True, None)
+    def set_mass(self, mass_per_span, idx=None) -> None:
+        self.mass[slice(None) if idx is None else idx] = mass_per_span
 
-    def cfl(self, beta_dot: float, dt: float | None = None) -> float:
-        """Courant number (max|u_rel| + max|v_rel|) dt / h of the flow relative to the grid.
+    def _take(self, idx) -> "PlateSolver":
+        sub = object.__new__(PlateSolver)
+        sub.__dict__.update({k: v for k, v in self.__dict__.items() if k not in _STATE + _FIELDS})
+        sub.N = len(idx)
+        for k in _STATE:
+            setattr(sub, k, getattr(self, k)[idx])
+        for k in _FIELDS:
+            setattr(sub, k, [a[idx] for a in getattr(self, k)])
+        return sub
+
+    def _put(self, idx, sub: "PlateSolver") -> None:
+        for k in _STATE:
+            getattr(self, k)[idx] = getattr(sub, k)
+        for k in _FIELDS:
+            for a, b in zip(getattr(self, k), getattr(sub, k)):
+                a[idx] = b
+
+    def get_flow(self, i: int = 0) -> dict:
+        """Plate i's flow (vorticity, AB2 history, time, force) as arrays, e.g. for the initial-flow cache."""
+        return {"omega": np.stack([a[i] for a in self.omega]),
+                "nl_prev": np.stack([a[i] for a in self.nl_prev]) if self.has_prev[i] else np.zeros(0, self.dtype),
+                "t": float(self.t[i]), "force": self.force[i].copy(), "dt_prev": float(self.dt_prev[i])}
+
+    def set_flow(self, flow: dict, idx=None) -> None:
+        """Give plates ``idx`` (default all) the flow ``flow`` (as from get_flow); psi is recomputed."""
+        idx = np.arange(self.N) if idx is None else np.atleast_1d(idx)
+        omega = np.asarray(flow["omega"])
+        for k in range(self.grid.levels):
+            self.omega[k][idx] = omega[k]
+        nl = np.asarray(flow["nl_prev"])
+        for k in range(self.grid.levels):
+            self.nl_prev[k][idx] = nl[k] if nl.size else 0.0
+        self.has_prev[idx] = bool(nl.size)
+        psi = self.grid.poisson([w[None] for w in omega.astype(self.dtype)])
+        for k in range(self.grid.levels):
+            self.psi[k][idx] = psi[k][0]
+        if "force" in flow:
+            self.force[idx] = np.asarray(flow["force"], dtype=float)
+        self.dt_prev[idx] = float(flow.get("dt_prev", self.p.dt))
+
+    def grid_velocity(self) -> np.ndarray:
+        """Plate velocities in the grid axes, (N, 2)."""
+        th = self.beta - self.body.phi
+        c, s = np.cos(th), np.sin(th)
+        return np.stack([c * self.vel[:, 0] + s * self.vel[:, 1], -s * self.vel[:, 0] + c * self.vel[:, 1]], axis=1)
+
+    # ------------------------------------------------------------------ time step choice
+    def cfl(self, beta_dot, dt: float) -> np.ndarray:
+        """Courant numbers (max|u_rel| + max|v_rel|) dt / h of each plate's flow relative to the grid.
 
         u_rel on the x-edges and v_rel on the y-edges include the base flow -U - Omega x r
-        pointwise; the largest value over the levels is returned.
+        pointwise; the largest value over the levels is returned, (N,).
         """
-        dt = self.dt if dt is None else dt
+        rate = np.broadcast_to(np.asarray(beta_dot, dtype=float), (self.N,))
         U = self.grid_velocity()
         g = self.grid
-        out = 0.0
+        out = np.zeros(self.N)
         for k in range(g.levels):
             h = g.hs[k]
             u, v = NestedGrid.edge_velocities(self.psi[k], h)
-            ux = np.abs(u + (beta_dot * (g.y[k][:-1] + 0.5 * h) - U[0])[None, :]).max()
-            vy = np.abs(v - (beta_dot * (g.x[k][:-1] + 0.5 * h) + U[1])[:, None]).max()
-            out = max(out, (ux + vy) * dt / h)
-        return float(out)
+            ux = np.abs(u + (rate[:, None] * (g.y[k][:-1] + 0.5 * h)[None, :] - U[:, :1])[:, None, :]).max(axis=(1, 2))
+            vy = np.abs(v - (rate[:, None] * (g.x[k][:-1] + 0.5 * h)[None, :] + U[:, 1:])[:, :, None]).max(axis=(1, 2))
+            out = np.maximum(out, (ux + vy) * dt / h)
+        return out
 
-    def choose_substeps(self, beta_dot: float) -> int:
+    def choose_substeps(self, beta_dot) -> np.ndarray:
+        """Time steps per control step for each plate: at least ``substeps`` and what explicit
+        diffusion needs, more when the Courant number would exceed ``max_cfl``, at most ``max_substeps``."""
         p = self.p
-        if p.max_cfl <= 0:
-            return p.substeps
-        c = self.cfl(beta_dot, p.control_dt / p.substeps)
-        n = p.substeps if c <= p.max_cfl else int(math.ceil(p.substeps * c / p.max_cfl))
-        return min(n, max(p.max_substeps, p.substeps))
-
-    def _factor(self, free: bool):
-        if free not in self._lu:
-            if "M" not in self._lu:
-                self._lu["M"] = self._response_matrix()
-            M = self._lu["M"].copy()
-            if free:
-                k = self.p.fluid_density * self.ds * self.dt / self.p.mass_per_span
-                J = np.zeros((2 * self.nb, 2))
-                J[:self.nb, 0] = 1.0
-                J[self.nb:, 1] = 1.0
-                M += k * J @ J.T
-            self._lu[free] = sla.lu_factor(M)
-        return self._lu[free]
-
-    # ------------------------------------------------------------------ state
-    def reset_flow(self):
-        self.omega = self.grid.zeros()
-        self.psi = self.grid.zeros()
-        self.nl_prev = None
-        self.dt_prev = self.dt
-        self.t = 0.0
-        self.xy = np.zeros(2)
-        self.vel = np.array([-self.p.speed0, 0.0])
-        self.beta = 0.0
-        self.force = np.zeros(2)
-        self.moment = 0.0
-        self.rate = 0.0
-        self.f = np.zeros(2 * self.nb)
-
-    def set_body(self, xy, vel, beta):
-        self.xy = np.array(xy, dtype=float)
-        self.vel = np.array(vel, dtype=float)
-        self.beta = float(beta)
-
-    def grid_velocity(self) -> np.ndarray:
-        """Plate velocity in the grid axes."""
-        return rot(self.beta - self.phi).T @ self.vel
+        base = max(p.substeps, self.ops.substeps_for_diffusion())
+        n = np.full(self.N, base)
+        if p.max_cfl > 0:
+            c = self.cfl(beta_dot, p.control_dt / base)
+            c = np.where(np.isfinite(c), c, 0.0)  # a diverged plate is not stepped (the caller's mask)
+            n = np.where(c <= p.max_cfl, base, np.ceil(base * np.minimum(c, 1e6) / p.max_cfl)).astype(int)
+        return np.minimum(n, max(p.max_substeps, base))
 
     # ------------------------------------------------------------------ time stepping
-    def substep(self, beta_dot: float, vel_next=None) -> None:
-        """One time step dt at pitch rate ``beta_dot``; free flight unless ``vel_next`` is given."""
-        g, dt, p = self.grid, self.dt, self.p
-        a = 0.5 * self.nu * dt
-        U = self.grid_velocity()
-        Om = float(beta_dot)
+    def advance(self, beta_dot, free: bool = True, vel=None, active=None) -> None:
+        """One control step at constant pitch rates ``beta_dot`` (N,) for the plates in ``active``
+        (a boolean mask, default all); the others keep their state. Plates translate under the
+        fluid force and gravity if ``free``; otherwise they move at ``vel`` (N, 2; default: their
+        current velocity). ``last_substeps`` records each plate's time steps (0 if not active)."""
+        rate = np.array(np.broadcast_to(np.asarray(beta_dot, dtype=float), (self.N,)))
+        active = np.ones(self.N, bool) if active is None else np.asarray(active, bool)
+        n_sub = self.choose_substeps(rate)
+        target = None
+        if not free:
+            target = self.vel.copy() if vel is None else np.array(np.broadcast_to(np.asarray(vel, dtype=float), (self.N, 2)))
+        for n in np.unique(n_sub[active]):
+            idx = np.flatnonzero(active & (n_sub == n))
+            whole = len(idx) == self.N
+            group = self if whole else self._take(idx)
+            for _ in range(int(n)):
+                group.substep(rate[idx], None if target is None else target[idx], int(n))
+            if not whole:
+                self._put(idx, group)
+        self.last_substeps = np.where(active, n_sub, 0)
+
+    def substep(self, beta_dot, vel_next=None, n: int | None = None) -> None:
+        """One time step control_dt / n (default ``substeps``) of every plate at pitch rates
+        ``beta_dot``; free flight unless ``vel_next`` (N, 2) is given."""
+        n = self.p.substeps if n is None else n
+        g, p, ops, body = self.grid, self.p, self.ops, self.body
+        dt, dtype = ops.dt(n), self.dtype
+        Om = np.broadcast_to(np.asarray(beta_dot, dtype=float), (self.N,))
         tm = self.timers
-        if tm is not None:
-            t0 = perf_counter()
-        nl = [advection(self.omega[k], self.psi[k], g.hs[k], g.x[k], g.y[k], U[0], U[1], Om) for k in range(g.levels)]
-        if self.nl_prev is None:
-            prev, w1, w0 = nl, 1.0, 0.0
-        else:
-            r = dt / self.dt_prev
-            prev, w1, w0 = self.nl_prev, 1.0 + 0.5 * r, -0.5 * r
+        t0 = perf_counter()
+        U = self.grid_velocity()
+        U1, U2, Omf = U[:, 0].astype(dtype), U[:, 1].astype(dtype), Om.astype(dtype)
+        explicit = p.diffusion == "explicit"
+        nl = [advection(self.omega[k], self.psi[k], g.hs[k], ops.xs[k], ops.ys[k], U1, U2, Omf) for k in range(g.levels)]
+        if explicit:
+            for k in range(g.levels):
+                nl[k] += self.nu * NestedGrid.laplacian(self.omega[k], g.hs[k])
+        r = dt / self.dt_prev
+        w1 = np.where(self.has_prev, 1.0 + 0.5 * r, 1.0).astype(dtype)[:, None, None] * dtype.type(dt)
+        w0 = np.where(self.has_prev, -0.5 * r, 0.0).astype(dtype)[:, None, None] * dtype.type(dt)
         if tm is not None:
             t1 = perf_counter()
-            tm["advection"] += t1 - t0
-        new = g.zeros()
-        for k in range(g.levels - 1, -1, -1):
-            w, hk = self.omega[k], g.hs[k]
-            if k < g.levels - 1:
+            tm["advection" + (" and diffusion" if explicit else "")] += t1 - t0
+        new = g.zeros((self.N,), dtype)
+        if explicit:
+            for k in range(g.levels):
+                w = new[k][:, 1:-1, 1:-1]
+                w[...] = self.omega[k][:, 1:-1, 1:-1]
+                w += w1 * nl[k]
+                w += w0 * self.nl_prev[k]
+            g.restrict_all(new)
+            for k in range(g.levels - 2, -1, -1):
                 g.set_boundary_from_coarse(new[k], new[k + 1])
-            # rhs = w + a L w + dt (AB2 advection) + a (boundary values of omega^{n+1}) / h^2
-            c = a / (hk * hk)
-            rhs = w[2:, 1:-1] + w[:-2, 1:-1]
-            rhs += w[1:-1, 2:]
-            rhs += w[1:-1, :-2]
-            rhs *= c
-            rhs += (1.0 - 4.0 * c) * w[1:-1, 1:-1]
-            rhs += (dt * w1) * nl[k]
-            if w0:
-                rhs += (dt * w0) * prev[k]
-            g.add_boundary_term(rhs, new[k], c)
-            new[k][1:-1, 1:-1] = dst2(dst2(rhs) * self._cn[k])
-        g.restrict_all(new)
+        else:
+            a, cn = 0.5 * self.nu * dt, ops.cn(n)
+            for k in range(g.levels - 1, -1, -1):
+                w, hk = self.omega[k], g.hs[k]
+                if k < g.levels - 1:
+                    g.set_boundary_from_coarse(new[k], new[k + 1])
+                # rhs = w + a L w + dt (AB2 advection) + a (boundary values of omega^{n+1}) / h^2
+                c = a / (hk * hk)
+                rhs = w[:, 2:, 1:-1] + w[:, :-2, 1:-1]
+                rhs += w[:, 1:-1, 2:]
+                rhs += w[:, 1:-1, :-2]
+                rhs *= dtype.type(c)
+                rhs += dtype.type(1.0 - 4.0 * c) * w[:, 1:-1, 1:-1]
+                rhs += w1 * nl[k]
+                rhs += w0 * self.nl_prev[k]
+                g.add_boundary_term(rhs, new[k], c)
+                new[k][:, 1:-1, 1:-1] = dst2(dst2(rhs) * cn[k])
+            g.restrict_all(new)
         if tm is not None:
             t2 = perf_counter()
-            tm["diffusion (CN solves)"] += t2 - t1
+            tm["vorticity update" + ("" if explicit else " (CN solves)")] += t2 - t1
         psi = g.poisson(new, self.psi)
         if tm is not None:
             t3 = perf_counter()
             tm["poisson (predictor)"] += t3 - t2
-        ustar = self.body_velocity(psi[0])
+        ustar = body.velocity(psi[0])
         beta_next = self.beta + Om * dt
-        R = rot(beta_next - self.phi)
-        rot_x, rot_y = -Om * self.by, Om * self.bx  # Omega x r
-        free = vel_next is None
-        if free:
-            Ub = R.T @ (self.vel + dt * np.array([0.0, -p.gravity]))
+        th = beta_next - body.phi
+        c, s = np.cos(th), np.sin(th)
+        if vel_next is None:
+            Vb = self.vel + dt * np.array([0.0, -p.gravity])
         else:
-            Ub = R.T @ np.asarray(vel_next, dtype=float)
-        rhs = np.concatenate([Ub[0] + rot_x, Ub[1] + rot_y]) - ustar
-        f = sla.lu_solve(self._factor(free), rhs)
-        new[0][1:-1, 1:-1] += self.force_vorticity(f)
+            Vb = np.asarray(vel_next, dtype=float)
+        Ub1, Ub2 = c * Vb[:, 0] + s * Vb[:, 1], -s * Vb[:, 0] + c * Vb[:, 1]  # R^T V
+        rhs = np.concatenate([Ub1[:, None] - Om[:, None] * body.by[None, :], Ub2[:, None] + Om[:, None] * body.bx[None, :]],
+                             axis=1) - ustar
+        f = np.empty_like(rhs)
+        masses = [None] if vel_next is not None else np.unique(self.mass)
+        for m in masses:
+            rows = slice(None) if m is None or len(masses) == 1 else self.mass == m
+            f[rows] = sla.lu_solve(ops.factor(n, m), rhs[rows].T, check_finite=False).T  # a non-finite plate stays its own
+        new[0][:, 1:-1, 1:-1] += ops.force_vorticity(f, n)
         g.restrict_all(new)
         if tm is not None:
             t4 = perf_counter()
@@ -405,105 +543,44 @@ class PlateSolver:
             tm["poisson (corrector)"] += t5 - t4
         self.omega = new
         self.nl_prev = nl
-        self.dt_prev = dt
-        F_grid = -p.fluid_density * self.ds * np.array([f[:self.nb].sum(), f[self.nb:].sum()])
-        self.force = R @ F_grid
-        self.moment = -p.fluid_density * self.ds * float(self.bx @ f[self.nb:] - self.by @ f[:self.nb])
+        self.has_prev = np.ones(self.N, bool)
+        self.dt_prev = np.full(self.N, dt)
+        Fg = -p.fluid_density * body.total(f)  # grid axes
+        self.force = np.stack([c * Fg[:, 0] - s * Fg[:, 1], s * Fg[:, 0] + c * Fg[:, 1]], axis=1)  # R F
+        self.moment = -p.fluid_density * body.torque(f)
         self.f = f
         v_old = self.vel.copy()
-        if free:
-            self.vel = self.vel + dt * (self.force / p.mass_per_span + np.array([0.0, -p.gravity]))
+        if vel_next is None:
+            self.vel = self.vel + dt * (self.force / self.mass[:, None] + np.array([0.0, -p.gravity]))
         else:
-            self.vel = np.asarray(vel_next, dtype=float).copy()
+            self.vel = np.array(Vb, dtype=float)
         self.xy = self.xy + 0.5 * dt * (v_old + self.vel)
         self.beta = beta_next
-        self.rate = Om
-        self.t += dt
+        self.rate = np.array(Om, dtype=float)
+        self.t = self.t + dt
         if tm is not None:
             tm["other"] += perf_counter() - t5
-            tm["substeps"] += 1
-
-    def advance(self, beta_dot: float, free: bool = True, vel=None) -> None:
-        """One control step at constant pitch rate: ``substeps`` time steps, more if the CFL needs.
-
-        ``free``: the plate translates under the fluid force and gravity; otherwise it moves at
-        ``vel`` (default: its current velocity).
-        """
-        self.set_substeps(self.choose_substeps(beta_dot))
-        target = None if free else (self.vel.copy() if vel is None else np.asarray(vel, dtype=float))
-        for _ in range(self.n_sub):
-            self.substep(beta_dot, target)
-        self.last_substeps = self.n_sub
-
-    def coefficients(self, speed: float | None = None) -> tuple[float, float]:
-        """(cL, cD) of the last force for a plate moving towards -x (drag along +x, lift +y)."""
-        q = 0.5 * self.p.fluid_density * (speed or self.p.speed0) ** 2 * self.p.chord
-        return self.force[1] / q, self.force[0] / q
+            tm["substeps"] += self.N
 
     # ------------------------------------------------------------------ diagnostics
-    def slip(self) -> float:
-        """Max |u - u_body| at the Lagrangian points (should be ~0 after a step)."""
-        ub = self.body_velocity(self.psi[0])
+    def coefficients(self, speed: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(cL, cD) of the last forces, (N,) each, for plates moving towards -x (drag +x, lift +y)."""
+        q = 0.5 * self.p.fluid_density * (speed or self.p.speed0) ** 2 * self.p.chord
+        return self.force[:, 1] / q, self.force[:, 0] / q
+
+    def slip(self) -> np.ndarray:
+        """Max |u - u_body| at the markers of each plate (~0 after a step), (N,)."""
+        ub = self.body.velocity(self.psi[0])
         U = self.grid_velocity()
-        n, om = self.nb, self.rate
-        return float(np.max(np.abs(np.concatenate([ub[:n] - U[0] + om * self.by, ub[n:] - U[1] - om * self.bx]))))
+        n, om = self.body.nb, self.rate[:, None]
+        du = ub[:, :n] - U[:, :1] + om * self.body.by[None, :]
+        dv = ub[:, n:] - U[:, 1:] - om * self.body.bx[None, :]
+        return np.maximum(np.abs(du).max(axis=1), np.abs(dv).max(axis=1))
 
-    def get_flow(self) -> dict:
-        return {"omega": np.stack(self.omega), "nl_prev": np.stack(self.nl_prev) if self.nl_prev is not None else np.zeros(0),
-                "t": self.t, "force": self.force.copy(), "dt_prev": self.dt_prev}
-
-    def set_flow(self, flow: dict) -> None:
-        self.omega = [np.array(a) for a in flow["omega"]]
-        nl = flow["nl_prev"]
-        self.nl_prev = [np.array(a) for a in nl] if len(nl) else None
-        self.psi = self.grid.poisson(self.omega, self.grid.zeros())
-        if "force" in flow:
-            self.force = np.array(flow["force"], dtype=float)
-        self.dt_prev = float(flow.get("dt_prev", self.p.dt))
-
-
-# ---------------------------------------------------------------------- cached initial flow
-def cache_dir(path: str | os.PathLike | None = None) -> Path:
-    """Where computed initial flows live: ``path``, $AERORL_CFD_CACHE or ~/.cache/aerorl/cfd."""
-    if path is None:
-        path = os.environ.get("AERORL_CFD_CACHE") or Path.home() / ".cache" / "aerorl" / "cfd"
-    return Path(path)
-
-
-def initial_flow(solver: PlateSolver, vel=None, beta: float = 0.0, cache: str | os.PathLike | None = None,
-                 use_cache: bool = True, log=None) -> dict:
-    """The converged flow around the plate moving at ``vel`` (default (-U0, 0)) with pitch beta.
-
-    Computed once by impulsively starting the plate and running ``warmup_convective`` c/U0 with
-    the motion prescribed, then stored in the cache directory under a key of the grid and the
-    physical parameters; later calls load it.
-    """
-    p = solver.p
-    vel = [-p.speed0, 0.0] if vel is None else [float(v) for v in vel]
-    key = p.key({"vel": vel, "beta": float(beta)})
-    path = cache_dir(cache) / f"ibpm_{key}.npz"
-    if use_cache and path.exists():
-        try:
-            with np.load(path) as d:
-                out = {"omega": d["omega"], "nl_prev": d["nl_prev"], "t": float(d["t"])}
-                for extra in ("force", "dt_prev"):
-                    if extra in d:
-                        out[extra] = d[extra] if extra == "force" else float(d[extra])
-                return out
-        except Exception:  # a corrupt cache file is recomputed
-            pass
-    solver.set_substeps(p.substeps)
-    solver.reset_flow()
-    solver.set_body([0.0, 0.0], vel, beta)
-    n = int(round(p.warmup_convective * p.chord / p.speed0 / solver.dt))
-    for i in range(n):
-        solver.substep(0.0, vel)
-        if log is not None and (i + 1) % 500 == 0:
-            log(f"initial flow: step {i + 1}/{n}, cL={solver.coefficients()[0]:.4f} cD={solver.coefficients()[1]:.4f}")
-    flow = solver.get_flow()
-    if use_cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}_{threading.get_ident()}.npz")
-        np.savez(tmp, omega=flow["omega"], nl_prev=flow["nl_prev"], t=flow["t"], force=flow["force"], dt_prev=flow["dt_prev"])
-        os.replace(tmp, path)
-    return flow
+    def finite(self) -> np.ndarray:
+        """Plates whose state and force are finite and whose speed is below 100 U0, (N,)."""
+        ok = np.isfinite(self.vel).all(axis=1) & np.isfinite(self.xy).all(axis=1) & np.isfinite(self.force).all(axis=1)
+        ok &= np.isfinite(self.beta)
+        with np.errstate(invalid="ignore"):
+            ok &= np.hypot(self.vel[:, 0], self.vel[:, 1]) < 100 * self.p.speed0
+        return ok

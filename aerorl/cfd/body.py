@@ -1,0 +1,106 @@
+"""The plate as an immersed boundary: Lagrangian markers, the regularised delta, E and E^T.
+
+The plate of chord c is a line of markers in the grid at angle ``phi``. Two layouts:
+
+* ``midpoint`` (default): the chord is cut into n = round((c - 2 r h) / h) equal segments of
+  length ds, one marker at the centre of each, each standing for its segment. The force sum
+  F = -rho sum_k f_k ds is then the midpoint rule of the force integral over the chord, and the
+  markers' total length n ds is the chord (r = 0). Nothing in it is fitted: it follows from the
+  marker spacing ~h alone.
+* ``ends``: n + 1 markers from edge to edge with spacing ds (the layout of protocol-1 servers),
+  which weights a length c + ds.
+
+``retraction`` r (in cells, default 0) moves both ends of the marker span r h inwards; 2 cells
+with the ``ends`` layout is the first-generation solver's setting (docs/cfd.md, *Boundary
+treatment*).
+
+Interpolation E (grid edge velocities -> marker velocities) and spreading E^T use the 3-point
+regularised delta of Roma, Peskin & Berger (1999), on the finest level only. Both act on a batch
+of plates at once: fields of shape (N, ...), marker values of shape (N, 2 nb) ordered
+(x-components of all markers, then y-components).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.sparse as sp
+
+from aerorl.cfd.grid import NestedGrid
+
+
+def roma_delta(r: np.ndarray) -> np.ndarray:
+    """The 3-point regularised delta function of Roma, Peskin & Berger (1999), in units of h."""
+    r = np.abs(r)
+    out = np.zeros_like(r)
+    a = r <= 0.5
+    out[a] = (1.0 + np.sqrt(1.0 - 3.0 * r[a] ** 2)) / 3.0
+    b = (r > 0.5) & (r <= 1.5)
+    out[b] = (5.0 - 3.0 * r[b] - np.sqrt(np.maximum(0.0, 1.0 - 3.0 * (1.0 - r[b]) ** 2))) / 6.0
+    return out
+
+
+def marker_positions(chord: float, h: float, layout: str, retraction: float) -> tuple[np.ndarray, float]:
+    """(arc-length positions s of the markers about mid-chord, the length ds each stands for)."""
+    half = 0.5 * chord - retraction * h
+    if layout == "midpoint":
+        n = max(1, int(round(2 * half / h)))
+        ds = 2 * half / n
+        return -half + (np.arange(n) + 0.5) * ds, ds
+    if layout == "ends":
+        n = max(1, int(round(2 * half / h)))
+        return np.linspace(-half, half, n + 1), 2 * half / n
+    raise ValueError(f"unknown marker layout {layout!r}")
+
+
+class PlateMarkers:
+    """Markers of one plate on the finest level of ``grid`` and their interpolation operators."""
+
+    def __init__(self, grid: NestedGrid, chord: float, phi: float, layout: str = "midpoint", retraction: float = 0.0):
+        h = grid.h
+        self.s, self.ds = marker_positions(chord, h, layout, retraction)
+        self.nb = len(self.s)
+        self.phi = phi
+        self.bx, self.by = self.s * math.cos(phi), self.s * math.sin(phi)
+        self.shape_u = (grid.nx + 1, grid.ny)
+        self.shape_v = (grid.nx, grid.ny + 1)
+        self.h = h
+        gx, gy = grid.x[0], grid.y[0]
+        self.Eu = self._interp_matrix(gx, gy[:-1] + 0.5 * h)  # u at (x_i, y_j+1/2)
+        self.Ev = self._interp_matrix(gx[:-1] + 0.5 * h, gy)  # v at (x_i+1/2, y_j)
+        self.EuT = self.Eu.T.tocsr()
+        self.EvT = self.Ev.T.tocsr()
+
+    def _interp_matrix(self, xe, ye):
+        h = self.h
+        wx = roma_delta((xe[None, :] - self.bx[:, None]) / h)
+        wy = roma_delta((ye[None, :] - self.by[:, None]) / h)
+        dense = (wx[:, :, None] * wy[:, None, :]).reshape(self.nb, -1)
+        return sp.csr_matrix(dense)
+
+    def velocity(self, psi0: np.ndarray) -> np.ndarray:
+        """Fluid velocity at the markers, (N, 2 nb) in float64, from the finest streamfunction (N, ...)."""
+        u, v = NestedGrid.edge_velocities(psi0, self.h)
+        n = psi0.shape[0]
+        U = np.asarray(u.reshape(n, -1), dtype=np.float64)
+        V = np.asarray(v.reshape(n, -1), dtype=np.float64)
+        return np.concatenate([(self.Eu @ U.T).T, (self.Ev @ V.T).T], axis=1)
+
+    def curl_of_spread(self, f: np.ndarray) -> np.ndarray:
+        """curl(E^T f) at the interior nodes of the finest level, (N, nx - 1, ny - 1), for f (N, 2 nb)."""
+        n, h, nb = f.shape[0], self.h, self.nb
+        w = self.ds / (h * h)
+        fx = (self.EuT @ f[:, :nb].T).T.reshape(n, *self.shape_u) * w
+        fy = (self.EvT @ f[:, nb:].T).T.reshape(n, *self.shape_v) * w
+        return (fy[:, 1:, 1:-1] - fy[:, :-1, 1:-1]) / h - (fx[:, 1:-1, 1:] - fx[:, 1:-1, :-1]) / h
+
+    def total(self, f: np.ndarray) -> np.ndarray:
+        """sum_k f_k ds per plate, (N, 2): the force the plate exerts on the fluid, per density."""
+        nb = self.nb
+        return self.ds * np.stack([f[:, :nb].sum(axis=1), f[:, nb:].sum(axis=1)], axis=1)
+
+    def torque(self, f: np.ndarray) -> np.ndarray:
+        """sum_k (r_k x f_k) ds per plate about mid-chord, (N,)."""
+        nb = self.nb
+        return self.ds * (f[:, nb:] @ self.bx - f[:, :nb] @ self.by)
