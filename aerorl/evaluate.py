@@ -20,7 +20,7 @@ from aerorl.envs import make_task
 from aerorl.envs.task import eval_set
 from aerorl.plots import run_figure
 from aerorl.tensorfile import load_tensors, require_keys
-from aerorl.trainer import agent_kwargs, test_policy
+from aerorl.training import agent_kwargs, test_policy
 
 
 def load_run(run_dir: Path):

@@ -18,12 +18,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from aerorl.envs import make_physics
 from aerorl.envs.batch import GliderBatch
-from aerorl.envs.task import WON, eval_set
+from aerorl.envs.task import eval_set
 from aerorl.evaluate import load_run
+from aerorl.training.rollout import Rollout
 
 MODES = ("trained", "clipped", "none")
 
@@ -57,18 +57,11 @@ def _fraction(cfg, task, agent, target, episodes: int, mode: str, seed: int) -> 
     if mode == "clipped":
         clip_pitch_rate(physics, task.cfg.pitch_rate_max)
     env = GliderBatch(task, physics, episodes, noise, np.random.default_rng(seed))
-    obs = env.reset(np.arange(episodes), np.repeat(target, episodes, axis=0))
-    active = np.ones(episodes, dtype=bool)
-    code = np.zeros(episodes, dtype=np.int8)
-    while active.any():
-        with torch.no_grad():
-            a = agent.policy(torch.as_tensor(obs, device=agent.device).view(1, episodes, -1), deterministic=True)
-        obs, _, term, trunc, c = env.step(a.view(episodes, -1).cpu().numpy(), active)
-        fin = active & (term | trunc)
-        code[fin] = c[fin]
-        active &= ~fin
+    rollout = Rollout(env, members=1)
+    rollout.start(np.arange(episodes), np.repeat(target, episodes, axis=0))
+    rollout.run(agent)
     env.close()
-    return float(np.mean(code == WON))
+    return float(np.mean(rollout.won()))
 
 
 def members(run_dir: Path) -> list[Path]:

@@ -223,6 +223,52 @@ class OffPolicyAgent:
             for k, v in self.actor.state_dict().items():
                 v[member].copy_(state[k])
 
+    # --------------------------------------------------------------------- members
+    @staticmethod
+    def member_seed(seed: int, member: int) -> int:
+        """Member i of an agent seeded s has the networks of a single agent seeded s + i."""
+        return int(seed) + int(member)
+
+    def seed_members(self, seed: int) -> None:
+        """Draw member e's actor and critics as a single agent seeded ``member_seed(seed, e)`` draws
+        them (so member e of an ensemble starts as the single run of that seed); targets follow."""
+        if self.members == 1:
+            return
+        from dataclasses import replace
+
+        for e in range(self.members):
+            other = type(self)(self.obs_dim, self.act_dim, config=replace(self.cfg, members=1), seed=self.member_seed(seed, e))
+            for name in ("actor", "critic"):
+                self.copy_member(getattr(self, name), getattr(other, name), e, 0)
+        for online, target in self.target_pairs():
+            target.load_state_dict(online.state_dict())
+
+    def copy_member(self, dst: torch.nn.Module, src: torch.nn.Module, member: int, src_member: int | None = None) -> None:
+        """Copy member ``src_member`` (default ``member``) of module ``src`` into member ``member`` of
+        ``dst``: modules of the same layers, whose parameters hold each member in k consecutive rows
+        of the leading axis (k = 1; twin critics k = 2); ``src`` may have another number of members."""
+        src_member = member if src_member is None else src_member
+        with torch.no_grad():
+            for p, q in zip(dst.parameters(), src.parameters()):
+                k = p.shape[0] // self.members
+                p[member * k:(member + 1) * k].copy_(q[src_member * k:(src_member + 1) * k])
+
+    def actor_snapshot(self) -> torch.nn.Module:
+        """A frozen copy of the actor, to hold members' policies of past instants (see :meth:`policy_with`)."""
+        snapshot = copy.deepcopy(self.actor)
+        for p in snapshot.parameters():
+            p.requires_grad_(False)
+        return snapshot
+
+    @torch.no_grad()
+    def policy_with(self, actor: torch.nn.Module, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        """:meth:`policy` with ``actor`` (e.g. an :meth:`actor_snapshot`) in place of the agent's actor."""
+        online, self.actor = self.actor, actor
+        try:
+            return self.policy(obs, deterministic)
+        finally:
+            self.actor = online
+
     @classmethod
     def from_env(cls, env, **kwargs) -> "OffPolicyAgent":
         """Build an agent for a Gymnasium env with Box observation and action spaces."""

@@ -137,5 +137,17 @@ class GliderBatch:
         self.targets, self.rho0, self.steps = d["targets"].copy(), d["rho0"].copy(), d["steps"].copy()
         self.state = self.physics.reset(d["state"].copy())
 
+    def state_dict(self) -> dict:
+        """:meth:`get_state` and the states of the random generators (JSON-able dicts)."""
+        gens = self.rng if isinstance(self.rng, (list, tuple)) else [self.rng]
+        return {**self.get_state(), "rng": [g.bit_generator.state for g in gens]}
+
+    def load_state_dict(self, d: dict) -> None:
+        gens = self.rng if isinstance(self.rng, (list, tuple)) else [self.rng]
+        require(len(d["rng"]) == len(gens), "rng", f"states of {len(gens)} generators", len(d["rng"]))
+        for g, s in zip(gens, d["rng"]):
+            g.bit_generator.state = s
+        self.set_state(d)
+
     def close(self):
         self.physics.close()

@@ -1,0 +1,26 @@
+"""Training: the loop of the paper's protocol and its parts.
+
+=================  ===========================================================================
+``loop``           :class:`Trainer`: ticks, training steps, outputs of a run
+``evaluator``      :class:`SnapshotEvaluator`: snapshot evaluation and the members' phases
+``rollout``        the deterministic rollout (evaluation, final test, re-tests): :func:`test_policy`
+``checkpoint``     the composed state of a trainer written to and read from ``checkpoint/``
+``recorder``       :class:`TrainingRecorder`: member 0's training episodes (``record_training``)
+``metrics``        the agents' per-step metrics averaged over each episode
+``signals``        :class:`CheckpointOnSignal`: SIGTERM / Ctrl-C write a checkpoint first
+``settings``       what the configuration means to the agent, results.json and a resume
+=================  ===========================================================================
+
+The files a run writes are defined in :mod:`aerorl.run_format`.
+"""
+
+from aerorl.training.evaluator import DONE, TRAIN, TRAINED, WAIT, SnapshotEvaluator
+from aerorl.training.loop import Episode, Trainer
+from aerorl.training.recorder import TrainingRecorder, load_training_paths
+from aerorl.training.rollout import Rollout, deterministic_actions, test_policy
+from aerorl.training.settings import agent_kwargs, key_settings, run_config
+from aerorl.training.signals import CheckpointOnSignal
+
+__all__ = ["DONE", "TRAIN", "TRAINED", "WAIT", "CheckpointOnSignal", "Episode", "Rollout", "SnapshotEvaluator",
+           "Trainer", "TrainingRecorder", "agent_kwargs", "deterministic_actions", "key_settings",
+           "load_training_paths", "run_config", "test_policy"]

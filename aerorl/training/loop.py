@@ -1,0 +1,397 @@
+"""The training loop of the paper's protocol, for one run or an ensemble of E independent members.
+
+Protocol (Berger et al. 2024, Sections 4.1-4.2 and 5): each member trains for ``episodes``
+episodes; the first ``warmup_episodes`` use uniform random actions and no gradient step; after
+that, one gradient step follows each environment step. After every training episode the
+deterministic policy is evaluated (Task 1: one episode on B; Task 2: one episode per point of the
+evaluation set, mean return; see :mod:`aerorl.training.evaluator`). At the end the policy is
+tested: the final policy (Task 1) or the best policy by evaluation score (Task 2), on every
+configured test set.
+
+Members advance in lock-step, one control step per tick. A training member makes one
+environment step, stores one transition and (past warm-up) one gradient step. When its episode
+ends, a snapshot of its policy is evaluated while the member goes on training. Training never
+depends on evaluation results, so every number is the same as with the sequential protocol
+(train, evaluate, train, ...); only the wall time is shorter. With E > 1 the members are
+independent learners batched in the same tensors (see :mod:`aerorl.agents`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from aerorl import run_format as rf
+from aerorl.agents import AGENTS
+from aerorl.buffers import ReplayBuffer
+from aerorl.envs import make_physics, make_task
+from aerorl.envs.batch import GliderBatch
+from aerorl.envs.task import eval_set
+from aerorl.errors import ConfigError, FileFormatError
+from aerorl.training import checkpoint
+from aerorl.training.evaluator import DONE, TRAIN, SnapshotEvaluator
+from aerorl.training.metrics import EpisodeMetrics
+from aerorl.training.recorder import TrainingRecorder
+from aerorl.training.rollout import test_policy
+from aerorl.training.settings import agent_kwargs, key_settings, run_config
+from aerorl.training.signals import CheckpointOnSignal
+
+
+@dataclass
+class Episode:
+    """Running statistics of one member's current training episode."""
+
+    ret: float = 0.0
+    length: int = 0
+
+
+class Trainer:
+    """Trains ``cfg.members`` members of ``cfg.agent`` on ``cfg.env`` and writes every output.
+
+    ``run_dir`` receives, for a single run (or ``member_XX/`` per member of an ensemble):
+    ``results.json``, ``eval.csv``, TensorBoard events, ``policy.pt``, ``test_trajectory.csv``,
+    ``run.png`` (and, for member 0 with ``record_training``, ``training_paths.npz`` and
+    ``training.png``); and, at the top, ``config.yaml`` and ``checkpoint/`` (see
+    :mod:`aerorl.run_format`).
+    """
+
+    def __init__(self, cfg, run_dir, progress: bool | None = None):
+        from aerorl.trainer import validate  # the configuration check (aerorl.trainer owns it)
+
+        validate(cfg)
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.progress = cfg.progress if progress is None else progress
+        if cfg.threads:
+            torch.set_num_threads(int(cfg.threads))
+        E = self.E = int(cfg.members)
+        self.task = make_task(cfg.env)
+        self.eval_targets = self.task.check_target(eval_set(cfg.env.eval_set, self.task), "env.eval_set").reshape(-1, 2)
+        self.test_sets = {name: self.task.check_target(eval_set(name, self.task), f"env.test_sets[{name}]").reshape(-1, 2)
+                          for name in cfg.env.test_sets}
+        K = self.K = len(self.eval_targets)
+        seed = int(cfg.seed)
+        # numpy streams, one per member (and per evaluation plate), so that no member's draws depend
+        # on another's: warm-up actions, Task 2 targets, action noise.
+        member_seqs = [np.random.SeedSequence([seed, e]) for e in range(E)]
+        streams = [s.spawn(3) for s in member_seqs]
+        self.rng = [np.random.default_rng(st[0]) for st in streams]
+        rng_train = [np.random.default_rng(st[1]) for st in streams]
+        rng_eval = [np.random.default_rng(q) for st in streams for q in st[2].spawn(K)]
+        self.rng_test = [np.random.default_rng(q) for e in range(E) for q in np.random.SeedSequence([seed, e, 1]).spawn(
+            max(len(t) for t in self.test_sets.values()))]
+        noise = float(cfg.env.action_noise)
+        self.train_env = GliderBatch(self.task, make_physics(cfg.env, E), E, noise, rng_train)
+        eval_env = GliderBatch(self.task, make_physics(cfg.env, E * K), E * K, noise, rng_eval)
+        self.agent = AGENTS[cfg.agent.name](self.task.obs_dim, self.task.act_dim, seed=seed, **agent_kwargs(cfg))
+        self.agent.seed_members(seed)
+        self.buffer = ReplayBuffer(int(cfg.buffer.capacity), self.task.obs_dim, self.task.act_dim, E,
+                                   cfg.device, generator=self.agent.generator)
+        self.evaluator = SnapshotEvaluator(self.agent, eval_env, self.eval_targets)
+        # per-member counters
+        self.obs = self.train_env.observe()  # the training plates' observations (reset when the run starts)
+        self.episode = np.zeros(E, dtype=np.int64)  # completed training episodes
+        self.env_steps = np.zeros(E, dtype=np.int64)
+        self.cur = [Episode() for _ in range(E)]
+        self.history = [[] for _ in range(E)]  # rows of eval.csv (run_format.EVAL_COLUMNS)
+        self.best = [(-np.inf, -1, None) for _ in range(E)]  # (score, episode, actor state)
+        self.recorder = TrainingRecorder() if cfg.get("record_training", False) else None  # member 0's episodes
+        self.metrics = EpisodeMetrics(E, self.agent.device)
+        self.elapsed = 0.0
+        self._writers = None
+        self._checkpointed = 0  # evaluations of the slowest member at the last checkpoint
+
+    @property
+    def phase(self) -> np.ndarray:
+        """Each member's phase (see :mod:`aerorl.training.evaluator`)."""
+        return self.evaluator.phase
+
+    @property
+    def eval_env(self) -> GliderBatch:
+        return self.evaluator.env
+
+    # ------------------------------------------------------------------ paths and logs
+    def member_dir(self, e: int) -> Path:
+        d = rf.member_dir(self.run_dir, e, self.E)
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    def writer(self, e: int):
+        if self._writers is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            def purge(i):  # events logged after the checkpoint are dropped on a resume
+                of = self.evaluator.of[i]
+                return int(of["steps"] if of is not None else self.env_steps[i]) or None
+
+            self._writers = [SummaryWriter(str(self.member_dir(i) / rf.TENSORBOARD), purge_step=purge(i)) for i in range(self.E)]
+        return self._writers[e]
+
+    # ------------------------------------------------------------------ main loop
+    def run(self, on_checkpoint=None) -> list[dict]:
+        """Train every member to the end (resuming from a checkpoint if one exists), test, write."""
+        from omegaconf import OmegaConf
+
+        done = [self.member_dir(e) / rf.RESULTS for e in range(self.E)]
+        if all(p.exists() for p in done):
+            return [rf.read_results(p) for p in done]
+        resumed = self.load_checkpoint()  # before anything is written: a refused checkpoint changes nothing
+        OmegaConf.save(self.cfg, self.run_dir / rf.CONFIG, resolve=True)
+        if not resumed:
+            self.obs = self.train_env.reset(np.arange(self.E))
+        bar = self._progress_bar()
+        t0 = time.perf_counter() - self.elapsed
+        cfg, E = self.cfg, self.E
+        B = int(cfg.agent.batch_size)
+        warmup = int(cfg.warmup_episodes)
+        ckpt_every = int(cfg.checkpoint_every)
+        ev = self.evaluator
+        with CheckpointOnSignal(enabled=ckpt_every > 0) as stop:
+            while np.any(self.phase != DONE):
+                self._checkpoint_due = False
+                training = self.phase == TRAIN
+                if training.any() or E > 1:  # E > 1: every tick draws the same random numbers (see _train_tick)
+                    self._train_tick(training, warmup, B)
+                if ev.busy.any():
+                    for e in ev.tick():
+                        self._finish_eval(e, time.perf_counter() - t0, bar, ckpt_every)
+                killed = stop.received is not None
+                if self._checkpoint_due or killed:  # at the end of a tick, so that a resume continues exactly
+                    self.elapsed = time.perf_counter() - t0
+                    self.save_checkpoint()
+                    if on_checkpoint is not None:
+                        on_checkpoint(self)
+                    if killed:
+                        stop.pass_on()
+        self.elapsed = time.perf_counter() - t0
+        if bar is not None:
+            bar.close()
+        if ckpt_every:
+            self.save_checkpoint()
+        results = self.finish()
+        if self._writers:
+            for w in self._writers:
+                w.close()
+        return results
+
+    def _train_tick(self, training: np.ndarray, warmup: int, B: int) -> None:
+        E = self.E
+        warm = self.episode < warmup
+        with torch.no_grad():
+            o = torch.as_tensor(self.obs, device=self.agent.device).view(E, 1, -1)
+            a = self.agent.policy(o, deterministic=False).view(E, -1).cpu().numpy()
+        for e in np.flatnonzero(warm & training):
+            a[e] = self.rng[e].uniform(-1.0, 1.0, size=a.shape[1])
+        mask = None if training.all() else training
+        if self.recorder is not None and training[0]:
+            self.recorder.step(self.train_env.state[0], float(a[0, 0]))
+        obs2, r, term, trunc, _ = self.train_env.step(a, mask)
+        if self.recorder is not None and training[0] and (term[0] or trunc[0]):
+            self.recorder.end(self.train_env.state[0], self.train_env.targets[0])
+        self.buffer.add(self.obs, a, r, obs2, term, mask)
+        learn = training & ~warm
+        if E > 1:
+            # Members are independent: each tick makes the same calls, hence the same random draws
+            # and the same arithmetic, whatever the other members do; a member not learning now is
+            # masked out (its parameters, moments and targets stay bit-identical).
+            self.metrics.add(self.agent.update(self.buffer.sample(B), torch.as_tensor(learn, device=self.agent.device)), learn)
+        elif learn[0]:
+            self.metrics.add(self.agent.update(self.buffer.sample(B)), learn)
+        self.env_steps += training
+        for e in np.flatnonzero(training):
+            self.cur[e].ret += float(r[e])
+            self.cur[e].length += 1
+        self.obs = obs2
+        for e in np.flatnonzero(training & (term | trunc)):
+            self._end_episode(e)
+
+    def _trained(self, e: int) -> bool:
+        return bool(self.episode[e] >= int(self.cfg.episodes))
+
+    def _end_episode(self, e: int) -> None:
+        """Member e ended a training episode: evaluate a snapshot of its policy, go on training."""
+        c = self.cur[e]
+        stats = {"episode": int(self.episode[e]), "steps": int(self.env_steps[e]), "return": c.ret,
+                 "length": c.length, "metrics": self.metrics.pop(e)}
+        self.cur[e] = Episode()
+        self.episode[e] += 1
+        trained = self._trained(e)
+        if not trained:
+            self.obs[e] = self.train_env.reset([e])[0]
+        self.evaluator.episode_ended(e, stats, trained)
+
+    def _finish_eval(self, e: int, wall: float, bar, ckpt_every: int) -> None:
+        stats, score, won = self.evaluator.result(e)
+        ep = stats["episode"]
+        self.history[e].append([ep, stats["steps"], stats["return"], stats["length"], score, won])
+        if score > self.best[e][0]:
+            self.best[e] = (score, ep, self.agent.actor_state(e, self.evaluator.snapshot))
+        w = self.writer(e)
+        step = stats["steps"]
+        w.add_scalar(rf.TB_TRAIN_RETURN, stats["return"], step)
+        w.add_scalar(rf.TB_TRAIN_LENGTH, stats["length"], step)
+        w.add_scalar(rf.TB_EVAL_RETURN, score, step)
+        w.add_scalar(rf.TB_EVAL_WON, won, step)
+        for k, v in stats["metrics"].items():
+            w.add_scalar(rf.TENSORBOARD_NAMES.get(k, k), v, step)
+        w.add_scalar(rf.TB_STEPS_PER_SECOND, float(self.env_steps.sum()) / max(wall, 1e-9) / self.E, step)
+        self.evaluator.release(e, self._trained(e))
+        if e == 0 and bar is not None:
+            bar.update(1)
+            bar.set_postfix(eval_return=f"{score:.1f}", won="yes" if won == 1.0 else "no")
+        # checkpoint each time the slowest member has completed another ckpt_every evaluations
+        slowest = min(len(h) for h in self.history)
+        if ckpt_every and slowest % ckpt_every == 0 and slowest > self._checkpointed and np.any(self.phase != DONE):
+            self._checkpointed = slowest
+            self._checkpoint_due = True
+
+    def _progress_bar(self):
+        if not self.progress:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(total=int(self.cfg.episodes), initial=int(self.episode[0]), desc=f"{self.cfg.agent.name} seed {self.cfg.seed}",
+                    unit="ep", dynamic_ncols=True)
+
+    # ------------------------------------------------------------------ final test and outputs
+    def test_policies(self) -> dict:
+        return test_policy(self.agent, self.task, self.cfg.env, self.test_sets, self.rng_test)
+
+    def finish(self) -> list[dict]:
+        final_actor = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
+        use_best = bool(self.cfg.env.test_best_policy)
+        if use_best:
+            for e in range(self.E):
+                if self.best[e][2] is not None:
+                    self.agent.load_actor_state(e, self.best[e][2])
+        tests = self.test_policies()
+        from aerorl.plots import run_figure
+
+        results = []
+        for e in range(self.E):
+            d = self.member_dir(e)
+            torch.save({"actor": self.agent.actor_state(e), "algo": self.cfg.agent.name,
+                        "policy": "best" if use_best else "final",
+                        "episode": self.best[e][1] if use_best else int(self.cfg.episodes) - 1}, d / rf.POLICY)
+            self._write_history(e)
+            per_set = {}
+            for name, t in tests.items():
+                per_set[name] = {"won": int(t["won"][e].sum()), "total": int(t["won"].shape[1]),
+                                 "won_each": [bool(w) for w in t["won"][e]],
+                                 "all_won": bool(t["won"][e].all()), "mean_return": float(t["return"][e].mean()),
+                                 "returns": [float(x) for x in t["return"][e]]}
+            primary = list(tests)[0]
+            res = {
+                "won": per_set[primary]["all_won"], "test_return": per_set[primary]["mean_return"],
+                "test_set": primary, "tests": per_set,
+                "steps": int(self.env_steps[e]), "episodes": int(self.episode[e]), "wall_time": self.elapsed,
+                "seed": int(self.cfg.seed), "member": e, "member_seed": self.agent.member_seed(self.cfg.seed, e),
+                "members": self.E, "agent": self.cfg.agent.name, "env": self.cfg.env.name,
+                "tested_policy": "best" if use_best else "final",
+                "best_episode": int(self.best[e][1]), "best_eval_return": float(self.best[e][0]),
+                "settings": self._key_settings(),
+            }
+            rf.write_results(d / rf.RESULTS, res)
+            rf.write_test_trajectories(d / rf.TEST_TRAJECTORY, tests, e)
+            t = tests[primary]
+            T = t["won"].shape[1]
+            h = np.array(self.history[e]) if self.history[e] else np.zeros((0, len(rf.EVAL_COLUMNS)))
+            run_figure(d / rf.RUN_FIGURE, [np.array(t["paths"][e * T + j]) for j in range(T)], t["targets"], h[:, 1], h[:, 4],
+                       f"{self.cfg.agent.name} seed {res['member_seed']}: {'WON' if res['won'] else 'LOST'} "
+                       f"(test return {res['test_return']:.2f})", self.task.cfg.chord,
+                       tolerance=self.task.cfg.won_tolerance * float(self.task.rho0(t["targets"][:1])[0]), won=t["won"][e])
+            results.append(res)
+        if self.recorder is not None:
+            self._write_training_record(tests[primary], results[0])
+        with torch.no_grad():
+            for k, v in self.agent.actor.state_dict().items():
+                v.copy_(final_actor[k])
+        return results
+
+    def _write_training_record(self, test: dict, res: dict) -> None:
+        """Member 0's recorded training episodes and their figure (the paper's Figures 8 and 9)."""
+        from aerorl.plots import training_figure
+
+        d = self.member_dir(0)
+        self.recorder.save(d / rf.TRAINING_PATHS)
+        h = np.array(self.history[0]) if self.history[0] else np.zeros((0, len(rf.EVAL_COLUMNS)))
+        training_figure(d / rf.TRAINING_FIGURE, self.recorder.episodes, self.recorder.targets, h[:, 2], h[:, 4],
+                        np.array(test["paths"][0]), test["actions"][0], test["targets"][0], res["test_return"],
+                        f"{self.cfg.agent.name} seed {res['member_seed']}", self.task.cfg.chord)
+
+    def _key_settings(self) -> dict:
+        return {**key_settings(self.cfg), "device": str(self.cfg.device)}
+
+    def _write_history(self, e: int) -> None:
+        rf.write_eval(self.member_dir(e) / rf.EVAL, self.history[e])
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        """Everything needed to continue exactly: this loop's counters, RNG states and records, and
+        the state of each part (agent, training plates, evaluator, metrics, recorder); the replay
+        buffer's rings are written by the buffer itself (see :mod:`aerorl.training.checkpoint`)."""
+        state = {
+            "config": self._run_config(), "elapsed": self.elapsed, "checkpointed": self._checkpointed,
+            "history": self.history, "best": [[b[0], b[1]] for b in self.best], "best_actors": [b[2] for b in self.best],
+            "rng": {"trainer": [g.bit_generator.state for g in self.rng], "test": [g.bit_generator.state for g in self.rng_test]},
+            "obs": self.obs, "episode": self.episode, "env_steps": self.env_steps,
+            "episode_return": np.array([c.ret for c in self.cur]), "episode_length": np.array([c.length for c in self.cur]),
+            "agent": self.agent.state_dict(), "train_env": self.train_env.state_dict(),
+            "evaluator": self.evaluator.state_dict(), "metrics": self.metrics.state_dict(),
+        }
+        if self.recorder is not None:
+            state["recorder"] = self.recorder.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        self.agent.load_state_dict(state["agent"])
+        self.train_env.load_state_dict(state["train_env"])
+        self.evaluator.load_state_dict(state["evaluator"])
+        self.metrics.load_state_dict(state["metrics"])
+        for g, s in zip(self.rng, state["rng"]["trainer"], strict=True):
+            g.bit_generator.state = s
+        for g, s in zip(self.rng_test, state["rng"]["test"], strict=True):
+            g.bit_generator.state = s
+        self.obs, self.episode, self.env_steps = state["obs"].copy(), state["episode"].copy(), state["env_steps"].copy()
+        self.cur = [Episode(float(r), int(n)) for r, n in zip(state["episode_return"], state["episode_length"])]
+        self.elapsed, self._checkpointed = float(state["elapsed"]), int(state["checkpointed"])
+        self.history = [list(h) for h in state["history"]]
+        self.best = [(s, ep, st) for (s, ep), st in zip(state["best"], state["best_actors"], strict=True)]
+        if len(self.history) != self.E or len(self.best) != self.E:
+            raise ValueError(f"records of {len(self.history)} members, expected {self.E}")
+        if self.recorder is not None:
+            self.recorder.load_state_dict(state["recorder"], self.run_dir / rf.CHECKPOINT / rf.CHECKPOINT_ARRAYS)
+
+    def save_checkpoint(self) -> None:
+        """Write RUN_DIR/checkpoint/ (atomically replacing the last one) and each member's eval.csv."""
+        checkpoint.save(self.run_dir, self.state_dict(), self.buffer)
+        for e in range(self.E):
+            self._write_history(e)
+
+    def _run_config(self) -> dict:
+        return run_config(self.cfg)
+
+    def load_checkpoint(self) -> bool:
+        """Continue from the run directory's checkpoint, if it has one; every file is checked first
+        (manifest checksums, structure, ranges) and a refused one raises FileFormatError naming it."""
+        d = checkpoint.find(self.run_dir)
+        if d is None:
+            return False
+        plain = checkpoint.read_meta(d)
+        if plain.get("config") != self._run_config():
+            raise ConfigError(f"{self.run_dir} holds a checkpoint of another configuration; resume it with the "
+                              f"same settings (see {self.run_dir / rf.CONFIG}) or use a new run directory")
+        state = checkpoint.load(d, plain, self.state_dict(), self.agent.device)
+        self.buffer.load(d / rf.CHECKPOINT_BUFFER)
+        try:
+            self.load_state_dict(state)
+        except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as err:
+            if isinstance(err, (FileFormatError, ConfigError)):
+                raise
+            raise FileFormatError(d, f"does not hold a checkpoint of this run ({type(err).__name__}: {err})") from None
+        return True
