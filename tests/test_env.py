@@ -220,3 +220,75 @@ def test_path_records_the_trajectory():
     assert env.path.shape == (6, 5)
     np.testing.assert_array_equal(env.path[0], [0, 0, -10, 0, 0])
     assert env.path[-1, 0] == info["x"]
+
+
+# ---------------------------------------------------------------------------------------- registered ids
+CFD_FIXED, CFD_VARIABLE = "aerorl/GliderFixedTargetCFD-v0", "aerorl/GliderVariableTargetCFD-v0"
+TINY_CFD = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5}
+
+
+def test_every_id_is_registered_with_the_time_limit():
+    ids = sorted(k for k in gym.registry if k.startswith("aerorl/"))
+    assert ids == sorted([FIXED, VARIABLE, CFD_FIXED, CFD_VARIABLE])
+    for env_id in ids:
+        assert gym.spec(env_id).max_episode_steps == 150, env_id
+
+
+@pytest.mark.parametrize("env_id", [FIXED, VARIABLE])
+def test_low_order_ids_truncate_at_the_registered_limit(env_id):
+    env = gym.make(env_id, task={"max_steps": 400, "lose_if_backwards": False, "won_tolerance": 1e-9})
+    assert isinstance(env, gym.wrappers.TimeLimit) and env.spec.max_episode_steps == 150
+    check_env(env.unwrapped)
+    env.reset(seed=1, options={"target": [-0.5, 0.0]})  # 50 chords ahead: not reached (nor passed) in 150 steps
+    for n in range(1, 151):
+        _, _, term, trunc, _ = env.step(np.array([-1.0], dtype=np.float32))
+        if term or trunc:
+            break
+    assert (n, term, trunc) == (150, False, True)
+    env.close()
+
+
+def solver_children() -> set:
+    """Process ids of this process's children running the solver server (Linux /proc)."""
+    import os
+
+    pids = set()
+    for d in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{d}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == os.getpid() and "aerorl.cfd.server" in cmd:
+            pids.add(int(d))
+    return pids
+
+
+@pytest.mark.parametrize("env_id, target", [(CFD_FIXED, "fixed"), (CFD_VARIABLE, "variable")])
+def test_cfd_ids_make_step_and_close_without_leftover_processes(env_id, target, tmp_path):
+    import time
+
+    from aerorl.envs.cfd import CfdGliderEnv
+
+    before = solver_children()
+    env = gym.make(env_id, cfd={"solver": TINY_CFD, "cache_dir": str(tmp_path)})
+    try:
+        assert isinstance(env.unwrapped, CfdGliderEnv) and env.unwrapped.task.cfg.target == target
+        assert env.spec.max_episode_steps == 150
+        started = solver_children() - before
+        assert started, "the env starts its own solver server"
+        obs, info = env.reset(seed=0)
+        assert env.observation_space.contains(obs)
+        for _ in range(3):
+            obs, r, term, trunc, info = env.step(env.action_space.sample())
+            assert env.observation_space.contains(obs) and np.isfinite(r)
+        assert info["x"] < 0  # the plate has flown towards -x
+        check_env(env.unwrapped)
+    finally:
+        env.close()
+    deadline = time.monotonic() + 10
+    while started & solver_children() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert started & solver_children() == set()

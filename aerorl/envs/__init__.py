@@ -3,10 +3,15 @@
 Registered Gymnasium ids (available after ``import aerorl``):
 
 - ``aerorl/GliderFixedTarget-v0``: Task 1, B = (-2c, 0.2c), low-order model;
-- ``aerorl/GliderVariableTarget-v0``: Task 2, B drawn in the ring at each reset, low-order model.
+- ``aerorl/GliderVariableTarget-v0``: Task 2, B drawn in the ring at each reset, low-order model;
+- ``aerorl/GliderFixedTargetCFD-v0``: Task 1 on the Navier-Stokes solver (:class:`~aerorl.envs.cfd.CfdGliderEnv`,
+  which starts a solver server subprocess and stops it on ``close()``);
+- ``aerorl/GliderVariableTargetCFD-v0``: Task 2 on the Navier-Stokes solver.
 
+Every id truncates after 150 control steps (``spec.max_episode_steps``, the task's ``max_steps``).
 ``gymnasium.make("aerorl/GliderFixedTarget-v0", physics={"density_ratio": 150})`` passes its
-keyword arguments to :class:`LowOrderGliderEnv`.
+keyword arguments to :class:`LowOrderGliderEnv`; ``gymnasium.make("aerorl/GliderFixedTargetCFD-v0",
+cfd={"solver": {...}, "host": ...})`` to :class:`~aerorl.envs.cfd.CfdGliderEnv`.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from aerorl.envs.low_order import LowOrderGliderEnv
 from aerorl.envs.task import GliderTask, TaskConfig
 from aerorl.errors import require
 
-__all__ = ["GliderEnv", "GliderTask", "LowOrderGliderEnv", "TaskConfig", "make_physics", "make_task", "register_envs"]
+__all__ = ["ENV_IDS", "GliderEnv", "GliderTask", "LowOrderGliderEnv", "TaskConfig", "make_physics", "make_task", "register_envs"]
 
 PHYSICS_MODELS = ("low_order", "cfd")
 
@@ -65,11 +70,19 @@ def make_physics(env_cfg, n: int):
     return QuasiSteadyPhysics(params)
 
 
+MAX_EPISODE_STEPS = 150  # TaskConfig.max_steps: the paper's time limit
+ENV_IDS = {
+    "aerorl/GliderFixedTarget-v0": ("aerorl.envs.low_order:LowOrderGliderEnv", "fixed"),
+    "aerorl/GliderVariableTarget-v0": ("aerorl.envs.low_order:LowOrderGliderEnv", "variable"),
+    "aerorl/GliderFixedTargetCFD-v0": ("aerorl.envs.cfd:CfdGliderEnv", "fixed"),
+    "aerorl/GliderVariableTargetCFD-v0": ("aerorl.envs.cfd:CfdGliderEnv", "variable"),
+}
+
+
 def register_envs() -> None:
-    for name, target in (("GliderFixedTarget-v0", "fixed"), ("GliderVariableTarget-v0", "variable")):
-        env_id = f"aerorl/{name}"
+    for env_id, (entry_point, target) in ENV_IDS.items():
         if env_id not in gym.registry:
-            gym.register(env_id, entry_point="aerorl.envs.low_order:LowOrderGliderEnv", kwargs={"target": target})
+            gym.register(env_id, entry_point=entry_point, kwargs={"target": target}, max_episode_steps=MAX_EPISODE_STEPS)
 
 
 register_envs()
