@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from aerorl.cfd import protocol as P
-from aerorl.cfd.client import CfdClientPhysics, CfdServerError, CfdTimeoutError, ServerProcess
+from aerorl.cfd.client import CfdBatchPhysics, CfdClientPhysics, CfdServerError, CfdTimeoutError, ServerProcess
 from aerorl.errors import ConfigError
 
 TINY = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5}
@@ -411,3 +411,437 @@ def test_sigterm_to_the_process_group_lets_a_cfd_run_checkpoint(cache, tmp_path,
     while running(f"--cache-dir {mine}"):
         assert time.monotonic() < deadline, "the solver server outlived its trainer"
         time.sleep(0.5)
+
+
+# ------------------------------------------------------------------------------ deadlines (a dripping server)
+class DrippingServer:
+    """Answers 'hello' (and, with ``at_step``, 'reset' too) properly, then drips its next reply one byte
+    every ``every`` seconds: a frame header announcing 200 bytes, then the bytes one at a time."""
+
+    def __init__(self, at_step: bool = False, every: float = 0.5):
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(1)
+        self.port = self.sock.getsockname()[1]
+        self.at_step, self.every = at_step, every
+        self.dripped = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        self.sock.settimeout(10)
+        try:
+            conn, _ = self.sock.accept()
+        except OSError:
+            return
+        with conn:
+            try:
+                conn.settimeout(10)
+                P.recv_message(conn)
+                if self.at_step:
+                    P.send_message(conn, {"type": "ready", "version": 2, "plates": 1, "control_dt": 2e-5, "params": {}})
+                    P.recv_message(conn)
+                    P.send_message(conn, {"type": "states", "status": ["ok"], "step": [0], "time": [0.0], "states": [STATE0],
+                                          "forces": [[0.0, 0.0]], "substeps": [0]})
+                    P.recv_message(conn)
+                data = struct.pack(">I", 200) + b" " * 200
+                for i in range(len(data)):  # bounded: 204 bytes at most
+                    if self.stop.wait(self.every if i >= 4 else 0):
+                        return
+                    conn.sendall(data[i:i + 1])
+                    self.dripped += 1
+            except OSError:
+                return
+
+    def close(self):
+        self.stop.set()
+        self.sock.close()
+        self.thread.join(timeout=5)
+
+
+def test_a_dripping_server_is_abandoned_at_the_connect_deadline():
+    srv = DrippingServer()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(CfdTimeoutError) as e:
+            CfdClientPhysics(TINY, host="127.0.0.1", port=srv.port, connect_timeout=2.0)
+        waited = time.monotonic() - t0
+        assert 1.9 < waited < 3.0, waited  # one deadline for the whole request, not 2 s per byte
+        msg = str(e.value)
+        assert "did not answer 'hello' within 2 s (env.cfd.connect_timeout)" in msg, msg
+        assert "of 204 bytes of the reply had arrived" in msg, msg
+        assert srv.dripped >= 5  # bytes did arrive: a per-recv timeout would have waited for ever
+    finally:
+        srv.close()
+
+
+def test_a_server_dripping_a_step_reply_is_abandoned_at_the_step_deadline():
+    srv = DrippingServer(at_step=True)
+    try:
+        c = CfdClientPhysics(TINY, host="127.0.0.1", port=srv.port, connect_timeout=5.0, step_timeout=1.5)
+        c.reset(np.array([STATE0]))
+        t0 = time.monotonic()
+        with pytest.raises(CfdTimeoutError, match=r"did not answer 'step' within 1.5 s \(env.cfd.step_timeout\); \d+ of 204 bytes"):
+            c.advance(np.array([0.0]))
+        assert 1.4 < time.monotonic() - t0 < 2.5
+        c.close()
+    finally:
+        srv.close()
+
+
+# ------------------------------------------------------------------------------ bad inputs to the server
+def raw_frame(payload: bytes) -> bytes:
+    return struct.pack(">I", len(payload)) + payload
+
+
+def call_raw(sock, payload: bytes) -> dict:
+    sock.sendall(raw_frame(payload))
+    return P.recv_message(sock)
+
+
+def test_deeply_nested_json_is_bad_json_and_the_connection_goes_on(server):
+    with raw_connect(server) as s:
+        for depth in (100_000, 5000):
+            r = call_raw(s, b'{"type": "hello", "params": ' + b"[" * depth + b"]" * depth + b"}")
+            assert r["type"] == "error" and r["code"] == "bad_json", r
+            assert "nested too deeply" in r["message"]
+        r = call_raw(s, b"{" * 100_000)  # unbalanced too
+        assert r["code"] == "bad_json"
+        hello(s)
+
+
+HELLO_BAD = [
+    (b'{"type": "hello", "version": 1, "params": {"nx": "big"}}', "cfd.nx"),
+    (b'{"type": "hello", "version": 1, "params": {"nx": 1e999}}', "cfd.nx"),
+    (b'{"type": "hello", "version": 1, "params": {"nx": 1' + b"0" * 400 + b'}}', "cfd.nx"),
+    (b'{"type": "hello", "version": 1, "params": {"nx": 64.5}}', "cfd.nx"),
+    (b'{"type": "hello", "version": 1, "params": {"levels": true}}', "cfd.levels"),
+    (b'{"type": "hello", "version": 1, "params": {"reynolds": -1e999}}', "cfd.reynolds"),
+    (b'{"type": "hello", "version": 1, "params": {"markers": 3}}', "cfd.markers"),
+    (b'{"type": "hello", "version": 1, "params": [1, 2]}', "'params' must be an object"),
+    (b'{"type": "hello", "version": true}', "field 'version' must be an integer"),
+    (b'{"type": "hello", "version": 1.0}', "field 'version' must be an integer"),
+    (b'{"type": "hello", "version": "2"}', "field 'version' must be an integer"),
+    (b'{"type": "hello", "version": 1, "plates": 2}', "field 'plates'"),
+    (b'{"type": "hello", "version": 2, "plates": true}', "field 'plates'"),
+    (b'{"type": "hello", "version": 2, "plates": 0}', "field 'plates'"),
+]
+
+
+@pytest.mark.parametrize("payload,says", HELLO_BAD)
+def test_wrong_types_in_hello_are_bad_value(server, payload, says):
+    with raw_connect(server) as s:
+        r = call_raw(s, payload)
+        assert r["type"] == "error" and r["code"] == "bad_value", r
+        assert says in r["message"], r["message"]
+        assert call(s, {"type": "ping"})["type"] == "pong"  # the connection goes on
+
+
+LIMIT_BAD = [({"nx": 8192}, "cfd.nx"), ({"ny": 4100}, "cfd.ny"), ({"levels": 13}, "cfd.levels"),
+             ({"substeps": 1001}, "cfd.substeps"), ({"substeps": 1000000000}, "cfd.substeps"),
+             ({"max_substeps": 10 ** 6}, "cfd.max_substeps"), ({"cells_per_chord": 2048}, "cfd.cells_per_chord"),
+             ({"nx": 4096, "ny": 4096, "levels": 2}, "grid nodes"), ({"warmup_convective": 1e6}, "cfd.warmup_convective"),
+             ({"nx": 1024, "ny": 1024, "levels": 8}, "limit of 134217728")]
+
+
+@pytest.mark.parametrize("params,says", LIMIT_BAD)
+def test_requests_beyond_the_limits_are_bad_value(server, params, says):
+    with raw_connect(server) as s:
+        t0 = time.monotonic()
+        r = call(s, {"type": "hello", "version": 1, "params": {**TINY, **params}})
+        assert r["type"] == "error" and r["code"] == "bad_value", r
+        assert says in r["message"], r["message"]
+        assert time.monotonic() - t0 < 5  # refused before anything is built
+
+
+def test_too_many_plates_are_bad_value(server):
+    with raw_connect(server) as s:
+        r = call(s, {"type": "hello", "version": 2, "plates": 257, "params": TINY})
+        assert r["code"] == "bad_value" and "[1, 256]" in r["message"]
+        assert call(s, {"type": "hello", "version": 3})["code"] == "version"
+
+
+@pytest.mark.parametrize("rate", [1e5, 1e8, 1e300])
+def test_huge_pitch_rates_answer_diverged_then_a_reset_goes_on(server, rate):
+    with raw_connect(server) as s:
+        hello(s)
+        call(s, {"type": "reset", "state": STATE0})
+        r = call(s, {"type": "step", "pitch_rate": rate})
+        assert r["type"] == "error" and r["code"] == "diverged", r
+        assert call(s, {"type": "step", "pitch_rate": 0.0})["code"] == "not_ready"
+        assert call(s, {"type": "reset", "state": STATE0})["state"] == STATE0
+        assert call(s, {"type": "step", "pitch_rate": 0.0})["step"] == 1
+
+
+def test_pitch_rate_of_1e4_never_answers_internal(server):
+    with raw_connect(server) as s:
+        hello(s)
+        call(s, {"type": "reset", "state": STATE0})
+        for _ in range(5):
+            r = call(s, {"type": "step", "pitch_rate": 1e4})
+            assert r["type"] == "state" or r["code"] == "diverged", r
+            if r["type"] != "state":
+                break
+
+
+V2_BAD = [({"type": "reset", "plates": [0, 0], "states": [STATE0, STATE0]}, "distinct"),
+          ({"type": "reset", "plates": [3], "states": [STATE0]}, "field 'plates'"),
+          ({"type": "reset", "plates": [True], "states": [STATE0]}, "field 'plates'"),
+          ({"type": "reset", "plates": [], "states": []}, "field 'plates'"),
+          ({"type": "reset", "plates": [0], "states": [STATE0, STATE0]}, "field 'states'"),
+          ({"type": "reset", "plates": [0], "states": [[0, 0, -10]]}, "states[0]"),
+          ({"type": "reset", "plates": [0], "states": [[0, 0, -1000, 0, 0]]}, "above 10 speed0"),
+          ({"type": "reset", "plates": [0], "states": [STATE0], "params": [{"gravity": 0}]}, "params[0]"),
+          ({"type": "reset", "plates": [0], "states": [STATE0], "params": [{"density_ratio": -1}]}, "cfd.density_ratio"),
+          ({"type": "reset", "plates": [0], "states": [STATE0], "params": {"density_ratio": 2}}, "field 'params'"),
+          ({"type": "step", "pitch_rates": [0.0, 0.0]}, "list of 3 finite numbers"),
+          ({"type": "step", "pitch_rates": [0.0, "x", 0.0]}, "list of 3 finite numbers"),
+          ({"type": "step", "pitch_rates": [0, 0, 0], "active": [1, 0, 1]}, "list of 3 booleans"),
+          ({"type": "step", "pitch_rate": 0.0}, "pitch_rates")]
+
+
+def test_version_2_bad_requests_are_bad_value_and_change_nothing(server):
+    with raw_connect(server) as s:
+        assert call(s, {"type": "hello", "version": 2, "plates": 3, "params": TINY})["plates"] == 3
+        ok = call(s, {"type": "reset", "plates": [0, 1, 2], "states": [STATE0] * 3})
+        assert ok["status"] == ["ok"] * 3
+        for msg, says in V2_BAD:
+            r = call(s, msg)
+            assert r["type"] == "error" and r["code"] == "bad_value", (msg, r)
+            assert says in r["message"], (msg, r["message"])
+        r = call(s, {"type": "step", "pitch_rates": [0.0, 0.0, 0.0]})
+        assert r["status"] == ["ok"] * 3 and r["step"] == [1, 1, 1]  # nothing was stepped or reset before
+
+
+def test_step_before_reset_reports_not_reset_plates(server):
+    with raw_connect(server) as s:
+        call(s, {"type": "hello", "version": 2, "plates": 2, "params": TINY})
+        call(s, {"type": "reset", "plates": [1], "states": [STATE0]})
+        r = call(s, {"type": "step", "pitch_rates": [0.0, 0.0]})
+        assert r["status"] == ["not_reset", "ok"] and r["states"][0] is None and r["step"] == [0, 1]
+
+
+# ------------------------------------------------------------------------------ server resources
+class _SlowBuild:
+    def __init__(self, seconds):
+        self.seconds, self.calls = seconds, []
+
+    def __call__(self, p):
+        self.calls.append(p.nx)
+        time.sleep(self.seconds if p.nx == 128 else 0.0)
+        return object()
+
+
+def _params(**kw):
+    from aerorl.cfd.solver import CfdParams
+
+    return CfdParams(**{**TINY, **kw})
+
+
+def test_building_one_grid_does_not_block_other_grids():
+    from aerorl.cfd.server import OperatorCache
+
+    build = _SlowBuild(2.0)
+    cache = OperatorCache(build=build)
+    slow = threading.Thread(target=cache.acquire, args=(_params(nx=128),))
+    slow.start()
+    time.sleep(0.2)
+    t0 = time.monotonic()
+    key, _ = cache.acquire(_params())  # another grid while the first is being built
+    assert time.monotonic() - t0 < 0.5
+    t0 = time.monotonic()
+    cache.acquire(_params(nx=128))  # the same grid waits for that one build
+    assert time.monotonic() - t0 > 1.0
+    slow.join()
+    assert build.calls == [128, 64]  # built once each
+
+
+def test_operator_cache_keeps_sets_in_use_and_a_bounded_number_of_unused_ones():
+    from aerorl.cfd.server import OperatorCache
+
+    cache = OperatorCache(max_idle=2, build=lambda p: object())
+    keys = [cache.acquire(_params(nx=64 + 8 * i))[0] for i in range(5)]
+    assert len(cache.keys()) == 5  # all in use
+    for k in keys[:4]:
+        cache.release(k)
+    assert cache.keys() == [keys[2], keys[3], keys[4]]  # the two most recently used unused ones, and the one in use
+    cache.release(keys[4])
+    assert cache.keys() == [keys[3], keys[4]]
+    k2, ops = cache.acquire(_params(nx=64 + 8 * 3))
+    assert k2 == keys[3] and cache.users(k2) == 1
+
+
+def test_is_loopback():
+    from aerorl.cfd.server import is_loopback
+
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.10") and not is_loopback("example.org")
+
+
+@pytest.fixture(scope="module")
+def strict_server(cache):
+    cmd = [sys.executable, "-m", "aerorl.cfd.server", "--max-connections", "2", "--idle-timeout", "1.5",
+           "--frame-timeout", "1", "--token", "s3cret"]
+    srv = ServerProcess(cache_dir=cache, start_timeout=60, server_cmd=cmd)
+    yield srv
+    srv.stop()
+
+
+def _closed_within(sock, seconds) -> bool:
+    sock.settimeout(seconds)
+    try:
+        return sock.recv(1) == b""
+    except socket.timeout:
+        return False
+
+
+def test_token_is_required_when_set(strict_server):
+    with _pinged_connection(strict_server) as s:
+        r = call(s, {"type": "hello", "version": 1, "params": TINY})
+        assert r["code"] == "auth" and _closed_within(s, 5)
+    with raw_connect(strict_server) as s:
+        assert call(s, {"type": "hello", "version": 1, "params": TINY, "token": "s3cre"})["code"] == "auth"
+    with raw_connect(strict_server) as s:
+        assert call(s, {"type": "hello", "version": 1, "params": TINY, "token": 12})["code"] == "auth"
+    with raw_connect(strict_server) as s:
+        assert call(s, {"type": "hello", "version": 1, "params": TINY, "token": "s3cret"})["type"] == "ready"
+    with CfdClientPhysics(TINY, host=strict_server.host, port=strict_server.port, token="s3cret") as c:
+        assert c.reset(np.array([STATE0])).shape == (1, 5)
+    with pytest.raises(CfdServerError, match=r"\[auth\]"):
+        CfdClientPhysics(TINY, host=strict_server.host, port=strict_server.port, token="wrong")
+
+
+def test_connections_beyond_the_cap_are_refused_politely(strict_server):
+    a, b = _pinged_connection(strict_server), _pinged_connection(strict_server)
+    try:
+        with raw_connect(strict_server) as c:
+            r = P.recv_message(c)
+            assert r["code"] == "busy" and "2 connections" in r["message"]
+            assert _closed_within(c, 5)
+    finally:
+        a.close()
+        b.close()
+    _pinged_connection(strict_server).close()  # the slots come free
+
+
+def _pinged_connection(server):
+    """A connection that the server serves (retrying while earlier connections are being closed)."""
+    deadline = time.monotonic() + 5
+    while True:
+        s = raw_connect(server)
+        if call(s, {"type": "ping"})["type"] == "pong":
+            return s
+        s.close()
+        assert time.monotonic() < deadline, "the server stayed busy"
+        time.sleep(0.1)
+
+
+def test_idle_and_dripping_connections_are_closed(strict_server):
+    with _pinged_connection(strict_server) as s:
+        t0 = time.monotonic()
+        assert _closed_within(s, 6)  # silent: closed after the idle timeout
+        assert 1.2 < time.monotonic() - t0 < 5
+    with _pinged_connection(strict_server) as s:
+        s.sendall(struct.pack(">I", 50) + b'{"type"')  # a frame that never completes
+        t0 = time.monotonic()
+        assert _closed_within(s, 6)
+        assert 0.8 < time.monotonic() - t0 < 4
+
+
+# ------------------------------------------------------------------------------ version 2 sessions
+F64 = {**TINY, "precision": "float64"}
+
+
+def test_version_1_and_version_2_clients_on_one_server(server):
+    """A raw version-1 session and a version-2 client side by side give one plate the same flight."""
+    rates = [300.0, -200.0, 500.0, 0.0]
+    with raw_connect(server) as s, CfdBatchPhysics(2, F64, host=server.host, port=server.port) as b:
+        assert call(s, {"type": "hello", "version": 1, "params": F64})["version"] == 1
+        call(s, {"type": "reset", "state": STATE0})
+        b.reset(np.array([STATE0, STATE0]))
+        for r in rates:
+            v1 = call(s, {"type": "step", "pitch_rate": r})
+            v2 = b.advance(np.array([r, -r]))
+            np.testing.assert_allclose(v2[0], v1["state"], rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(b.last_forces[0], v1["force"], rtol=1e-10, atol=1e-15)
+        assert v1["step"] == len(rates) and call(s, {"type": "ping"}) == {"type": "pong", "version": 1, "versions": [1, 2]}
+
+
+def _alone(server, rates, state=STATE0, body=None):
+    with CfdClientPhysics(F64, host=server.host, port=server.port) as c:
+        c.reset(np.array([state]), body_params=None if body is None else [body])
+        out = []
+        for r in rates:
+            out.append((c.advance(np.array([r]))[0].copy(), c.last_forces[0].copy()))
+        return out
+
+
+def test_plates_of_a_session_advance_exactly_as_alone(server):
+    rng = np.random.default_rng(3)
+    rates = rng.uniform(-500, 500, size=(8, 3))
+    bodies = [None, {"density_ratio": 5.0}, {"thickness_ratio": 0.05}]
+    states = [STATE0, [0.0, 0.0, -9.0, 0.5, 0.1], STATE0]
+    with CfdBatchPhysics(3, F64, host=server.host, port=server.port) as b:
+        b.reset(np.array(states), body_params=bodies)
+        got = [(b.advance(r).copy(), b.last_forces.copy()) for r in rates]
+    for i in range(3):
+        alone = _alone(server, rates[:, i], states[i], bodies[i])
+        for k in range(len(rates)):
+            np.testing.assert_allclose(got[k][0][i], alone[k][0], rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(got[k][1][i], alone[k][1], rtol=1e-10, atol=1e-15)
+    assert not np.allclose(got[-1][0][0], got[-1][0][2])  # the plates did differ
+
+
+def test_a_diverging_plate_answers_diverged_and_the_others_go_on(server):
+    from aerorl.cfd.client import CfdDivergedError
+
+    rates = np.array([[200.0, 1e7, -300.0], [100.0, 0.0, 50.0], [-100.0, 0.0, 0.0]])
+    with CfdBatchPhysics(3, F64, host=server.host, port=server.port) as b:
+        b.reset(np.array([STATE0] * 3))
+        before = b.state[1].copy()
+        with pytest.raises(CfdDivergedError, match=r"plate\(s\) \[1\] diverged") as e:
+            b.advance(rates[0])
+        assert e.value.plates == [1] and b.status == ["ok", "diverged", "ok"]
+        np.testing.assert_array_equal(b.state[1], before)  # its last finite state
+        mask = np.array([True, False, True])
+        s1 = b.advance(rates[1], mask)
+        assert b.status == ["ok", "diverged", "ok"]
+        np.testing.assert_array_equal(s1[1], before)
+        s2 = b.advance(rates[2], mask)
+    alone0 = _alone(server, rates[:, 0])
+    alone2 = _alone(server, rates[:, 2])
+    np.testing.assert_allclose(s2[0], alone0[2][0], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(s2[2], alone2[2][0], rtol=1e-12, atol=1e-15)
+
+
+def test_plates_reset_mid_batch(server):
+    rates = np.array([[300.0, -300.0]] * 6)
+    with CfdBatchPhysics(2, F64, host=server.host, port=server.port) as b:
+        b.reset(np.array([STATE0, STATE0]))
+        for k in range(3):
+            b.advance(rates[k])
+        st = b.reset(np.array([STATE0]), [1])  # plate 1 starts over while plate 0 flies on
+        assert st[1].tolist() == STATE0 and b.status == ["idle", "ok"]
+        for k in range(3, 6):
+            st = b.advance(rates[k])
+    alone0 = _alone(server, rates[:, 0])
+    alone1 = _alone(server, rates[3:, 1])
+    np.testing.assert_allclose(st[0], alone0[5][0], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(st[1], alone1[2][0], rtol=1e-12, atol=1e-15)
+
+
+def test_clients_are_context_managers_and_collection_does_no_network_io(server, cache, monkeypatch):
+    from aerorl.envs.cfd import CfdGliderEnv
+
+    with CfdGliderEnv(cfd={"solver": TINY, "cache_dir": cache}) as env:
+        env.reset(seed=0)
+        proc = env.physics.server.proc
+    assert proc.wait(timeout=10) is not None  # closed at the end of the block
+    c = CfdClientPhysics(TINY, host=server.host, port=server.port)
+    sent = []
+    monkeypatch.setattr(P, "send_message", lambda *a, **k: sent.append(a))  # any message sent from __del__ lands here
+    monkeypatch.setattr(P, "recv_message", lambda *a, **k: sent.append(a))
+    sock = c.sock
+    c.__del__()
+    assert sent == [] and sock.fileno() == -1

@@ -155,6 +155,9 @@ def _params(values, allowed: set, where: str) -> dict:
 
 
 def _make_params(base: CfdParams | None, values: dict) -> CfdParams:
+    for k, v in values.items():  # numbers beyond the double range (1e999 parses as inf, 10**400 is an int)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and not P.is_finite_number(v):
+            raise P.ProtocolError("bad_value", f"cfd.{k}={P._short(v)} is not allowed: a finite number")
     try:
         return CfdParams(**values) if base is None else dataclasses.replace(base, **values)
     except (ConfigError, TypeError, ValueError, OverflowError) as e:
