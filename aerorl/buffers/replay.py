@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from aerorl.errors import require
+from aerorl.errors import FileFormatError, require
 
 FORMAT_VERSION = 1
 
@@ -92,21 +92,76 @@ class ReplayBuffer:
         os.replace(tmp, path)
 
     def load(self, path) -> None:
-        with np.load(path, allow_pickle=False) as f:
-            version = int(f["format_version"]) if "format_version" in f else None
-            if version != FORMAT_VERSION:
-                raise ValueError(f"{path}: replay buffer format version {version}, expected {FORMAT_VERSION}")
-            for key, mine in (("capacity", self.capacity), ("obs_dim", self.obs_dim), ("act_dim", self.act_dim)):
-                if int(f[key]) != mine:
-                    raise ValueError(f"{path}: buffer {key}={int(f[key])} does not match this buffer's {key}={mine}")
-            size, pos, data = f["size"], f["pos"], f["data"]
-        if size.shape != (self.members,) or data.shape[0] != self.members or data.shape[2] != self.row:
-            raise ValueError(f"{path}: buffer of {size.shape[0]} members with rows of {data.shape[2]} values "
-                             f"does not match {self.members} members with rows of {self.row}")
+        """Replace the rings with those of a file written by :meth:`save`, after checking it all.
+
+        A file that is not such an archive, of another format version or shape, or whose ``size``,
+        ``pos`` or data are out of range (size > capacity or > the rows stored, pos outside
+        [0, capacity) or not where the ring's next write goes, non-integer counters, NaN or infinite
+        values, a ``terminated`` flag other than 0 or 1) is refused with a
+        :class:`~aerorl.errors.FileFormatError` naming it; the buffer is then left as it was."""
+        path = Path(path)
+        header, size, pos, data = self._read(path)
+
+        def refuse(problem):
+            raise FileFormatError(path, problem)
+
+        version = header["format_version"]
+        if version != FORMAT_VERSION:
+            refuse(f"replay buffer format version {version}, expected {FORMAT_VERSION}")
+        for key, mine in (("capacity", self.capacity), ("obs_dim", self.obs_dim), ("act_dim", self.act_dim)):
+            if header[key] != mine:
+                refuse(f"buffer {key}={header[key]} does not match this buffer's {key}={mine}")
+        for name, a in (("size", size), ("pos", pos)):
+            if a.dtype.kind not in "iu":
+                refuse(f"{name} holds {a.dtype} values, expected integers (transitions per member)")
+        if size.shape != (self.members,) or pos.shape != (self.members,) or data.ndim != 3 \
+                or data.shape[0] != self.members or data.shape[2] != self.row:
+            refuse(f"buffer of size {size.shape}, pos {pos.shape} and data {data.shape} does not match "
+                   f"{self.members} members with rows of {self.row} values")
+        if data.dtype != np.float32:
+            refuse(f"data holds {data.dtype} values, expected float32")
+        stored = data.shape[1]
+        if np.any(size < 0) or np.any(size > self.capacity):
+            refuse(f"size {size.tolist()} outside [0, capacity={self.capacity}]")
+        if np.any(size > stored) or stored > max(int(size.max(initial=0)), 0):
+            refuse(f"size {size.tolist()} does not match the {stored} rows stored (the largest size)")
+        if np.any(pos < 0) or np.any(pos >= self.capacity):
+            refuse(f"pos {pos.tolist()} outside [0, capacity={self.capacity})")
+        filling = size < self.capacity
+        if np.any(pos[filling] != size[filling]):
+            refuse(f"pos {pos.tolist()} is not the next write position of rings holding {size.tolist()} transitions")
+        held = np.arange(stored)[None, :] < size[:, None]  # (E, stored): rows that hold a transition
+        if not np.all(np.isfinite(data[held])):
+            refuse("data holds NaN or infinite values")
+        flag = data[..., self._slices["terminated"]][held]
+        if not np.all((flag == 0.0) | (flag == 1.0)):
+            refuse(f"terminated flags {np.unique(flag[(flag != 0.0) & (flag != 1.0)])[:5].tolist()} are not 0 or 1")
         self.data.zero_()
-        self.data[:, : data.shape[1]] = torch.from_numpy(data).to(self.device)
+        self.data[:, :stored] = torch.from_numpy(data).to(self.device)
         self.size = size.astype(np.int64).copy()
         self.pos = pos.astype(np.int64).copy()
+
+    @staticmethod
+    def _read(path: Path):
+        """(header {format_version, capacity, obs_dim, act_dim: int or None}, size, pos, data) of a buffer file."""
+        if not path.is_file():
+            raise FileFormatError(path, "no such file")
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                missing = [k for k in ("capacity", "obs_dim", "act_dim", "size", "pos", "data") if k not in f.files]
+                if missing:
+                    raise FileFormatError(path, f"not a replay buffer file: lacks {missing}")
+                header = {}
+                for key in ("format_version", "capacity", "obs_dim", "act_dim"):
+                    v = f[key] if key in f.files else None
+                    if v is not None and (v.shape != () or v.dtype.kind not in "iu"):
+                        raise FileFormatError(path, f"{key} is {v.dtype} {v.shape}, expected one integer")
+                    header[key] = None if v is None else int(v)
+                return header, f["size"], f["pos"], f["data"]
+        except FileFormatError:
+            raise
+        except Exception as err:  # noqa: BLE001 - every failure of a received file becomes one clear error
+            raise FileFormatError(path, f"not a readable NumPy archive ({type(err).__name__}: {err})") from None
 
     def state_dict(self) -> dict:
         return {"generator": self.generator.get_state()}
