@@ -845,3 +845,31 @@ def test_clients_are_context_managers_and_collection_does_no_network_io(server, 
     sock = c.sock
     c.__del__()
     assert sent == [] and sock.fileno() == -1
+
+
+def test_distinct_plate_masses_per_grid_are_bounded(server):
+    from aerorl.cfd.server import SERVER_LIMITS
+
+    limit = SERVER_LIMITS["masses"]
+    with raw_connect(server) as s:
+        call(s, {"type": "hello", "version": 2, "plates": 1, "params": {**TINY, "reynolds": 299.0}})  # a grid of its own
+        for k in range(limit):
+            r = call(s, {"type": "reset", "plates": [0], "states": [STATE0], "params": [{"density_ratio": 10.0 + k}]})
+            assert r["type"] == "states", (k, r)
+        r = call(s, {"type": "reset", "plates": [0], "states": [STATE0], "params": [{"density_ratio": 1000.0}]})
+        assert r["code"] == "bad_value" and f"the limit is {limit}" in r["message"]
+        assert call(s, {"type": "reset", "plates": [0], "states": [STATE0], "params": [{"density_ratio": 10.0}]})["type"] == "states"
+
+
+def test_a_reset_whose_client_has_gone_stops(server):
+    """The initial flow of a long warm-up is abandoned when its client disconnects."""
+    with raw_connect(server) as s:
+        hello(s, {**TINY, "warmup_convective": 200.0})  # 10000 time steps: many seconds
+        P.send_message(s, {"type": "reset", "state": [0.0, 0.0, -10.0, 0.0, 0.0123]})
+        time.sleep(0.3)
+    deadline = time.monotonic() + 20
+    while "closed its connection during a reset" not in server.stderr_tail(20000):
+        assert time.monotonic() < deadline, server.stderr_tail(2000)
+        time.sleep(0.2)
+    with raw_connect(server) as s:
+        hello(s)

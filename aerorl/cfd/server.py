@@ -60,6 +60,7 @@ SERVER_LIMITS = {
     "idle_timeout": 3600.0,  # default of --idle-timeout [s]
     "frame_timeout": 60.0,  # default of --frame-timeout [s]
     "idle_operator_sets": 4,  # operator sets kept with no session using them
+    "masses": 64,  # distinct plate masses per operator set (each keeps its own factorisation)
 }
 
 
@@ -73,6 +74,7 @@ class _Entry:
         self.lock = threading.Lock()  # held while this key's operators are built
         self.ops: Operators | None = None
         self.users = 0
+        self.masses: set[float] = set()
 
 
 def build_operators(p: CfdParams) -> Operators:
@@ -131,6 +133,17 @@ class OperatorCache:
         for k in idle[: max(0, len(idle) - self.max_idle)]:
             del self._entries[k]
             log.info("dropped unused operators %s", k)
+
+    def admit_masses(self, key: str, masses) -> None:
+        """Refuse (bad_value) masses that would take an operator set beyond SERVER_LIMITS['masses']
+        distinct ones: the solver keeps one factorisation of the force system per mass."""
+        with self._lock:
+            e = self._entries[key]
+            new = {float(m) for m in masses} - e.masses
+            if len(e.masses) + len(new) > SERVER_LIMITS["masses"]:
+                raise P.ProtocolError("bad_value", f"this grid already has {len(e.masses)} distinct plate masses (density_ratio x "
+                                      f"thickness_ratio), the limit is {SERVER_LIMITS['masses']}")
+            e.masses |= new
 
     def keys(self) -> list[str]:
         with self._lock:
@@ -293,6 +306,7 @@ class Session:
             raise P.ProtocolError("bad_value", f"state {j}: speed {speed:g} m/s is above 10 speed0 = {10 * self.params.speed0:g}")
 
     def _reset(self, plates, states, masses):
+        self.operators.admit_masses(self.op_key, masses)
         s = self.solver
         t0 = time.perf_counter()
         flows = {}
