@@ -10,6 +10,7 @@
 - ``targets``: the Task 2 domain, evaluation, random and out-of-domain B positions, coloured by the
   fraction of policies that reached each (Figs. 16-17, Table B1).
 - ``sample_efficiency``: control steps to the first winning evaluation per setting and agent.
+- ``forest``: per-cell log odds ratios of ours against the paper's, with the pooled one.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def _save(fig, stem: Path) -> Path:
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(stem.with_suffix(".png"), dpi=120, bbox_inches="tight")
-    fig.savefig(stem.with_suffix(".pdf"), bbox_inches="tight")
+    fig.savefig(stem.with_suffix(".pdf"), bbox_inches="tight", metadata={"CreationDate": None})  # reproducible bytes
     _plt().close(fig)
     return stem.with_suffix(".png")
 
@@ -270,7 +271,8 @@ def wins_heatmap(rows, stem, metric: str | None = None) -> Path | None:
     """Won out of n per setting and agent: ours (left) and the paper's (right), as fractions. A
     table with several metrics (Table 5: evaluation and random points; Table B1: six ood targets)
     gets one line per (setting, metric) unless ``metric`` picks one (``wins_grid``). ``!``: the
-    paper's value is outside our 95% interval; ``†``: a row kept from an earlier analysis."""
+    row's flag (two-sided Fisher exact test against the paper, p < 0.05); ``†``: a row kept from an
+    earlier analysis."""
     grid = wins_grid(rows, metric)
     if grid is None:
         return None
@@ -278,7 +280,7 @@ def wins_heatmap(rows, stem, metric: str | None = None) -> Path | None:
     wide = max(len(s) for s in labels) > 14
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(8 + 0.6 * wide, 0.4 * len(labels) + 1.6), sharey=True)
-    for ax, data, title, txt in ((axes[0], ours, "ours (!: paper outside our 95% CI; †: kept row)", txt_o),
+    for ax, data, title, txt in ((axes[0], ours, "ours (!: Fisher p < 0.05 against the paper; †: kept row)", txt_o),
                                  (axes[1], paper, "paper", txt_p)):
         im = ax.imshow(data, cmap="RdYlGn", vmin=0, vmax=1, aspect="auto")
         ax.set_xticks(range(len(AGENTS)), [a.upper() for a in AGENTS])
@@ -288,6 +290,31 @@ def wins_heatmap(rows, stem, metric: str | None = None) -> Path | None:
                 ax.text(j, i, txt[i][j] or "-", ha="center", va="center", fontsize=7)
     axes[0].set_yticks(range(len(labels)), labels)
     fig.colorbar(im, ax=axes, label="won fraction", shrink=0.8)
+    return _save(fig, stem)
+
+
+def forest(labels, est, lo, hi, stem, pooled=None) -> Path | None:
+    """Forest plot: one line per cell, its log odds ratio (ours against the paper's) and 95%
+    interval; ``pooled``: (odds ratio, lo, hi) drawn as a band and a diamond at the bottom."""
+    if not labels:
+        return None
+    plt = _plt()
+    n = len(labels)
+    fig, ax = plt.subplots(figsize=(6.5, 0.17 * n + 1.4))
+    y = np.arange(n)[::-1] + 1
+    ax.errorbar(est, y, xerr=[np.subtract(est, lo), np.subtract(hi, est)], fmt="o", ms=3, color="k", lw=0.8)
+    ax.axvline(0.0, color="0.5", lw=0.8)
+    ticks, names = list(y), list(labels)
+    if pooled is not None:
+        m, a, b = np.log(pooled)
+        ax.axvspan(a, b, color="tab:blue", alpha=0.15, lw=0)
+        ax.plot([a, m, b, m, a], [0, 0.3, 0, -0.3, 0], color="tab:blue")
+        ticks.append(0)
+        names.append("pooled (Mantel-Haenszel)")
+    ax.set_yticks(ticks, names, fontsize=6)
+    ax.set_ylim(-0.8, n + 0.8)
+    ax.set_xlabel("log odds ratio of winning, ours / paper's (95% CI; 0.5 added to tables with a zero)")
+    fig.tight_layout()
     return _save(fig, stem)
 
 

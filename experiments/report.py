@@ -12,9 +12,12 @@ import math
 from pathlib import Path
 
 from experiments import figures as F
-from experiments.paper import CASE_NAMES, METRICS
+from experiments.paper import CASE_NAMES, CFD_TABLES, METRICS
 from experiments.runs import collect
-from experiments.tables import keep_earlier_rows, reliability, table_rows, write_csv
+from experiments.tables import (VERDICT_DRAWS, VERDICT_SEED, keep_earlier_rows, reliability, table_rows, verdict,
+                                write_csv)
+
+CFD_PRESETS = tuple(dict.fromkeys(p for ps in CFD_TABLES.values() for p in ps))
 
 
 def _rel(p) -> str:
@@ -70,13 +73,14 @@ def markdown(rows, table: str, rel: dict | None = None, roots=(), figures=(), ea
     lines = [f"# {table}: ours vs Berger et al. (2024)", ""]
     if roots:
         lines += ["Runs: " + ", ".join(f"`{_rel(r)}`" for r in roots), ""]
-    lines += ["Won/n of our trials with its 95% Wilson interval, beside the paper's won/20. **!** marks a "
-              "paper value outside our interval (Fisher's exact p compares the two samples: our n trials and the paper's 20). "
+    lines += ["Won/n of our trials with its 95% Wilson interval (a description of our rate), beside the paper's "
+              "won/20. **!** flags a cell whose two-sided Fisher exact test of the two samples (our n trials, the "
+              "paper's 20) has p < 0.05, the test named before computing; Boschloo's exact p is given beside it. "
               "Test return: mean and IQM over trials. Steps to won: control steps (samples) at the first "
               "evaluation that reached every target, median [IQR] over trials that got there (k/n). Steps to 105: "
               "the same for an evaluation return >= 105 (default reward, Task 1 only).", ""]
     head = ["case", "agent"] + (["metric"] if multi else []) + ["ours", "95% CI", "paper", "!", "Fisher p",
-                                                                   "test return mean / IQM", "steps to won (k/n)",
+                                                                   "Boschloo p", "test return mean / IQM", "steps to won (k/n)",
                                                                    "steps to 105 (k/n)"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -87,13 +91,14 @@ def markdown(rows, table: str, rel: dict | None = None, roots=(), figures=(), ea
             ours += " †"
         cells = [r["case"], r["agent"]] + ([r["metric"]] if multi else []) + [
             ours, ci, pap, "**!**" if r["flag"] else "", _num(r["fisher_p"], "{:.3f}"),
+            _num(r.get("boschloo_p"), "{:.3f}"),
             f"{_num(r['return_mean'])} / {_num(r['return_iqm'])}" if r["n"] else "-",
             f"{r['steps_to_won']} ({r['reached_won']}/{r['n']})" if r["n"] else "-",
             f"{r['steps_to_105']} ({r['reached_105']}/{r['n']})" if r["reached_105"] is not None else "-"]
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     ran = [r for r in rows if r["n"]]
     if ran:
-        lines += ["", f"Rows run: {len(ran)} of {len(rows)}; flagged: {sum(bool(r['flag']) for r in ran)}."]
+        lines += ["", f"Rows run: {len(ran)} of {len(rows)}; flagged (Fisher p < 0.05): {sum(bool(r['flag']) for r in ran)}."]
     kept = [r for r in rows if r.get("kept")]
     if kept:
         lines += ["", f"† {len(kept)} rows are kept from an earlier analysis of runs that are no longer under the "
@@ -136,6 +141,9 @@ def analyse(table: str, roots, out_dir, presets=None, figures: bool = True, n_bo
         listed = [out_dir / "figures" / n for n in prev.get("figures", [])]
         figs = [str(p) for p in listed if p.exists()] or sorted(str(p) for p in (out_dir / "figures").glob(f"{table}_*.png"))
         drawn = bool(prev.get("figures_drawn")) and bool(listed)
+        wins = out_dir / "figures" / f"{table}_wins.png"
+        if str(wins) in figs:  # the won/n heat map reads only the rows (their flags): redrawn from them
+            F.wins_heatmap(rows, wins.with_suffix(""))
     write_csv(rows, out_dir / f"{table}.csv")
     (out_dir / f"{table}.md").write_text(markdown(rows, table, rel, roots, figs, earlier, drawn=drawn))
     out = {"rows": rows, "reliability": rel, **({"earlier_reliability": earlier} if earlier else {}),
@@ -145,9 +153,11 @@ def analyse(table: str, roots, out_dir, presets=None, figures: bool = True, n_bo
 
 
 def analyse_summary(roots, out_dir, tables=("table2", "table3", "table4"), n_boot: int = 2000,
-                    table_rows_by_name: dict | None = None) -> dict:
+                    table_rows_by_name: dict | None = None, draws: int = VERDICT_DRAWS, seed: int = VERDICT_SEED) -> dict:
     """Every setting of Tables 2-4 together (paper Figure 15): out_dir/summary.md, summary.csv and
-    figures/summary_wins (heat map of won/20 per setting and agent, ours beside the paper's).
+    figures/summary_wins (heat map of won/20 per setting and agent, ours beside the paper's), the
+    overall verdict over the low-order cells with archived trials (tables.verdict; CFD rows, of a
+    few seeds, apart) in summary.md and summary.json, and its forest plot figures/summary_forest.
     table_rows_by_name: the rows of each table as ``analyse`` returned them (with the rows it kept,
     marked †); without it the rows are computed from the trials under the roots. The heat map reads
     only the rows, so it is drawn in either case; the reliability statistics need every trial and
@@ -164,9 +174,50 @@ def analyse_summary(roots, out_dir, tables=("table2", "table3", "table4"), n_boo
                 rows.append(r)
     presets = list(dict.fromkeys(r["preset"] for r in rows))
     rel = reliability(trials, presets, n_boot=n_boot)
-    fig = F.wins_heatmap(rows, out_dir / "figures" / "summary_wins", metric="won")
+    ver = verdict(rows, draws, seed, exclude=CFD_PRESETS)
+    figs = [F.wins_heatmap(rows, out_dir / "figures" / "summary_wins", metric="won")]
+    if ver:
+        cells = ver["per_cell"]
+        figs.append(F.forest([f"{F.case_label(c['preset'])} {c['agent'].upper()}" for c in cells], [c["log_or"] for c in cells],
+                             [c["log_or_lo"] for c in cells], [c["log_or_hi"] for c in cells],
+                             out_dir / "figures" / "summary_forest", pooled=(ver["mh_or"], ver["mh_lo"], ver["mh_hi"])))
+    figs = [f for f in figs if f]
     write_csv(rows, out_dir / "summary.csv")
-    md = markdown(rows, "table2", rel, roots, [fig] if fig else [])
+    md = markdown(rows, "table2", rel, roots, figs)
     md = md.replace("# table2: ours vs", "# Every setting of Tables 2-4 (Figure 15): ours vs", 1)
+    if ver:
+        head, sep, tail = md.partition("\n## Reliability")
+        md = head + "\n".join(verdict_lines(ver)) + "\n" + sep + tail
     (out_dir / "summary.md").write_text(md)
-    return {"rows": rows, "reliability": rel}
+    (out_dir / "summary.json").write_text(json.dumps({"verdict": ver}, indent=1, default=str))
+    return {"rows": rows, "reliability": rel, "verdict": ver}
+
+
+def verdict_lines(v: dict) -> list:
+    """The overall verdict (tables.verdict) in Markdown."""
+    pw = v["power"]
+    smallest = sorted(v["per_cell"], key=lambda c: c["fisher_p"])[:5]
+    lines = ["", "## Overall verdict: ours against the paper's, every cell at once", "",
+             f"Over the {v['cells']} cells with archived trials ({v['won']}/{v['trials']} trials won, the paper "
+             f"{v['paper_won']}/{v['paper_trials']})" + (f"; left out: {', '.join(v['left_out'])}" if v["left_out"] else "")
+             + ". Each cell is a 2x2 table (ours, the paper's; won, lost).", "",
+             "| statistic | value | p |", "|---|---|---|",
+             f"| Pearson X^2, summed over the cells ({v['df']} with both outcomes) | {v['x2']:.2f} | {v['x2_p']:.3f} |",
+             f"| likelihood-ratio G, summed | {v['g']:.2f} | {v['g_p']:.3f} |",
+             f"| Mantel-Haenszel pooled odds ratio, ours / paper's (95% CI, Robins-Breslow-Greenland) | "
+             f"{v['mh_or']:.3f} [{v['mh_lo']:.3f}, {v['mh_hi']:.3f}] | |",
+             f"| cells flagged by Fisher's exact test (two-sided, p < {v['alpha']:g}) | {v['flagged']} of {v['cells']} | |",
+             f"| smallest Holm-adjusted Fisher p | {v['holm_min']:.3f} | |", "",
+             f"The p of X^2 and G are exact conditional Monte Carlo p-values: each cell's table drawn "
+             f"{v['draws']} times with its margins fixed (hypergeometric), numpy seed {v['seed']}. "
+             "Smallest Fisher p (Holm-adjusted over every cell):", "",
+             "| cell | ours | paper | Fisher p | Boschloo p | Holm p |", "|---|---|---|---|---|---|"]
+    for c in smallest:
+        lines.append(f"| {c['case']} {c['agent']} | {c['won']}/{c['n']} | {c['paper_won']}/{c['paper_of']} | "
+                     f"{c['fisher_p']:.3f} | {c['boschloo_p']:.3f} | {c['holm_p']:.3f} |")
+    lines += ["", "What \"no cell differs\" can mean with 20 trials a side: a two-sided Fisher test at 5% of 20 "
+              "trials against 20 detects a win rate of 0.85 against 1.0 with probability "
+              f"{pw['0.85 vs 1']:.3f}, 0.75 against 0.95 with {pw['0.75 vs 0.95']:.3f}, 0.5 against 0.8 with "
+              f"{pw['0.5 vs 0.8']:.3f} (exact, by enumerating every pair of counts). The pooled statistics "
+              "above are the ones with power against a difference shared by many cells."]
+    return lines

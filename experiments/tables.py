@@ -14,7 +14,8 @@ import numpy as np
 
 from experiments.paper import AGENTS, CASE_NAMES, CFD_TABLES, METRICS, OOD_LABELS, TABLES, load_paper
 from experiments.runs import Trial, _same, group, steps_to
-from experiments.stats import fisher_p, iqm, prob_improvement, stratified_bootstrap, wilson
+from experiments.stats import (ALPHA, boschloo_p, conditional_mc, fisher_p, fisher_power, holm, iqm, log_odds_ratio,
+                               mantel_haenszel, prob_improvement, stratified_bootstrap, wilson)
 
 
 # ============================================================================ metrics
@@ -50,7 +51,7 @@ def _fmt_steps(v: np.ndarray) -> str:
 
 def table_rows(trials, table: str, presets=None, paper=None) -> list[dict]:
     """One row per preset x agent x metric of a table: our won/n with its Wilson interval beside
-    the paper's won/20, the flag (paper's rate outside our interval), Fisher's p, test returns,
+    the paper's won/20, the flag and the two exact tests (compare_with_paper), test returns,
     and sample efficiency."""
     paper = load_paper() if paper is None else paper
     if presets is None:
@@ -68,12 +69,7 @@ def table_rows(trials, table: str, presets=None, paper=None) -> list[dict]:
                        "metric": metric, "n": n, "won": k if n else None, "rate": k / n if n else None,
                        "ci_lo": lo if n else None, "ci_hi": hi if n else None,
                        "paper_won": pk, "paper_of": pn}
-                if n and pk is not None:
-                    prate = pk / pn
-                    row["flag"] = bool(prate < lo - 1e-12 or prate > hi + 1e-12)
-                    row["fisher_p"] = fisher_p(k, n, pk, pn)
-                else:
-                    row["flag"], row["fisher_p"] = None, None
+                compare_with_paper(row)
                 rets = np.array([t.test_return for t in ts])
                 row["return_mean"] = float(rets.mean()) if n else None
                 row["return_iqm"] = iqm(rets) if n else None
@@ -88,6 +84,55 @@ def table_rows(trials, table: str, presets=None, paper=None) -> list[dict]:
                     row["steps_to_105"], row["reached_105"] = "-", None
                 rows.append(row)
     return rows
+
+
+def compare_with_paper(row: dict) -> dict:
+    """Our won/n against the paper's won/20 in a row (in place): ``fisher_p`` and ``boschloo_p``,
+    the two-sided exact tests, and ``flag``: Fisher's p < ALPHA (5%), the test named before
+    computing (docs/study.md); None where either count is missing. The Wilson interval only
+    describes our rate."""
+    n, k, pk, pn = row.get("n"), row.get("won"), row.get("paper_won"), row.get("paper_of")
+    if n and pk is not None:
+        row["fisher_p"] = fisher_p(k, n, pk, pn)
+        row["boschloo_p"] = boschloo_p(k, n, pk, pn)
+        row["flag"] = bool(row["fisher_p"] < ALPHA)
+    else:
+        row["flag"], row["fisher_p"], row["boschloo_p"] = None, None, None
+    return row
+
+
+VERDICT_DRAWS, VERDICT_SEED = 100_000, 0
+
+
+def verdict(rows, draws: int = VERDICT_DRAWS, seed: int = VERDICT_SEED, exclude=()) -> dict:
+    """One verdict over the cells of ``rows`` that have our trials and a paper count (rows kept
+    from an earlier analysis, †, have no archived trials and are left out, as are the presets
+    ``exclude``): the sums of Pearson X^2 and likelihood-ratio G with their exact conditional
+    Monte Carlo p (``stats.conditional_mc``: ``draws`` tables per cell, seed ``seed``), the
+    Mantel-Haenszel pooled odds ratio (ours against the paper's) with its Robins-Breslow-Greenland
+    95% interval, the cells flagged by Fisher's test, Holm-adjusted Fisher p of every cell, each
+    cell's log odds ratio (forest plot), and the power of a 20-vs-20 Fisher test at 5%."""
+    cells = [r for r in rows if r.get("n") and r.get("paper_won") is not None and not r.get("kept")
+             and r["preset"] not in exclude]
+    counts = [(r["won"], r["n"], r["paper_won"], r["paper_of"]) for r in cells]
+    if not counts:
+        return {}
+    adj = holm([r["fisher_p"] for r in cells])
+    per_cell = []
+    for r, c, a in zip(cells, counts, adj):
+        lor, lo, hi = log_odds_ratio(*c)
+        per_cell.append({"preset": r["preset"], "case": r["case"], "agent": r["agent"], "metric": r["metric"],
+                         "won": c[0], "n": c[1], "paper_won": c[2], "paper_of": c[3], "fisher_p": r["fisher_p"],
+                         "boschloo_p": r["boschloo_p"], "holm_p": float(a), "log_or": lor, "log_or_lo": lo,
+                         "log_or_hi": hi})
+    mh = mantel_haenszel(counts)
+    left = [r for r in rows if r.get("kept") or r["preset"] in exclude]
+    return {**conditional_mc(counts, draws, seed), "won": sum(c[0] for c in counts), "trials": sum(c[1] for c in counts),
+            "paper_won": sum(c[2] for c in counts), "paper_trials": sum(c[3] for c in counts),
+            "mh_or": mh[0], "mh_lo": mh[1], "mh_hi": mh[2], "flagged": sum(bool(r["flag"]) for r in cells),
+            "alpha": ALPHA, "holm_min": float(adj.min()), "per_cell": per_cell,
+            "left_out": [f"{r['case']}/{r['agent']}" + (" †" if r.get("kept") else "") for r in left],
+            "power": {f"{p1:g} vs {p2:g}": fisher_power(p1, p2) for p1, p2 in ((0.85, 1.0), (0.75, 0.95), (0.5, 0.8))}}
 
 
 def normalised_returns(trials, presets) -> dict:
@@ -143,7 +188,7 @@ def reliability(trials, presets, n_boot: int = 2000, seed: int = 0) -> dict:
 
 # ============================================================================ outputs
 CSV_FIELDS = ["table", "preset", "case", "agent", "metric", "n", "won", "rate", "ci_lo", "ci_hi", "paper_won",
-              "paper_of", "flag", "fisher_p", "return_mean", "return_iqm", "steps_to_won", "reached_won",
+              "paper_of", "flag", "fisher_p", "boschloo_p", "return_mean", "return_iqm", "steps_to_won", "reached_won",
               "steps_to_105", "reached_105", "kept"]
 
 
@@ -171,6 +216,6 @@ def keep_earlier_rows(rows, prev: dict) -> dict | None:
     for i, r in enumerate(rows):
         o = old.get((r["preset"], r["agent"], r["metric"]))
         if not r["n"] and o is not None:
-            rows[i] = {**o, "kept": True}
+            rows[i] = compare_with_paper({**o, "kept": True})
             kept += 1
     return (prev.get("earlier_reliability") or prev.get("reliability")) if kept else None

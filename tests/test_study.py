@@ -154,15 +154,23 @@ def test_table_counts_intervals_and_flags(tmp_path):
     sac = rows[("baseline", "sac")]
     assert (sac["won"], sac["n"]) == (19, 20)
     assert sac["ci_lo"] == pytest.approx(0.7639, abs=1e-4) and sac["ci_hi"] == pytest.approx(0.9911, abs=1e-4)
-    assert sac["paper_won"] == 20 and sac["flag"] is True  # 20/20 = 1.0 is above 0.991
+    # the flag is Fisher's two-sided test at 5%, not the paper's rate outside our interval: the
+    # paper's 20/20 = 1.0 lies above our [0.764, 0.991], yet 19/20 against 20/20 has p = 1
+    assert sac["paper_won"] == 20 and sac["fisher_p"] == pytest.approx(1.0) and sac["flag"] is False
     ddpg = rows[("baseline", "ddpg")]
     assert (ddpg["won"], ddpg["paper_won"], ddpg["flag"]) == (19, 19, False)
     td3 = rows[("baseline", "td3")]
     assert td3["won"] == 15 and td3["ci_hi"] == pytest.approx(0.8881, abs=1e-4)
-    assert td3["flag"] is True  # the paper's 19/20 = 0.95 is above [0.531, 0.888]
+    # 15/20 against 19/20: the paper's 0.95 is above [0.531, 0.888], Fisher's p = 0.182 (by hand:
+    # K = 34 of 40, P(a) = C(20,a) C(20,34-a) / C(40,34), the tables a <= 15 and a >= 19)
+    from math import comb
+
+    P = {a: comb(20, a) * comb(20, 34 - a) / comb(40, 34) for a in range(14, 21)}
+    assert td3["fisher_p"] == pytest.approx(P[14] + P[15] + P[19] + P[20]) and td3["flag"] is False
+    assert td3["boschloo_p"] <= td3["fisher_p"]
     rb = rows[("rb_500", "ddpg")]
     assert (rb["won"], rb["n"], rb["paper_won"], rb["flag"]) == (20, 20, 9, True)
-    assert rb["fisher_p"] < 0.001
+    assert rb["fisher_p"] < 0.001 and rb["boschloo_p"] < 0.001
     assert rows[("nn_2x8", "sac")]["n"] == 0 and rows[("nn_2x8", "sac")]["flag"] is None
     # sample efficiency: first won evaluation at episode 2 + s % 5 -> steps 100 (3 + s % 5)
     med = np.median([100 * (3 + s % 5) for s in range(20)])
@@ -233,8 +241,8 @@ def test_analyse_writes_markdown_csv_and_figures(tmp_path):
     out = tmp_path / "out"
     res = REP.analyse("table2", [tmp_path / "runs"], out, n_boot=200)
     md = (out / "table2.md").read_text()
-    assert "| Baseline | sac | 19/20 | [0.764, 0.991] | 20/20 | **!** |" in md
-    assert "| RB^{500} | ddpg | 20/20 | [0.839, 1.000] | 9/20 | **!** |" in md
+    assert "| Baseline | sac | 19/20 | [0.764, 0.991] | 20/20 |  | 1.000 |" in md
+    assert "| RB^{500} | ddpg | 20/20 | [0.839, 1.000] | 9/20 | **!** | 0.000 |" in md
     assert "| NN^{2x8} | sac | not run |" in md
     with open(out / "table2.csv") as f:
         rows = list(csv.DictReader(f))
@@ -612,9 +620,34 @@ def test_summary_takes_the_kept_rows_of_each_table(tmp_path):
     assert got[("rb_500", "ddpg")] == "20"
     # every trial of the summary's reliability statistics is still under the roots
     assert with_kept["reliability"]["agents"]["ddpg"]["trials"] == 20
+    # the overall verdict leaves out the kept row (its trials are not archived)
+    v = json.loads((out / "summary.json").read_text())["verdict"]
+    assert v["left_out"] == ["RB^{500}/ddpg †"] and v["cells"] == 3 and (v["won"], v["trials"]) == (53, 60)
+    assert "## Overall verdict" in (out / "summary.md").read_text()
     alone = {(r["preset"], r["agent"]): r for r in REP.analyse_summary([tmp_path / "runs"], out, tables=("table2",),
                                                                      n_boot=50)["rows"]}
     assert alone[("rb_500", "ddpg")]["n"] == 0
+
+
+def test_verdict_over_the_cells(tmp_path):
+    """The overall verdict of the synthetic runs: baseline 19/20, 19/20, 15/20 against the paper's
+    19, 20 and 19; rb_500/ddpg 20/20 against 9/20. Sums and pooled odds ratio by hand."""
+    from experiments import stats as S2
+
+    make_synthetic(tmp_path)
+    rows = T.table_rows(RUNS.collect(tmp_path), "table2")
+    v = T.verdict(rows, draws=2000, seed=3)
+    assert v["cells"] == 4 and (v["won"], v["paper_won"]) == (73, 67) and v["flagged"] == 1
+    cells = [(19, 20, 19, 20), (19, 20, 20, 20), (15, 20, 19, 20), (20, 20, 9, 20)]
+    x2 = sum(S2.pearson_x2(k1, n1, n2, k1 + k2) for k1, n1, k2, n2 in cells)
+    assert v["x2"] == pytest.approx(x2) and (v["draws"], v["seed"]) == (2000, 3)
+    # Mantel-Haenszel: sum a d / n over sum b c / n, n = 40
+    num = (19 * 1 + 19 * 0 + 15 * 1 + 20 * 11) / 40
+    den = (1 * 19 + 1 * 20 + 5 * 19 + 0 * 9) / 40
+    assert v["mh_or"] == pytest.approx(num / den)
+    holm = {(c["preset"], c["agent"]): c["holm_p"] for c in v["per_cell"]}
+    assert holm[("rb_500", "ddpg")] == pytest.approx(min(1.0, 4 * S2.fisher_p(20, 20, 9, 20)))
+    assert v["power"]["0.85 vs 1"] == pytest.approx(0.170, abs=0.001)
 
 
 def test_wins_grid_one_line_per_setting_and_metric(tmp_path):
