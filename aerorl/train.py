@@ -3,9 +3,16 @@
 Hydra composes the configuration from ``conf/`` (see docs/configuration.md): the package's
 ``aerorl/conf`` in an installed wheel (the build maps the repository's ``conf/`` there), else the
 repository's ``conf/`` beside the package (a clone, or an editable install). Each run writes its
-outputs into Hydra's run directory; rerunning the same command with ``hydra.run.dir=<that dir>``
-(or a multirun with the same ``hydra.sweep.dir``) resumes killed runs from their last checkpoint
-and skips finished ones.
+outputs into Hydra's run directory.
+
+``resume=<run dir>`` continues a killed run from its last checkpoint, with the configuration saved
+in that directory (``config.yaml``; overrides beside it may only repeat it, or set ``progress``,
+``threads``, ``checkpoint_every``), and skips a finished one. The directory is taken literally:
+a sweep's job directory (``multirun/<date>/<time>/agent=sac,seed=0``) needs no quoting. A sweep
+resumes as a whole when the same multirun is rerun with its ``hydra.sweep.dir``.
+
+A short run is one override: when ``episodes`` leaves no episode past ``warmup_episodes`` (not set
+explicitly), ``warmup_episodes`` is lowered to ``episodes - 1`` with a printed note.
 """
 
 from __future__ import annotations
@@ -18,6 +25,8 @@ from omegaconf import DictConfig
 
 from aerorl.errors import ConfigError, FileFormatError
 
+RESUME = "resume"
+FREE_ON_RESUME = ("progress", "threads", "checkpoint_every")  # keys a resume may change: not the run's numbers
 
 
 def config_dir() -> str:
@@ -42,14 +51,67 @@ def summary(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _override_keys(overrides) -> list[tuple[str, str]]:
+    """(key, override) of Hydra's task overrides, without their +/++/~ prefix."""
+    return [(o.split("=", 1)[0].lstrip("+~"), o) for o in overrides]
+
+
+def resumed_config(cfg, run_dir: str, overrides):
+    """The configuration saved in ``run_dir`` (what its checkpoint was written with); ``cfg`` (this
+    command's) may differ from it only in the keys of FREE_ON_RESUME."""
+    from omegaconf import OmegaConf
+
+    saved_file = Path(run_dir) / "config.yaml"
+    if not saved_file.is_file():
+        raise ConfigError(f"{RESUME}={run_dir!r} is not allowed: a run directory holding config.yaml "
+                          f"(written when a run starts); {saved_file} does not exist")
+    saved = OmegaConf.load(saved_file)
+    for key, text in _override_keys(overrides):
+        if key == RESUME or key.startswith("hydra.") or key == "hydra":
+            continue
+        mine = OmegaConf.select(cfg, key, default=None)
+        if key in FREE_ON_RESUME:
+            OmegaConf.update(saved, key, mine, merge=False)
+            continue
+        theirs = OmegaConf.select(saved, key, default=None)
+        plain = [OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v for v in (mine, theirs)]
+        if plain[0] != plain[1]:
+            given, kept = (text, "") if isinstance(plain[0], dict) or isinstance(plain[1], dict) else (
+                f"{key}={plain[0]!r}", f"{key}={plain[1]!r}, ")
+            raise ConfigError(f"{given} is not allowed with {RESUME}={run_dir}: the run continues with its own "
+                              f"configuration ({kept}{saved_file}); leave {text!r} out, or start a new run")
+    return saved
+
+
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
 def train(cfg: DictConfig) -> float:
     from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+    from omegaconf import open_dict
 
+    from aerorl.config_schema import clamp_warmup
     from aerorl.trainer import Trainer
 
-    run_dir = HydraConfig.get().runtime.output_dir
+    hc = HydraConfig.get()
+    run_dir = hc.runtime.output_dir
+    overrides = list(hc.overrides.task)
     try:
+        resume = cfg.get(RESUME)
+        if resume is not None:
+            if hc.mode == RunMode.MULTIRUN:
+                raise ConfigError(f"{RESUME}={resume!r} is not allowed in a multirun: it names one run directory "
+                                  "(rerun the sweep with its hydra.sweep.dir to resume every job)")
+            if not isinstance(resume, str) or not resume:
+                raise ConfigError(f"{RESUME}={resume!r} is not allowed: null or a run directory")
+            cfg, run_dir = resumed_config(cfg, resume, overrides), resume
+        else:
+            explicit = any(key == "warmup_episodes" for key, _ in _override_keys(overrides))
+            note = clamp_warmup(cfg, explicit=explicit)
+            if note:
+                print(note, file=sys.stderr)
+        if cfg.get(RESUME) is not None:  # a key of the command line: the run's config.yaml and checkpoints hold null
+            with open_dict(cfg):
+                cfg[RESUME] = None
         results = Trainer(cfg, run_dir).run()
     except ConfigError as err:
         print(f"configuration error: {err}", file=sys.stderr)
@@ -62,8 +124,33 @@ def train(cfg: DictConfig) -> float:
     return float(sum(r["won"] for r in results))
 
 
+def _quote(value: str) -> str:
+    return "'" + value.replace("'", "\\'") + "'"
+
+
+def literal_resume(argv: list[str]) -> list[str]:
+    """``resume=DIR`` as typed, for Hydra's parser: DIR quoted (a sweep's job directory holds ``=`` and
+    ``,``), and Hydra's own files of this invocation kept out of it (it runs there: ``hydra.run.dir``)."""
+    if "-m" in argv or "--multirun" in argv:
+        return argv  # refused with a message by train()
+    out = []
+    for a in argv:
+        if a.startswith(RESUME + "=") and len(a) > len(RESUME) + 1 and a[len(RESUME) + 1] not in "'\"":
+            run_dir = a[len(RESUME) + 1:]
+            if not (Path(run_dir) / "config.yaml").is_file():  # before Hydra makes the directory to run in
+                print(f"configuration error: {RESUME}={run_dir!r} is not allowed: a run directory holding config.yaml "
+                      f"(written when a run starts); {Path(run_dir) / 'config.yaml'} does not exist", file=sys.stderr)
+                sys.exit(2)
+            d = _quote(run_dir)
+            out += [f"{RESUME}={d}", f"hydra.run.dir={d}", "hydra.output_subdir=null"]
+        else:
+            out.append(a)
+    return out
+
+
 def main() -> float:
     """The command line (``aerorl-train``, ``python -m aerorl.train``): Hydra's, arguments in ``sys.argv``."""
+    sys.argv = [sys.argv[0], *literal_resume(sys.argv[1:])]
     return train()
 
 

@@ -16,6 +16,7 @@ buffer:
 checkpoint_every: 50 # episodes between checkpoints (0: none; else also on SIGTERM/Ctrl-C); a killed run resumes from the last
 progress: true       # progress bar (turn off in batch jobs: progress=false)
 record_training: false # true: member 0's every training step to training_paths.npz, drawn in training.png (Figs. 8-9)
+resume: null         # a run directory: continue that killed run from its last checkpoint, with its own config.yaml
 
 hydra:
   run:

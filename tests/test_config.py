@@ -195,3 +195,51 @@ def test_cli_bad_inputs_exit_2_naming_the_key(tmp_path):
     assert p.returncode == 2
     assert "configuration error: seed='abc' is not allowed: an integer in [0, 4294967295]; a string was given" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+# ---------------------------------------------------------------------------------------- resume=
+def readme_line(start: str) -> str:
+    """The README's command line that starts with ``start``, without its comment."""
+    for line in (ROOT / "README.md").read_text().splitlines():
+        if line.startswith(start):
+            return line.split("#", 1)[0].strip()
+    raise AssertionError(f"no README line starts with {start!r}")
+
+
+def test_resume_recipe_of_the_readme_as_written(compose_cfg, train_signalled_at_tick, tmp_path):
+    """A sweep's job, killed by SIGTERM, continues with the README's command pasted into a shell (only
+    <date>/<time> filled in) to the numbers of an uninterrupted run; rerun, the finished run is skipped."""
+    from aerorl.trainer import Trainer
+
+    recipe = readme_line("python -m aerorl.train resume=multirun/<date>/<time>/")
+    job = recipe.rsplit("/", 1)[1]  # agent=sac,episodes=10,seed=1
+    overrides = job.split(",")
+    sweep = tmp_path / "multirun" / "2025-01-31" / "10-00-00"
+    p = train_signalled_at_tick(600, "os.kill(os.getpid(), signal.SIGTERM)",
+                                ["-m", *overrides, "progress=false", f"hydra.sweep.dir={sweep}"])
+    assert p.returncode == -15, p.stderr[-3000:]
+    run = sweep / job
+    assert (run / "checkpoint").is_dir() and not (run / "results.json").exists()
+    command = recipe.replace("<date>/<time>", "2025-01-31/10-00-00")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    p = subprocess.run(["bash", "-c", command], cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert f"outputs in multirun/2025-01-31/10-00-00/{job}" in p.stdout
+    resumed = json.loads((run / "results.json").read_text())
+    ref = Trainer(compose_cfg(*overrides, "progress=false"), tmp_path / "ref").run()[0]
+    assert (resumed["test_return"], resumed["steps"], resumed["won"]) == (ref["test_return"], ref["steps"], ref["won"])
+    assert (run / "eval.csv").read_text() == (tmp_path / "ref" / "eval.csv").read_text()
+    assert sorted(os.listdir(tmp_path)) == ["multirun", "ref"]  # the resume wrote into the run, nowhere else
+    # again: finished, skipped; an override that would change the run is refused, naming the key
+    p = subprocess.run(["bash", "-c", command], cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env)
+    assert p.returncode == 0 and f"{resumed['steps']} steps" in p.stdout
+    p = subprocess.run(["bash", "-c", command + " seed=2"], cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env)
+    assert p.returncode == 2 and p.stderr.startswith("configuration error: seed=2 is not allowed with resume="), p.stderr
+
+
+def test_resume_of_a_directory_that_is_not_a_run(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "aerorl.train", f"resume={tmp_path}/nowhere,seed=1"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert p.returncode == 2
+    assert p.stderr.startswith(f"configuration error: resume='{tmp_path}/nowhere,seed=1' is not allowed: a run directory"), p.stderr
+    assert not (tmp_path / "nowhere,seed=1").exists() and not (tmp_path / "outputs").exists()
