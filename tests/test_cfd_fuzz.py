@@ -46,7 +46,7 @@ EVIL = ["", "x" * 50, None, True, False, [], {}, [1, 2, 3], {"a": {"b": 1}}, -1,
 RAW = {'"__HUGE__"': "1e999", '"__DIGITS__"': "1" + "0" * 400, '"__NEGHUGE__"': "-1e400"}
 
 
-def _paths(obj, prefix=()):
+def _paths(obj):
     """Every (container, key) in a JSON value, for mutation."""
     out = []
     if isinstance(obj, dict):

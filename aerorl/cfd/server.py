@@ -27,7 +27,6 @@ import ipaddress
 import logging
 import math
 import os
-import select
 import socket
 import sys
 import threading
@@ -399,9 +398,10 @@ class Session:
 def _peer_gone(conn: socket.socket) -> bool:
     """True if the peer has closed (a readable socket with nothing to read); pending requests are kept."""
     try:
-        r, _, _ = select.select([conn], [], [], 0)
-        return bool(r) and conn.recv(1, socket.MSG_PEEK) == b""
-    except (OSError, ValueError):
+        return conn.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+    except (BlockingIOError, InterruptedError):
+        return False  # nothing to read: still connected
+    except OSError:
         return True
 
 
@@ -411,8 +411,11 @@ def serve_connection(conn: socket.socket, session: Session, idle_timeout: float 
     longer than ``idle_timeout`` or takes longer than ``frame_timeout`` to deliver a started frame."""
     session.alive = lambda: not _peer_gone(conn)
     while True:
-        r, _, _ = select.select([conn], [], [], idle_timeout)
-        if not r:
+        conn.settimeout(idle_timeout)
+        try:
+            if conn.recv(1, socket.MSG_PEEK) == b"":
+                raise P.ConnectionClosed("peer closed the connection")
+        except socket.timeout:
             log.info("closing a connection idle for %.0f s", idle_timeout)
             return
         try:
