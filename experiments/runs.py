@@ -29,6 +29,7 @@ EPISODE, STEPS, EVAL_RETURN, EVAL_WON = (rf.EVAL_COLUMNS.index(c) for c in ("epi
 
 # ============================================================================ presets
 _SIGNATURES: dict | None = None
+_EPISODES: dict = {}
 _SETTING_KEYS = ("hidden_sizes", "batch_size", "buffer_capacity", "warmup_episodes", "c1", "c2", "dense_reward",
                  "density_ratio", "substeps", "action_noise", "target")
 
@@ -56,6 +57,7 @@ def preset_signatures() -> dict:
                 if cfg.env.get("physics_model", "low_order") == "cfd":
                     continue  # CFD runs are told apart by their env (identify_preset)
                 sigs[p] = (str(cfg.env.name), _settings_of_cfg(cfg))
+                _EPISODES[p] = int(cfg.episodes)
         _SIGNATURES = sigs
     return _SIGNATURES
 
@@ -68,34 +70,55 @@ def _same(a, b) -> bool:
     return a == b
 
 
-def identify_preset(res: dict, path: Path | str | None = None) -> str:
-    """The preset whose settings a results.json records; CFD runs: 'cfd' / 'bvar_cfd';
-    'custom(key=value,...)' (its differences from the baseline) when no preset matches.
+def _differences(settings: dict, episodes, preset: str) -> list[str]:
+    """'key=value' for each setting of a run (and its episodes) that differs from ``preset``'s."""
+    s = preset_signatures()[preset][1]
+    diff = [f"{k}={settings[k]}" for k in _SETTING_KEYS if k in settings and not _same(settings[k], s[k])]
+    if episodes is not None and int(episodes) != preset_episodes(preset):
+        diff.append(f"episodes={int(episodes)}")
+    return diff
 
-    A directory of the run's path named after a preset (the study layout ROOT/PRESET/AGENT/...)
-    is taken when the settings match that preset up to warmup_episodes (shortened with the
-    episodes of tiny runs)."""
+
+def identify_preset(res: dict, path: Path | str | None = None) -> str:
+    """The preset whose settings a results.json records, all of them and its number of training
+    episodes (``episodes``); CFD runs: 'cfd' / 'bvar_cfd' (500 episodes). A run that matches no
+    preset is ``PRESET[key=value,...]``: its differences from the nearest preset (the one named by
+    a directory of its path, as in the study layout ROOT/PRESET/AGENT/..., else the one with the
+    fewest differences); such a row is tabulated without a paper comparison (tables.table_rows)."""
     env = str(res.get("env", "low_order"))
+    episodes = res.get("episodes")
     if env.startswith("cfd"):
-        return "bvar_cfd" if (env == "cfd_variable" or res.get("settings", {}).get("target") == "variable") else "cfd"
+        name = "bvar_cfd" if (env == "cfd_variable" or res.get("settings", {}).get("target") == "variable") else "cfd"
+        from experiments.paper import CFD_EPISODES
+
+        return name if episodes is None or int(episodes) == CFD_EPISODES else f"{name}[episodes={int(episodes)}]"
     settings = res.get("settings", {})
     sigs = preset_signatures()
 
-    def match(p, skip=()):
-        penv, s = sigs[p]
-        return all(_same(settings.get(k), s[k]) for k in _SETTING_KEYS if k in settings and k not in skip) and \
-            (penv == env or "target" in settings)
+    def env_ok(p):
+        return sigs[p][0] == env or "target" in settings
 
-    for p in sigs:
-        if match(p):
+    diffs = {p: _differences(settings, episodes, p) for p in sigs if env_ok(p)}
+    for p, d in diffs.items():
+        if not d:
             return p
-    if path is not None:
-        for part in reversed(Path(path).parts):
-            if part in sigs and match(part, skip=("warmup_episodes",)):
-                return part
-    base = sigs["baseline"][1]
-    diff = [f"{k}={settings[k]}" for k in _SETTING_KEYS if k in settings and not _same(settings[k], base[k])]
-    return f"custom({','.join(diff) or env})"
+    named = [part for part in reversed(Path(path).parts) if part in diffs] if path is not None else []
+    base = named[0] if named else min(diffs, key=lambda p: (len(diffs[p]), p != "baseline"))
+    return f"{base}[{','.join(diffs[base])}]"
+
+
+def preset_episodes(preset: str) -> int:
+    """The training episodes of a preset (conf/experiment/PRESET.yaml, else conf/config.yaml)."""
+    preset_signatures()
+    return _EPISODES[preset]
+
+
+def variant_of(name: str) -> tuple[str, str]:
+    """('baseline', 'episodes=20') of a variant 'baseline[episodes=20]'; (name, '') of a preset."""
+    if name.endswith("]") and "[" in name:
+        base, _, rest = name.partition("[")
+        return base, rest[:-1]
+    return name, ""
 
 
 @dataclass

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.paper import AGENTS, CASE_NAMES, CFD_TABLES, METRICS, OOD_LABELS, TABLES, load_paper
-from experiments.runs import Trial, _same, group, steps_to
+from experiments.runs import Trial, _same, group, steps_to, variant_of
 from experiments.stats import (ALPHA, boschloo_p, conditional_mc, fisher_p, fisher_power, holm, iqm, log_odds_ratio,
                                mantel_haenszel, prob_improvement, stratified_bootstrap, wilson)
 
@@ -57,7 +57,12 @@ def table_rows(trials, table: str, presets=None, paper=None) -> list[dict]:
     if presets is None:
         presets = TABLES[table] + CFD_TABLES.get(table, [])
     rows = []
+    found = list(dict.fromkeys(t.preset for t in trials))
+    # runs that match no preset, a variant of one of the table's (e.g. fewer episodes): their own
+    # rows after it, without the paper's numbers (the paper ran the preset's settings)
+    presets = [q for p in presets for q in [p] + [v for v in found if variant_of(v)[0] == p and variant_of(v)[1]]]
     for preset in presets:
+        base, diff = variant_of(preset)
         for agent in AGENTS:
             ts = group(trials, preset, agent)
             for metric in METRICS[table]:
@@ -65,7 +70,8 @@ def table_rows(trials, table: str, presets=None, paper=None) -> list[dict]:
                 n, k = len(vals), int(sum(vals))
                 lo, hi = wilson(k, n) if n else (float("nan"), float("nan"))
                 pk, pn = paper.get((table, preset, agent, metric), (None, None))
-                row = {"table": table, "preset": preset, "case": CASE_NAMES.get(preset, preset), "agent": agent,
+                case = CASE_NAMES.get(base, base) + (f" [{diff}]" if diff else "")
+                row = {"table": table, "preset": preset, "case": case, "agent": agent,
                        "metric": metric, "n": n, "won": k if n else None, "rate": k / n if n else None,
                        "ci_lo": lo if n else None, "ci_hi": hi if n else None,
                        "paper_won": pk, "paper_of": pn}

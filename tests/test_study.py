@@ -108,7 +108,8 @@ def fake_trial(d: Path, preset: str, agent: str, seed: int, won: bool, ret: floa
     res = {"won": won, "test_return": ret, "test_set": test_set,
            "tests": tests or {"fixed": {"won": int(won), "total": 1, "all_won": won, "mean_return": ret,
                                         "returns": [ret]}},
-           "steps": 1000, "episodes": 10, "wall_time": 1.0, "seed": 0, "member": seed, "member_seed": seed,
+           "steps": 1000, "episodes": RUNS.preset_episodes(preset) if preset in RUNS.preset_signatures() else 500,
+           "wall_time": 1.0, "seed": 0, "member": seed, "member_seed": seed,
            "members": 20, "agent": agent, "env": penv, "tested_policy": "final", "best_episode": 9,
            "best_eval_return": ret, "settings": _settings(preset)}
     (d / "results.json").write_text(json.dumps(res))
@@ -138,11 +139,17 @@ def test_identify_preset_from_settings():
     assert RUNS.identify_preset({"env": "cfd", "settings": _settings("baseline")}) == "cfd"
     assert RUNS.identify_preset({"env": "cfd_variable", "settings": _settings("bvar_lo")}) == "bvar_cfd"
     odd = {**_settings("baseline"), "buffer_capacity": 1234}
-    assert RUNS.identify_preset({"env": "low_order", "settings": odd}) == "custom(buffer_capacity=1234)"
-    # tiny runs shorten warm-up: the study layout names the preset
+    assert RUNS.identify_preset({"env": "low_order", "settings": odd}) == "baseline[buffer_capacity=1234]"
+    # a row is identified by every setting, its training episodes included: a 20-episode run of the
+    # baseline's settings is not the baseline (and gets no paper comparison), in any layout
+    assert RUNS.identify_preset({"env": "low_order", "settings": _settings("baseline"), "episodes": 1000}) == "baseline"
+    assert RUNS.identify_preset({"env": "low_order", "settings": _settings("baseline"), "episodes": 20},
+                                "/r/baseline/sac/member_00") == "baseline[episodes=20]"
+    assert RUNS.identify_preset({"env": "cfd", "settings": _settings("baseline"), "episodes": 3}) == "cfd[episodes=3]"
+    # tiny runs shorten warm-up: a variant of the preset the study layout names
     short = {**_settings("p_80"), "warmup_episodes": 2}
-    assert RUNS.identify_preset({"env": "low_order", "settings": short}, "/r/p_80/sac/member_00") == "p_80"
-    assert RUNS.identify_preset({"env": "low_order", "settings": short}, "/r/rb_500/sac").startswith("custom(")
+    assert RUNS.identify_preset({"env": "low_order", "settings": short, "episodes": 3},
+                                "/r/p_80/sac/member_00") == "p_80[warmup_episodes=2,episodes=3]"
 
 
 def test_table_counts_intervals_and_flags(tmp_path):
@@ -334,8 +341,11 @@ def test_end_to_end_tiny_table_and_restart(tmp_path, capsys):
     assert R.main(args) == 0
     files = sorted(root.glob("baseline/*/member_*/results.json"))
     assert len(files) == 6
-    rows = [r for r in T.table_rows(RUNS.collect(root), "table2") if r["preset"] == "baseline"]
-    assert [r["n"] for r in rows] == [2, 2, 2]
+    rows = T.table_rows(RUNS.collect(root), "table2")
+    assert [r["n"] for r in rows if r["preset"] == "baseline"] == [0, 0, 0]  # 3 episodes are not the paper's row
+    tiny = [r for r in rows if r["preset"].startswith("baseline[")]
+    assert [r["n"] for r in tiny] == [2, 2, 2] and tiny[0]["case"].startswith("Baseline [")
+    assert all(r["paper_won"] is None and r["flag"] is None for r in tiny)  # tabulated, not compared
     assert (out / "table2.md").exists() and (out / "figures" / "table2_learning_curves.png").exists()
     mtimes = [f.stat().st_mtime_ns for f in files]
     capsys.readouterr()
