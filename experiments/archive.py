@@ -54,6 +54,70 @@ def cell_archive(archive, preset: str, agent: str) -> Path:
     return Path(archive) / preset / f"{agent}.tar.xz"
 
 
+# ---------------------------------------------------------------------- provenance
+PROVENANCE_KEYS = ("commit", "cpu", "torch", "date", "wall_time_s")
+UNKNOWN = "unknown"
+
+
+def provenance_file(archive, preset: str, agent: str) -> Path:
+    """ARCHIVE/PRESET/AGENT.provenance.json: where and with what a cell was trained, beside its archive."""
+    return Path(archive) / preset / f"{agent}.provenance.json"
+
+
+def machine_provenance() -> dict:
+    """The checkout's commit, the CPU model and the torch version of this machine (UNKNOWN where
+    they cannot be read); recorded when a cell is archived, by the command that trained it."""
+    import platform
+    import subprocess
+    from importlib import metadata
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                                timeout=10).stdout.strip() or UNKNOWN
+    except (OSError, subprocess.SubprocessError):
+        commit = UNKNOWN
+    cpu = UNKNOWN
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        cpu = platform.processor() or UNKNOWN
+    try:
+        torch = metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        torch = UNKNOWN
+    return {"commit": commit, "cpu": cpu, "torch": torch}
+
+
+def write_provenance(archive, preset: str, agent: str, results: list[Path], machine: dict | None = None) -> Path:
+    """The provenance of a finished cell: ``machine`` (default machine_provenance()), the date its
+    last trial finished (UTC, from its results.json) and the longest wall time of its trials."""
+    import datetime
+    import json
+
+    records = [rf.read_results(p) for p in results]
+    walls = [float(r["wall_time"]) for r in records if r.get("wall_time") is not None]
+    last = max(Path(p).stat().st_mtime for p in results)
+    prov = {**(machine or machine_provenance()),
+            "date": datetime.datetime.fromtimestamp(last, datetime.timezone.utc).strftime("%Y-%m-%d"),
+            "wall_time_s": round(max(walls), 1) if walls else UNKNOWN}
+    dest = provenance_file(archive, preset, agent)
+    dest.write_text(json.dumps(prov, indent=1) + "\n")
+    return dest
+
+
+def read_provenance(archive, preset: str, agent: str) -> dict:
+    """A cell's recorded provenance; UNKNOWN for every field its archive does not record (cells
+    archived before provenance was recorded: nothing is reconstructed)."""
+    import json
+
+    f = provenance_file(archive, preset, agent)
+    got = json.loads(f.read_text()) if f.exists() else {}
+    return {k: got.get(k, UNKNOWN) for k in PROVENANCE_KEYS}
+
+
 def _rounded(v: str, digits: int) -> str:
     if "." not in v and "e" not in v and "E" not in v:
         return v  # integers, names
@@ -156,6 +220,7 @@ def archive_finished(archive, cells: dict) -> list[Path]:
         if _up_to_date(dest, results):
             continue
         packed.append(pack(cell, results, dest))
+        write_provenance(archive, preset, agent, results)
     return packed
 
 

@@ -221,3 +221,30 @@ def verdict_lines(v: dict) -> list:
               f"{pw['0.5 vs 0.8']:.3f} (exact, by enumerating every pair of counts). The pooled statistics "
               "above are the ones with power against a difference shared by many cells."]
     return lines
+
+
+def provenance_table(archive, cells, trials, out_dir) -> Path:
+    """out_dir/provenance.md: per archived cell, the commit, CPU model, torch version and date it
+    records (experiments.archive.read_provenance; "unknown" where its archive does not tell) and
+    the longest wall time of its trials (their results.json)."""
+    from experiments.archive import UNKNOWN, cell_archive, read_provenance
+    from experiments.runs import group
+
+    lines = ["# Provenance of the archived cells", "",
+             "Per (setting, agent) cell of the archive: the commit of the checkout, the CPU model and the torch "
+             "version of the machine that trained and archived it, the date its last trial finished, and the "
+             "longest wall time of its trials (seconds, from their results.json). \"unknown\": the cell was "
+             "archived before these were recorded; nothing is reconstructed.", "",
+             "| case | agent | trials | commit | CPU | torch | date | wall time [s] |", "|---|---|---|---|---|---|---|---|"]
+    for preset, agent in cells:
+        if not cell_archive(archive, preset, agent).exists():
+            continue
+        prov = read_provenance(archive, preset, agent)
+        ts = group(trials, preset, agent)
+        walls = [t.wall_time for t in ts if math.isfinite(t.wall_time)]
+        wall = prov["wall_time_s"] if prov["wall_time_s"] != UNKNOWN else (f"{max(walls):.0f}" if walls else UNKNOWN)
+        lines.append(f"| {CASE_NAMES.get(preset, preset)} | {agent} | {len(ts)} | {prov['commit']} | {prov['cpu']} | "
+                     f"{prov['torch']} | {prov['date']} | {wall} |")
+    out = Path(out_dir) / "provenance.md"
+    out.write_text("\n".join(lines) + "\n")
+    return out

@@ -389,6 +389,11 @@ def main(argv=None) -> int:
 
         analyse_summary([root], out, table_rows_by_name=rows_by_table)  # with the rows kept (--keep-rows)
         print(f"summary of Tables 2-4: {out / 'summary.md'}")
+    if args.archive is not None:
+        from experiments.report import provenance_table
+        from experiments.runs import collect
+
+        print(f"provenance of the archived cells: {provenance_table(args.archive, study_cells, collect(root), out)}")
     return 1 if failed else 0
 
 

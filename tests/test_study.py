@@ -786,3 +786,25 @@ def test_a_killed_study_stops_every_parallel_run_at_a_checkpoint(tmp_path, runni
             os.kill(pid, signal.SIGKILL)
         if p.poll() is None:
             p.kill()
+
+
+def test_archive_records_provenance_and_reports_unknown_where_absent(tmp_path):
+    """A cell archived now records commit, CPU, torch, date and wall time beside its archive; one
+    archived before has none, and the generated table says 'unknown' (nothing reconstructed)."""
+    from experiments import archive as AR
+
+    make_synthetic(tmp_path / "runs")
+    cell = tmp_path / "runs" / "mr" / "agent=sac,members=20"
+    results = sorted(cell.glob("member_*/results.json"))
+    archive = tmp_path / "archive"
+    AR.archive_finished(archive, {("baseline", "sac"): (cell, results)})
+    prov = AR.read_provenance(archive, "baseline", "sac")
+    assert set(prov) == set(AR.PROVENANCE_KEYS) and prov["wall_time_s"] == 1.0  # fake trials record 1 s
+    assert len(prov["date"]) == 10 and prov["torch"] != "unknown"
+    AR.pack(cell, results, AR.cell_archive(archive, "baseline", "ddpg"))  # an older archive: no provenance
+    assert set(AR.read_provenance(archive, "baseline", "ddpg").values()) == {"unknown"}
+    md = REP.provenance_table(archive, [("baseline", "sac"), ("baseline", "ddpg"), ("rb_500", "sac")],
+                              RUNS.collect(tmp_path / "runs"), tmp_path).read_text()
+    assert f"| Baseline | sac | 20 | {prov['commit']} |" in md
+    assert "| Baseline | ddpg | 20 | unknown | unknown | unknown | unknown | 1 |" in md  # wall time from results.json
+    assert "rb_500" not in md and "RB^{500}" not in md  # not archived
