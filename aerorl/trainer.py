@@ -8,11 +8,7 @@ re-exports them (``from aerorl.trainer import Trainer, test_policy, agent_kwargs
 
 from __future__ import annotations
 
-import torch
-
-from aerorl.agents import AGENTS
 from aerorl.agents.base import OffPolicyAgent
-from aerorl.errors import ConfigError, require
 from aerorl.run_format import CHECKPOINT, TRAINING_PATHS
 from aerorl.training import (DONE, TRAIN, TRAINED, WAIT, CheckpointOnSignal, Episode, Trainer, TrainingRecorder,
                              agent_kwargs, key_settings, load_training_paths, test_policy)
