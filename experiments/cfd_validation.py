@@ -1,79 +1,110 @@
-"""Validation study of the CFD solver (docs/cfd.md): numbers in docs/results/cfd/*.json, plots in docs/img.
+"""Validation study of the CFD solver (docs/cfd.md): one JSON file per case, tables and figures.
 
-    python experiments/cfd_validation.py all          # everything (about two hours on one core)
-    python experiments/cfd_validation.py sweep        # 1. fixed plate, alpha = 0..60 deg
-    python experiments/cfd_validation.py convergence  # 2. grid and time step at alpha = 40 deg
-    python experiments/cfd_validation.py addedmass    # 3. plate accelerated normal to itself
-    python experiments/cfd_validation.py freeflight   # 4. free flight, density ratios 30 and 5
-    python experiments/cfd_validation.py episode      # 5. a controlled episode, CFD vs low-order
-    python experiments/cfd_validation.py domain       # box and finest-level size against resolution
-    python experiments/cfd_validation.py domain --cases L6   # only the domain cases whose name contains "L6"
-    python experiments/cfd_validation.py plots        # redraw the figures and tables from the JSON files
+    python experiments/cfd_validation.py run [--only forces,flight,impulsive] [--cases c50,c80]
+    python experiments/cfd_validation.py report      # docs/results/cfd/tables.md and docs/img/cfd_*.png
 
-Each study writes its JSON file and skips itself when that file exists (``--force`` recomputes); the
-domain study saves after every run and skips the runs already saved. The JSON files are committed with
-the repository (a few hundred kB), so that the figures and tables of docs/cfd.md can be redrawn, and
-checked, without rerunning hours of CFD.
+``run`` computes every case that has no file yet under docs/results/cfd/<study>/<case>.json (each
+file is written when its case finishes, so a killed run loses at most the case in progress and a
+rerun resumes); ``--force`` recomputes. Each file records the solver version, the parameters, the
+commit, the CPU, the date and the wall time. ``report`` reads only the files.
+
+Studies, each run on the grids of ``GRIDS`` (c/32, c/50 = the default, c/80: h ratios 1.6 and
+1.5625, finest level ~4c x 2.56c, 4 levels) and on the setting variants of ``VARIANTS`` (the
+default grid with one setting changed: box, time step, markers, retraction, diffusion, precision):
+
+* ``forces``: a fixed plate at alpha = 0, 10, ..., 60 deg (seven plates in one batched solver, the
+  grid fixed to the plate as in flight), impulsively started at U0, 35 c/U0; means of cL and cD
+  over the whole shedding periods after 15 c/U0, with batch-means standard errors (one batch per
+  period; steady flows: five equal batches).
+* ``flight``: free flight from the initial flow for 150 control steps, seven plates in one solver:
+  zero pitch rate at density ratios 30 and 5, the hand-made bang-bang episode that reaches B on the
+  low-order model, and the actions of the four archived CFD test episodes.
+* ``impulsive``: the first-step (inviscid) response to a normal and an angular acceleration from
+  rest on c/16 ... c/128: added mass and added moment of inertia, as an effective plate length.
+
+The h -> 0 extrapolation of the three grids follows Celik et al. (2008, J. Fluids Eng. 130,
+078001): observed order p from the fixed-point iteration, extrapolated value, and the fine-grid
+convergence index GCI = 1.25 |e21| / (r21^p - 1).
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
 import os
+import subprocess
 import sys
+import tarfile
 import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from aerorl.cfd.solver import CfdParams, PlateSolver, initial_flow  # noqa: E402
+from aerorl.cfd.flow_cache import initial_flow  # noqa: E402
+from aerorl.cfd.solver import SOLVER_VERSION, CfdParams, PlateSolver  # noqa: E402
 from aerorl.quasi_steady import PlateParams, QuasiSteadyPhysics  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "results" / "cfd"
 IMG = ROOT / "docs" / "img"
+ARCHIVE = ROOT / "docs" / "results" / "study" / "archive" / "cfd"
 ALPHAS = [0, 10, 20, 30, 40, 50, 60]
-T_SWEEP, T_AVG = 30.0, 15.0  # run length and averaging window (last T_AVG), in c/U0
-T_CONV = 50.0  # convergence study: run length (averaged after 15 c/U0), in c/U0
+T_FORCES, T_START = 35.0, 15.0  # run length and start of the averaging window, c/U0
+TARGET = (-0.02, 0.002)
+
+
+def finest(cpc: int, width: float = 4.0, height: float = 2.56) -> dict:
+    """Grid keys of a finest level of about width x height chords at h = c/cpc."""
+    return {"cells_per_chord": cpc, "nx": int(round(width * cpc / 4)) * 4, "ny": int(round(height * cpc / 4)) * 4}
+
+
+GRIDS = {"c32": finest(32), "c50": {}, "c80": finest(80)}
+VARIANTS = {
+    "c50_L5": {"levels": 5},                               # the box doubled
+    "c50_L6": {"levels": 6},                               # and doubled again
+    "c50_dt2": {"substeps": 6},                            # half the time step
+    "c50_f64": {"precision": "float64"},
+    "c50_cn": {"diffusion": "crank_nicolson"},
+    "c50_ends": {"markers": "ends"},
+    "c50_ends_r2": {"markers": "ends", "ib_retraction": 2.0},  # the first-generation boundary
+    "gen1": {"markers": "ends", "ib_retraction": 2.0, "diffusion": "crank_nicolson", "precision": "float64"},
+}
+IMPULSIVE_GRIDS = [16, 24, 32, 48, 64, 96, 128]
 
 
 def fit(alpha_deg):
+    """The paper's fit of its CFD forces (Eq. 3), a comparison only."""
     a = math.radians(alpha_deg)
     return 1.3433 * math.sin(2 * a), 1.5055 - 1.3509 * math.cos(2 * a)
 
 
-def fixed_plate(alpha_deg: float, T: float = T_SWEEP, t_avg: float = T_AVG, **kw) -> dict:
-    """Plate at constant alpha moving at U0 towards -x, impulsively started; grid aligned with the flow.
+def log(*a):
+    print(time.strftime("%H:%M:%S"), *a, flush=True)
 
-    Control steps of the prescribed motion (so the time step adapts to the CFL like in flight).
-    """
-    p = CfdParams(plate_angle_deg=-alpha_deg, **kw)
-    s = PlateSolver(p)
-    s.set_body([0, 0], [-p.speed0, 0], math.radians(-alpha_deg))
-    vel = np.array([-p.speed0, 0.0])
-    n = int(round(T * p.chord / p.speed0 / p.control_dt))
-    t, cl, cd = np.empty(n), np.empty(n), np.empty(n)
-    subs = 0
-    t0 = time.perf_counter()
-    for i in range(n):
-        s.advance(0.0, free=False, vel=vel)
-        subs += s.last_substeps
-        t[i] = s.t * p.speed0 / p.chord
-        cl[i], cd[i] = s.coefficients()
-    wall = time.perf_counter() - t0
-    m = t > T - t_avg
-    return {"alpha": alpha_deg, "params": p.__dict__, "cL": float(cl[m].mean()), "cD": float(cd[m].mean()),
-            "cL_rms": float(cl[m].std()), "cD_rms": float(cd[m].std()), "wall_s": wall, "ms_per_substep": 1e3 * wall / subs,
-            "mean_substeps": subs / n, "t": t[::3].tolist(), "cl": cl[::3].tolist(), "cd": cd[::3].tolist()}
+
+def provenance(wall: float) -> dict:
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "aerorl/cfd"], capture_output=True,
+                               text=True).stdout.strip()
+        commit += "+local changes" if dirty else ""
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    cpu = "unknown"
+    try:
+        cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"solver_version": SOLVER_VERSION, "commit": commit, "cpu": cpu, "date": time.strftime("%Y-%m-%d"), "wall_s": round(wall, 1)}
 
 
 def _rounded(x, digits=6):
-    """x with its floats rounded to `digits` significant digits (the files are committed: keep them small)."""
     if isinstance(x, float):
         return float(f"{x:.{digits}g}")
     if isinstance(x, dict):
@@ -83,113 +114,150 @@ def _rounded(x, digits=6):
     return x
 
 
-def save(name, data):
-    """One line per top-level entry, so that a rerun of one case shows as a one-line diff."""
-    OUT.mkdir(parents=True, exist_ok=True)
-    lines = [f"{json.dumps(k)}: {json.dumps(_rounded(v))}" for k, v in data.items()]
-    (OUT / f"{name}.json").write_text("{\n" + ",\n".join(lines) + "\n}\n")
+def path(study: str, case: str) -> Path:
+    return OUT / study / f"{case}.json"
 
 
-def load(name):
-    f = OUT / f"{name}.json"
+def save(study: str, case: str, data: dict) -> None:
+    f = path(study, case)
+    f.parent.mkdir(parents=True, exist_ok=True)
+    tmp = f.with_suffix(".tmp")
+    tmp.write_text(json.dumps(_rounded(data), separators=(",", ":")) + "\n")
+    os.replace(tmp, f)
+
+
+def load(study: str, case: str):
+    f = path(study, case)
     return json.loads(f.read_text()) if f.exists() else None
 
 
-def log(*a):
-    print(time.strftime("%H:%M:%S"), *a, flush=True)
+# ------------------------------------------------------------------------------ statistics
+def period_mean(t: np.ndarray, q: np.ndarray, cl: np.ndarray, t_start: float) -> dict:
+    """Mean of q over the whole periods of cl's oscillation after t_start, with a batch-means
+    standard error (one batch per period); a flow with fewer than two periods: five equal batches."""
+    m = t >= t_start
+    t, q, cl = t[m], q[m], cl[m]
+    x = cl - cl.mean()
+    up = np.flatnonzero((x[:-1] < 0) & (x[1:] >= 0)) + 1  # upward crossings
+    amplitude = float(x.std())
+    if len(up) >= 3 and amplitude > 1e-3:
+        # keep crossings separated by at least half the median spacing (noise near a crossing)
+        keep = [up[0]]
+        for i in up[1:]:
+            if t[i] - t[keep[-1]] > 0.5 * np.median(np.diff(t[up])):
+                keep.append(i)
+        up = np.array(keep)
+    if len(up) >= 3 and amplitude > 1e-3:
+        batches = [q[a:b].mean() for a, b in zip(up[:-1], up[1:])]
+        window = (float(t[up[0]]), float(t[up[-1]]))
+        period = (window[1] - window[0]) / len(batches)
+        mean = float(q[up[0]:up[-1]].mean())
+    else:
+        edges = np.linspace(0, len(q), 6).astype(int)
+        batches = [q[a:b].mean() for a, b in zip(edges[:-1], edges[1:])]
+        window, period, mean = (float(t[0]), float(t[-1])), None, float(q.mean())
+    k = len(batches)
+    se = float(np.std(batches, ddof=1) / math.sqrt(k)) if k > 1 else float("nan")
+    return {"mean": mean, "se": se, "batches": k, "period": period, "window": window}
 
 
-# ------------------------------------------------------------------------------ studies
-def sweep(force=False):
-    res = {} if force else (load("sweep") or {})
-    for a in ALPHAS:
-        if str(a) in res:
-            continue
-        r = fixed_plate(a)
-        res[str(a)] = r
-        fl, fd = fit(a)
-        log(f"alpha={a}: cL={r['cL']:.4f} (fit {fl:.4f}) cD={r['cD']:.4f} (fit {fd:.4f}) {r['ms_per_substep']:.1f} ms/substep")
-        save("sweep", res)
+def celik(h: list[float], phi: list[float]) -> dict:
+    """Observed order, h -> 0 value and fine-grid GCI from three grids (h coarse to fine)."""
+    h3, h2, h1 = h
+    p3, p2, p1 = phi
+    r21, r32 = h2 / h1, h3 / h2
+    e21, e32 = p2 - p1, p3 - p2
+    out = {"monotone": bool(e21 * e32 > 0)}
+    if e21 == 0 or e32 == 0:
+        return {**out, "order": None, "extrapolated": p1, "gci": 0.0}
+    s = math.copysign(1.0, e32 / e21)
+    p = abs(math.log(abs(e32 / e21))) / math.log(r21)
+    for _ in range(200):
+        q = math.log(max(1e-12, (r21 ** p - s) / (r32 ** p - s)))
+        p_new = abs(math.log(abs(e32 / e21)) + q) / math.log(r21)
+        if abs(p_new - p) < 1e-12:
+            break
+        p = p_new
+    ext = (r21 ** p * p1 - p2) / (r21 ** p - 1)
+    gci = 1.25 * abs(e21 / p1) / (r21 ** p - 1) if p1 else float("nan")
+    return {**out, "order": p, "extrapolated": ext, "gci": gci}
 
 
-CONV_CASES = {  # name: CfdParams overrides (same physical size of the finest level, about 4c x 2.56c)
-    "coarse c/32": {"cells_per_chord": 32, "nx": 128, "ny": 84},
-    "default c/50": {},
-    "fine c/80": {"cells_per_chord": 80, "nx": 320, "ny": 204, "substeps": 5},
-    "default, dt/2": {"substeps": 6},
-}
+# ------------------------------------------------------------------------------ cases
+def forces_case(params: dict) -> dict:
+    p = CfdParams(**params)
+    s = PlateSolver(p, plates=len(ALPHAS))
+    s.set_body([0, 0], [-p.speed0, 0], -np.radians(ALPHAS))
+    n = int(round(T_FORCES * p.chord / p.speed0 / p.control_dt))
+    t = np.empty(n)
+    cl, cd = np.empty((n, len(ALPHAS))), np.empty((n, len(ALPHAS)))
+    subs = 0
+    t0 = time.perf_counter()
+    for i in range(n):
+        s.advance(0.0, free=False)
+        subs += s.last_substeps
+        t[i] = s.t[0] * p.speed0 / p.chord
+        cl[i], cd[i] = s.coefficients()
+        if (i + 1) % 250 == 0:
+            log(f"  forces: step {i + 1}/{n}, cL {np.round(cl[i], 3)}")
+    wall = time.perf_counter() - t0
+    out = {"params": p.__dict__, "alphas": ALPHAS, "per_alpha": {}, **provenance(wall)}
+    for j, a in enumerate(ALPHAS):
+        out["per_alpha"][str(a)] = {"cL": period_mean(t, cl[:, j], cl[:, j], T_START), "cD": period_mean(t, cd[:, j], cl[:, j], T_START),
+                                    "cL_rms": float(cl[t >= T_START, j].std()), "mean_substeps": float(subs[j] / n),
+                                    "t": t[4::5].tolist(), "cl": cl[4::5, j].tolist(), "cd": cd[4::5, j].tolist()}
+    out["ms_per_plate_control_step"] = 1e3 * wall / (n * len(ALPHAS))
+    return out
 
 
-def convergence_run(**kw) -> dict:
-    """The convergence study's run at 40 deg: T_CONV long, averaged after 15 c/U0."""
-    return fixed_plate(40, T=T_CONV, t_avg=T_CONV - 15.0, **kw)
+def archived_episodes() -> list[list[float]]:
+    """Pitch rates [rad/s] of the archived CFD test episodes."""
+    seqs = []
+    for tar in sorted(ARCHIVE.glob("*.tar.xz")):
+        with tarfile.open(tar) as tf:
+            for m in tf.getmembers():
+                if m.name.endswith("test_trajectory.csv"):
+                    rows = np.genfromtxt(io.BytesIO(tf.extractfile(m).read()), delimiter=",", names=True, dtype=None, encoding="utf-8")
+                    a = np.asarray(rows["action"], dtype=float)
+                    seqs.append((500.0 * a[np.isfinite(a)]).tolist())
+    return seqs
 
 
-def convergence(force=False):
-    res = {} if force else (load("convergence") or {})
-    for name, kw in CONV_CASES.items():
-        if name in res:
-            continue
-        r = convergence_run(**kw)
-        res[name] = r
-        log(f"{name}: cL={r['cL']:.4f} cD={r['cD']:.4f} {r['ms_per_substep']:.1f} ms/substep")
-        save("convergence", res)
+def hand_made_rates(n=150):
+    """A bang-bang pitch-rate sequence that reaches B = (-2c, 0.2c) on the low-order model.
+
+    k_up steps at -500 rad/s (nose up), k_hold at 0, k_down at +500 rad/s, then 0; all
+    combinations on the batched low-order model; the one passing closest to B, cut there.
+    """
+    combos = [(a, b, d) for a in range(1, 30) for b in range(0, 60, 2) for d in range(0, 30)]
+    N = len(combos)
+    rates = np.zeros((N, n))
+    for i, (a, b, d) in enumerate(combos):
+        rates[i, :a] = -500.0
+        rates[i, a + b:a + b + d] = 500.0
+    q = QuasiSteadyPhysics(PlateParams(density_ratio=30.0))
+    st = q.reset(np.tile([0, 0, -10.0, 0, 0], (N, 1)))
+    tgt = np.array(TARGET)
+    best_d = np.hypot(*(st[:, :2] - tgt).T)
+    best_k = np.zeros(N, dtype=int)
+    alive = np.ones(N, dtype=bool)
+    for k in range(n):
+        st = q.advance(rates[:, k])
+        d = np.hypot(st[:, 0] - tgt[0], st[:, 1] - tgt[1])
+        better = alive & (d < best_d)
+        best_d[better], best_k[better] = d[better], k + 1
+        alive &= st[:, 0] - tgt[0] > 0
+    i = int(np.argmin(best_d))
+    return rates[i, :best_k[i]].tolist()
 
 
-# Size of the finest and coarsest levels against resolution (docs/cfd.md, "Domain size"): name:
-# [(alpha, CfdParams overrides)]. 40 deg runs like the convergence study (T_CONV), other angles like the sweep.
-_C64_SMALL = {"cells_per_chord": 64, "nx": 192, "ny": 112}
-DOMAIN_CASES = {
-    "c/50 200x128 L4 (default)": [(40, {}), (60, {})],
-    "c/50 200x128 L5": [(20, {"levels": 5}), (30, {"levels": 5}), (40, {"levels": 5}), (50, {"levels": 5}),
-                          (60, {"levels": 5})],
-    "c/64 256x164 L4": [(40, {"cells_per_chord": 64, "nx": 256, "ny": 164, "substeps": 4})],
-    "c/64 192x112 L4": [(0, {**_C64_SMALL, "substeps": 4}), (40, {**_C64_SMALL, "substeps": 4}), (60, {**_C64_SMALL, "substeps": 4})],
-    "c/64 192x112 L5": [(40, {**_C64_SMALL, "levels": 5}), (60, {**_C64_SMALL, "levels": 5})],
-    "c/80 240x140 L5": [(40, {"cells_per_chord": 80, "nx": 240, "ny": 140, "substeps": 4, "levels": 5})],
-    "c/64 192x112 L6": [(a, {**_C64_SMALL, "levels": 6}) for a in (60, 40, 0, 20, 30, 50, 10)],
-    "c/80 240x140 L6": [(40, {"cells_per_chord": 80, "nx": 240, "ny": 140, "substeps": 4, "levels": 6})],
-}
-
-
-def domain(force=False, cases=""):
-    res = {} if force else (load("domain") or {})
-    for name, runs in DOMAIN_CASES.items():
-        if cases not in name:
-            continue
-        for alpha, kw in runs:
-            key = f"{name} @ {alpha}"
-            if key in res:
-                continue
-            r = convergence_run(**kw) if alpha == 40 else fixed_plate(alpha, **kw)
-            res[key] = r
-            log(f"{key}: cL={r['cL']:.4f} cD={r['cD']:.4f} {r['mean_substeps']:.2f} substeps")
-            save("domain", res)
-
-
-def added_mass_run(n=40, acc=1e4, **kw):
-    p = CfdParams(**kw)
-    s = PlateSolver(p)
-    s.set_body([0, 0], [0, 0], 0.0)
-    ma = math.pi / 4 * p.fluid_density * p.chord ** 2 * acc
-    t, ratio = [], []
-    for _ in range(n):
-        s.substep(0.0, [0.0, acc * (s.t + s.dt)])
-        t.append(s.t)
-        ratio.append(-s.force[1] / ma)
-    return {"t": t, "ratio": ratio, "tau": [math.sqrt(p.nu * ti) / p.chord for ti in t], "params": p.__dict__}
-
-
-def addedmass(force=False):
-    if load("addedmass") and not force:
-        return
-    res = {}
-    for name, kw in {"c/32": {"cells_per_chord": 32, "nx": 128, "ny": 84}, "c/50 (default)": {},
-                     "c/100": {"cells_per_chord": 100, "nx": 400, "ny": 256, "substeps": 6},
-                     "c/50, no retraction": {"ib_retraction": 0.0}}.items():
-        res[name] = added_mass_run(**kw)
-        log(f"added mass {name}: first-step ratio {res[name]['ratio'][0]:.4f}")
-    save("addedmass", res)
+def flight_plates() -> list[dict]:
+    plates = [{"name": "free, density 30", "density_ratio": 30.0, "rates": [0.0] * 150},
+              {"name": "free, density 5", "density_ratio": 5.0, "rates": [0.0] * 150},
+              {"name": "hand-made episode", "density_ratio": 30.0, "rates": hand_made_rates()}]
+    for j, r in enumerate(archived_episodes()):
+        plates.append({"name": f"archived episode {j}", "density_ratio": 30.0, "rates": r})
+    return plates
 
 
 def low_order_path(rates, density_ratio):
@@ -200,288 +268,258 @@ def low_order_path(rates, density_ratio):
     return np.array(st)
 
 
-def cfd_path(rates, density_ratio=30.0, snapshot_at=None, **kw):
-    p = CfdParams(density_ratio=density_ratio, **kw)
-    s = PlateSolver(p)
-    flow = initial_flow(s, log=log)
-    s.reset_flow()
+def flight_case(params: dict) -> dict:
+    p = CfdParams(**params)
+    plates = flight_plates()
+    N = len(plates)
+    s = PlateSolver(p, plates=N)
+    t0 = time.perf_counter()
+    flow = initial_flow(s, log_fn=log)
+    t_flow = time.perf_counter() - t0
     s.set_flow(flow)
     s.set_body([0, 0], [-p.speed0, 0], 0.0)
-    st, forces, snap = [[0, 0, -p.speed0, 0, 0]], [], None
+    for i, pl in enumerate(plates):
+        s.set_mass(pl["density_ratio"] * p.fluid_density * p.chord ** 2 * p.thickness_ratio, [i])
+    steps = max(len(pl["rates"]) for pl in plates)
+    states = [np.concatenate([s.xy, s.vel, s.beta[:, None]], axis=1)]
+    forces = []
     t0 = time.perf_counter()
-    for k, r in enumerate(rates):
-        s.advance(r)
-        st.append([*s.xy, *s.vel, s.beta])
-        forces.append((s.force * p.span).tolist())
-        if snapshot_at is not None and k + 1 == snapshot_at:
-            snap = {"omega0": s.omega[0].tolist(), "omega1": s.omega[1].tolist(), "x0": s.grid.x[0].tolist(),
-                    "y0": s.grid.y[0].tolist(), "x1": s.grid.x[1].tolist(), "y1": s.grid.y[1].tolist(),
-                    "bx": s.bx.tolist(), "by": s.by.tolist(), "xy": s.xy.tolist(), "beta": s.beta, "step": k + 1}
-    return np.array(st), forces, snap, (time.perf_counter() - t0) / max(1, len(rates))
+    for k in range(steps):
+        active = np.array([k < len(pl["rates"]) for pl in plates])
+        rates = np.array([pl["rates"][k] if k < len(pl["rates"]) else 0.0 for pl in plates])
+        s.advance(rates, active=active)
+        states.append(np.concatenate([s.xy, s.vel, s.beta[:, None]], axis=1))
+        forces.append(s.force * p.span)
+    wall = time.perf_counter() - t0
+    states, forces = np.array(states), np.array(forces)
+    out = {"params": p.__dict__, "initial_flow_s": t_flow, "plates": [], **provenance(wall)}
+    for i, pl in enumerate(plates):
+        k = len(pl["rates"])
+        lo = low_order_path(pl["rates"], pl["density_ratio"])
+        out["plates"].append({"name": pl["name"], "density_ratio": pl["density_ratio"], "steps": k,
+                              "cfd": states[:k + 1, i].tolist(), "low_order": lo.tolist(), "force": forces[:k, i].tolist(),
+                              "distance_to_B": float(np.hypot(*(states[k, i, :2] - np.array(TARGET))))})
+    return out
 
 
-def freeflight(force=False):
-    if load("freeflight") and not force:
-        return
-    res = {}
-    rates = [0.0] * 150
-    for dr in (30.0, 5.0):
-        st, forces, _, ms = cfd_path(rates, dr)
-        lo = low_order_path(rates, dr)
-        res[str(dr)] = {"cfd": st.tolist(), "low_order": lo.tolist(), "forces": forces, "s_per_step": ms,
-                        "finite": bool(np.all(np.isfinite(st)))}
-        log(f"free flight d={dr}: CFD end {st[-1]}, low-order end {lo[-1]}")
-    save("freeflight", res)
+def impulsive_case(markers="midpoint", retraction=0.0) -> dict:
+    t0 = time.perf_counter()
+    rows = []
+    for cpc in IMPULSIVE_GRIDS:
+        p = CfdParams(precision="float64", markers=markers, ib_retraction=retraction, **finest(cpc))
+        s = PlateSolver(p, plates=2)
+        s.set_body([0, 0], [0, 0], 0.0)
+        acc, ang = 1e4, 1e6
+        s.substep(np.array([0.0, ang * p.dt]), [[0.0, acc * p.dt], [0.0, 0.0]])
+        mass = -s.force[0, 1] / (math.pi / 4 * p.fluid_density * p.chord ** 2 * acc)
+        inertia = -s.moment[1] / (math.pi / 128 * p.fluid_density * p.chord ** 4 * ang)
+        rows.append({"cells_per_chord": cpc, "added_mass_ratio": float(mass), "inertia_ratio": float(inertia),
+                     "length_from_mass": math.sqrt(mass), "length_from_inertia": inertia ** 0.25})
+        log(f"  impulsive c/{cpc}: added-mass ratio {mass:.4f}, inertia ratio {inertia:.4f}")
+    return {"markers": markers, "ib_retraction": retraction, "grids": rows, **provenance(time.perf_counter() - t0)}
 
 
-def hand_made_rates(n=150):
-    """A pitch-rate sequence that reaches B = (-2c, 0.2c) on the low-order model.
-
-    Bang-bang family: k_up steps at -500 rad/s (nose up), k_hold at 0, k_down at +500 rad/s, then
-    0; all combinations simulated at once on the batched low-order model; the one passing closest
-    to B is kept, cut at its closest approach.
-    """
-    combos = [(a, b, d) for a in range(1, 30) for b in range(0, 60, 2) for d in range(0, 30)]
-    N = len(combos)
-    rates = np.zeros((N, n))
-    for i, (a, b, d) in enumerate(combos):
-        rates[i, :a] = -500.0
-        rates[i, a + b:a + b + d] = 500.0
-    q = QuasiSteadyPhysics(PlateParams(density_ratio=30.0))
-    st = q.reset(np.tile([0, 0, -10.0, 0, 0], (N, 1)))
-    tgt = np.array([-0.02, 0.002])
-    best_d = np.hypot(*(st[:, :2] - tgt).T)
-    best_k = np.zeros(N, dtype=int)
-    alive = np.ones(N, dtype=bool)
-    for k in range(n):
-        st = q.advance(rates[:, k])
-        d = np.hypot(st[:, 0] - tgt[0], st[:, 1] - tgt[1])
-        better = alive & (d < best_d)
-        best_d[better], best_k[better] = d[better], k + 1
-        alive &= st[:, 0] - tgt[0] > 0  # stop scoring once past B
-    i = int(np.argmin(best_d))
-    return rates[i, :best_k[i]].tolist(), float(best_d[i])
+def cases() -> list[tuple[str, str, callable]]:
+    out = []
+    for name, kw in {**GRIDS, **VARIANTS}.items():
+        out.append(("forces", name, lambda kw=kw: forces_case(kw)))
+        out.append(("flight", name, lambda kw=kw: flight_case(kw)))
+    out.append(("impulsive", "midpoint", lambda: impulsive_case()))
+    out.append(("impulsive", "ends", lambda: impulsive_case("ends")))
+    out.append(("impulsive", "ends_r2", lambda: impulsive_case("ends", 2.0)))
+    return out
 
 
-def episode(force=False):
-    if load("episode") and not force:
-        return
-    rates, dmin = hand_made_rates()
-    lo = low_order_path(rates, 30.0)
-    st, forces, snap, ms = cfd_path(rates, 30.0, snapshot_at=len(rates))
-    tgt = [-0.02, 0.002]
-    # the same episode through the socket-coupled Gymnasium environment
-    from aerorl.envs.cfd import CfdGliderEnv
-
-    env = CfdGliderEnv()
-    env.reset(options={"target": tgt})
-    rewards, outcome = [], None
-    for r in rates:
-        _, rew, term, trunc, info = env.step(np.array([r / 500.0], dtype=np.float32))
-        rewards.append(rew)
-        outcome = info["outcome"]
-        if term or trunc:
-            break
-    env_path = env.path
-    env.close()
-    k = len(env_path)
-    socket_vs_inprocess = float(np.max(np.abs(env_path - st[:k])))
-    log(f"episode through the socket: {k - 1} steps, outcome {outcome}, max |state difference| vs in-process {socket_vs_inprocess:.2e}")
-    res = {"env_outcome": outcome, "env_return": float(np.sum(rewards)), "env_steps": k - 1,
-           "socket_vs_inprocess_max_abs": socket_vs_inprocess, "rates": rates, "low_order": lo.tolist(), "cfd": st.tolist(), "forces": forces, "snapshot": snap,
-           "target": tgt, "low_order_final_distance": float(np.hypot(*(lo[-1, :2] - tgt))),
-           "cfd_final_distance": float(np.hypot(*(st[-1, :2] - tgt))), "s_per_step": ms}
-    log(f"episode: {len(rates)} steps, low-order miss {res['low_order_final_distance']:.2e} m, CFD miss {res['cfd_final_distance']:.2e} m")
-    save("episode", res)
+def run(only: set, names: set, force: bool) -> None:
+    todo = [c for c in cases() if (not only or c[0] in only) and (not names or c[1] in names)]
+    # the targets first: every study on the three grids, then the variants
+    todo.sort(key=lambda c: (c[1] not in GRIDS and c[0] != "impulsive", c[0] != "impulsive"))
+    for study, name, fn in todo:
+        if path(study, name).exists() and not force:
+            continue
+        log(f"{study}/{name}")
+        save(study, name, fn())
+        log(f"{study}/{name} written")
 
 
-# ------------------------------------------------------------------------------ plots
-def plots():
+# ------------------------------------------------------------------------------ report
+def forces_table() -> list[str]:
+    res = {n: load("forces", n) for n in [*GRIDS, *VARIANTS]}
+    if not all(res[g] for g in GRIDS):
+        return ["(forces: the three grids are not all computed yet)", ""]
+    hs = [1 / res[g]["params"]["cells_per_chord"] for g in GRIDS]
+    out = ["| alpha | quantity | c/32 | c/50 (default) | c/80 | order p | h->0 | GCI(c/80) | default vs h->0 | "
+           "batch-means SE (default) | periods | paper's fit |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for a in ALPHAS:
+        for qn, fi in (("cL", 0), ("cD", 1)):
+            vals = [res[g]["per_alpha"][str(a)][qn]["mean"] for g in GRIDS]
+            if qn == "cL" and a == 0:
+                continue
+            c = celik(hs, vals)
+            d = res["c50"]["per_alpha"][str(a)][qn]
+            ext = c["extrapolated"]
+            rel = f"{100 * (vals[1] / ext - 1):+.1f}%" if ext else "-"
+            order = f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)") if c["order"] is not None else "-"
+            out.append(f"| {a} | {qn} | {vals[0]:.4f} | {vals[1]:.4f} | {vals[2]:.4f} | {order} | {ext:.4f} | "
+                       f"{100 * c['gci']:.1f}% | {rel} | {d['se']:.4f} | {d['batches']} | {fit(a)[fi]:.4f} |")
+    out.append("")
+    variants = [n for n in VARIANTS if res[n]]
+    if variants:
+        out += ["| alpha | quantity | default | " + " | ".join(variants) + " |", "|---|---|---|" + "---|" * len(variants)]
+        for a in ALPHAS:
+            for qn in ("cL", "cD"):
+                if qn == "cL" and a == 0:
+                    continue
+                base = res["c50"]["per_alpha"][str(a)][qn]["mean"]
+                cells = [f"{100 * (res[n]['per_alpha'][str(a)][qn]['mean'] / base - 1):+.2f}%" for n in variants]
+                out.append(f"| {a} | {qn} | {base:.4f} | " + " | ".join(cells) + " |")
+        out.append("")
+    return out
+
+
+def impulsive_table() -> list[str]:
+    out = []
+    for name in ("midpoint", "ends", "ends_r2"):
+        r = load("impulsive", name)
+        if not r:
+            continue
+        g = r["grids"]
+        out += [f"Impulsive response, markers {r['markers']}, retraction {r['ib_retraction']} cells:", "",
+                "| grid | added-mass ratio | inertia ratio | L/c from mass | L/c from inertia |", "|---|---|---|---|---|"]
+        for row in g:
+            out.append(f"| c/{row['cells_per_chord']} | {row['added_mass_ratio']:.4f} | {row['inertia_ratio']:.4f} | "
+                       f"{row['length_from_mass']:.4f} | {row['length_from_inertia']:.4f} |")
+        fine = g[-3:]
+        for key in ("added_mass_ratio", "length_from_mass", "length_from_inertia"):
+            c = celik([1 / x["cells_per_chord"] for x in fine], [x[key] for x in fine])
+            out.append(f"\n{key}: h -> 0 from c/{fine[0]['cells_per_chord']}, c/{fine[1]['cells_per_chord']}, "
+                       f"c/{fine[2]['cells_per_chord']}: {c['extrapolated']:.4f} (order {c['order']:.2f})")
+        out.append("")
+    return out
+
+
+def flight_table() -> list[str]:
+    out = []
+    names = [n for n in [*GRIDS, *VARIANTS] if load("flight", n)]
+    if not names:
+        return out
+    res = {n: load("flight", n) for n in names}
+    plates = [pl["name"] for pl in res[names[0]]["plates"]]
+    out += ["| plate | " + " | ".join(names) + " | low-order |", "|---|" + "---|" * (len(names) + 1)]
+    for j, pn in enumerate(plates):
+        cells = []
+        for n in names:
+            pl = res[n]["plates"][j]
+            x, y, u = pl["cfd"][-1][0], pl["cfd"][-1][1], pl["cfd"][-1][2]
+            cells.append(f"({x / 0.01:.3f}, {y / 0.01:.3f})c u {u:.3f}")
+        lo = res[names[0]]["plates"][j]["low_order"][-1]
+        out.append(f"| {pn} | " + " | ".join(cells) + f" | ({lo[0] / 0.01:.3f}, {lo[1] / 0.01:.3f})c u {lo[2]:.3f} |")
+    out.append("")
+    out += ["Distance to B at the end of each episode [c]:", "", "| plate | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for j, pn in enumerate(plates):
+        if "episode" in pn:
+            out.append(f"| {pn} | " + " | ".join(f"{res[n]['plates'][j]['distance_to_B'] / 0.01:.4f}" for n in names) + " |")
+    out.append("")
+    return out
+
+
+def report() -> str:
+    text = "\n".join(["# CFD validation tables (generated by experiments/cfd_validation.py report)", "",
+                      *forces_table(), *impulsive_table(), *flight_table()])
+    (OUT / "tables.md").write_text(text + "\n")
+    figures()
+    return text
+
+
+def figures() -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     IMG.mkdir(parents=True, exist_ok=True)
-    sw = load("sweep")
-    if sw:
+    res = {n: load("forces", n) for n in GRIDS}
+    if all(res.values()):
         al = np.linspace(0, 60, 100)
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.6))
-        a = sorted(int(k) for k in sw)
-        ax[0].plot(al, [fit(x)[0] for x in al], "k-", label="paper's fit")
-        ax[0].plot(a, [sw[str(x)]["cL"] for x in a], "o", label="IBPM (this solver)")
-        ax[1].plot(al, [fit(x)[1] for x in al], "k-", label="paper's fit")
-        ax[1].plot(a, [sw[str(x)]["cD"] for x in a], "o", label="IBPM (this solver)")
-        for axi, lab in zip(ax, ("mean $c_L$", "mean $c_D$")):
-            axi.set_xlabel(r"$\alpha$ [deg]")
-            axi.set_ylabel(lab)
-            axi.grid(alpha=0.3)
-            axi.legend()
+        for i, qn in enumerate(("cL", "cD")):
+            ax[i].plot(al, [fit(x)[i] for x in al], "k-", lw=0.8, label="paper's fit (comparison)")
+            for g, mk in zip(GRIDS, "os^"):
+                pa = res[g]["per_alpha"]
+                ax[i].errorbar(ALPHAS, [pa[str(a)][qn]["mean"] for a in ALPHAS], yerr=[2 * pa[str(a)][qn]["se"] for a in ALPHAS],
+                               fmt=mk, ms=4, capsize=2, label=f"c/{res[g]['params']['cells_per_chord']}")
+            ax[i].set_xlabel(r"$\alpha$ [deg]")
+            ax[i].set_ylabel(f"mean ${qn[0].lower()}_{qn[1]}$")
+            ax[i].grid(alpha=0.3)
+            ax[i].legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(IMG / "cfd_polar.png", dpi=120)
         plt.close(fig)
         fig, ax = plt.subplots(figsize=(7, 3.4))
-        for x in a:
-            ax.plot(sw[str(x)]["t"], sw[str(x)]["cl"], lw=0.8, label=f"{x} deg")
+        pa = res["c50"]["per_alpha"]
+        for a in ALPHAS:
+            ax.plot(pa[str(a)]["t"], pa[str(a)]["cl"], lw=0.8, label=f"{a} deg")
+        ax.axvline(T_START, color="k", lw=0.6, ls=":")
         ax.set_xlabel("t U0 / c")
-        ax.set_ylabel("$c_L$")
+        ax.set_ylabel("$c_L$ (default grid)")
         ax.set_ylim(-0.5, 3)
         ax.legend(ncol=4, fontsize=7)
         ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(IMG / "cfd_history.png", dpi=120)
         plt.close(fig)
-    am = load("addedmass")
-    if am:
+    imp = {n: load("impulsive", n) for n in ("midpoint", "ends", "ends_r2")}
+    if any(imp.values()):
         fig, ax = plt.subplots(figsize=(5.5, 3.4))
-        for k, v in am.items():
-            ax.plot(v["tau"], v["ratio"], ".-", label=k)
+        for n, r in imp.items():
+            if r:
+                h = [1 / g["cells_per_chord"] for g in r["grids"]]
+                ax.plot(h, [g["added_mass_ratio"] for g in r["grids"]], "o-", ms=3, label=f"{n}: added mass")
+                ax.plot(h, [g["inertia_ratio"] for g in r["grids"]], "s--", ms=3, label=f"{n}: inertia")
         ax.axhline(1.0, color="k", lw=0.8)
-        ax.set_xlabel(r"$\sqrt{\nu t}/c$")
-        ax.set_ylabel(r"$-F_y / (\frac{\pi}{4}\rho c^2 a)$")
-        ax.legend(fontsize=8)
+        ax.set_xlabel("h / c")
+        ax.set_ylabel("ratio to potential flow")
+        ax.set_xlim(left=0)
+        ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(IMG / "cfd_added_mass.png", dpi=120)
         plt.close(fig)
-    ff = load("freeflight")
-    if ff:
-        fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
-        for dr, v in ff.items():
-            c, lo = np.array(v["cfd"]), np.array(v["low_order"])
-            tt = np.arange(len(c))
-            ax[0].plot(-c[:, 0] / 0.01, c[:, 1] / 0.01, label=f"CFD, ratio {float(dr):.0f}")
-            ax[0].plot(-lo[:, 0] / 0.01, lo[:, 1] / 0.01, "--", label=f"low-order, ratio {float(dr):.0f}")
-            ax[1].plot(tt, -c[:, 2], label=f"CFD, ratio {float(dr):.0f}")
-            ax[1].plot(tt, -lo[:, 2], "--", label=f"low-order, ratio {float(dr):.0f}")
-        ax[0].set_xlabel("-x / c")
-        ax[0].set_ylabel("y / c")
-        ax[1].set_xlabel("control step")
-        ax[1].set_ylabel("-u [m/s]")
-        for axi in ax:
-            axi.grid(alpha=0.3)
-            axi.legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(IMG / "cfd_free_flight.png", dpi=120)
-        plt.close(fig)
-    ep = load("episode")
-    if ep:
+    fl = {n: load("flight", n) for n in GRIDS}
+    if all(fl.values()):
         fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
-        c, lo = np.array(ep["cfd"]), np.array(ep["low_order"])
-        ax[0].plot(c[:, 0] / 0.01, c[:, 1] / 0.01, label="CFD (IBPM)")
-        ax[0].plot(lo[:, 0] / 0.01, lo[:, 1] / 0.01, "--", label="low-order")
-        ax[0].plot([0], [0], "ko")
-        ax[0].plot([ep["target"][0] / 0.01], [ep["target"][1] / 0.01], "r*", ms=12, label="B")
+        for g, ls in zip(GRIDS, ("-", "--", ":")):
+            for pl, col in zip(fl[g]["plates"], plt.rcParams["axes.prop_cycle"].by_key()["color"]):
+                c = np.array(pl["cfd"])
+                ax[0].plot(c[:, 0] / 0.01, c[:, 1] / 0.01, ls, color=col, lw=1, label=pl["name"] if g == "c50" else None)
+                if pl["name"] == "hand-made episode":
+                    ax[1].plot(np.array(pl["force"])[:, 1], ls, color=col, label=f"c/{fl[g]['params']['cells_per_chord']}")
+        lo = np.array(fl["c50"]["plates"][2]["low_order"])
+        ax[0].plot(lo[:, 0] / 0.01, lo[:, 1] / 0.01, "k-.", lw=0.8, label="hand-made, low-order")
+        ax[0].plot([TARGET[0] / 0.01], [TARGET[1] / 0.01], "r*", ms=10)
         ax[0].set_xlabel("x / c")
         ax[0].set_ylabel("y / c")
-        ax[0].set_aspect("equal", adjustable="datalim")
-        ax[0].legend(fontsize=8)
-        ax[0].grid(alpha=0.3)
-        sn = ep["snapshot"]
-        for lev, alpha in (("1", 0.9), ("0", 1.0)):
-            om = np.array(sn["omega" + lev]) * 0.01 / 10.0
-            X, Y = np.meshgrid(np.array(sn["x" + lev]) / 0.01, np.array(sn["y" + lev]) / 0.01, indexing="ij")
-            ax[1].pcolormesh(X, Y, om, cmap="RdBu_r", vmin=-10, vmax=10, shading="auto", alpha=alpha)
-        ax[1].plot(np.array(sn["bx"]) / 0.01, np.array(sn["by"]) / 0.01, "k-", lw=2)
-        ax[1].set_xlim(-1.5, 4.5)
-        ax[1].set_ylim(-1.5, 1.5)
-        ax[1].set_aspect("equal")
-        ax[1].set_title(f"vorticity $\\omega c/U_0$ in the plate frame, step {sn['step']}", fontsize=9)
-        ax[1].set_xlabel("x' / c (plate frame)")
+        ax[0].legend(fontsize=6)
+        ax[1].set_xlabel("control step")
+        ax[1].set_ylabel("$F_y$ [N], hand-made episode")
+        ax[1].legend(fontsize=7)
+        for axi in ax:
+            axi.grid(alpha=0.3)
         fig.tight_layout()
-        fig.savefig(IMG / "cfd_episode.png", dpi=120)
+        fig.savefig(IMG / "cfd_flight.png", dpi=120)
         plt.close(fig)
-    cv = load("convergence")
-    if cv:
-        fig, ax = plt.subplots(figsize=(6, 3.4))
-        for k, v in cv.items():
-            ax.plot(v["t"], v["cl"], lw=0.8, label=f"{k}: $\\bar c_L$={v['cL']:.3f}")
-        ax.set_xlabel("t U0 / c")
-        ax.set_ylabel(r"$c_L$ at $\alpha$ = 40 deg")
-        ax.legend(fontsize=7)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(IMG / "cfd_convergence.png", dpi=120)
-        plt.close(fig)
-
-
-def tables() -> str:
-    """Markdown tables of every study that has results (printed and saved as tables.md)."""
-    out = []
-    sw = load("sweep")
-    if sw:
-        out += ["| alpha [deg] | cL | cL fit | error | cD | cD fit | error | cL rms |", "|---|---|---|---|---|---|---|---|"]
-        for a in sorted(int(k) for k in sw):
-            r, (fl, fd) = sw[str(a)], fit(a)
-            el = f"{100 * (r['cL'] / fl - 1):+.1f}%" if fl else "-"
-            out.append(f"| {a} | {r['cL']:.3f} | {fl:.3f} | {el} | {r['cD']:.3f} | {fd:.3f} | {100 * (r['cD'] / fd - 1):+.1f}% | {r['cL_rms']:.3f} |")
-        out.append("")
-    cv = load("convergence")
-    if cv:
-        ref = cv.get("fine c/80")
-        out += ["| case | h | substeps | mean cL | mean cD | cL vs finest | cD vs finest | ms/substep |", "|---|---|---|---|---|---|---|---|"]
-        for k, r in cv.items():
-            p = r["params"]
-            dl = f"{100 * (r['cL'] / ref['cL'] - 1):+.1f}%" if ref else "-"
-            dd = f"{100 * (r['cD'] / ref['cD'] - 1):+.1f}%" if ref else "-"
-            out.append(f"| {k} | c/{p['cells_per_chord']} | {p['substeps']} | {r['cL']:.3f} | {r['cD']:.3f} | {dl} | {dd} | {r['ms_per_substep']:.1f} |")
-        out.append("")
-    am = load("addedmass")
-    if am:
-        out += ["| grid | ratio, 1st step | ratio at sqrt(nu t)/c = 0.01 |", "|---|---|---|"]
-        for k, v in am.items():
-            j = int(np.argmin(np.abs(np.array(v["tau"]) - 0.01)))
-            out.append(f"| {k} | {v['ratio'][0]:.3f} | {v['ratio'][j]:.3f} |")
-        out.append("")
-    ff = load("freeflight")
-    if ff:
-        out += ["| density ratio | finite | CFD (x/c, y/c, u, v) after 150 steps | low-order | s per step |", "|---|---|---|---|---|"]
-        for dr, v in ff.items():
-            c, lo = v["cfd"][-1], v["low_order"][-1]
-            out.append(f"| {float(dr):.0f} | {v['finite']} | ({c[0] / 0.01:.3f}, {c[1] / 0.01:.4f}, {c[2]:.3f}, {c[3]:.3f}) | "
-                       f"({lo[0] / 0.01:.3f}, {lo[1] / 0.01:.4f}, {lo[2]:.3f}, {lo[3]:.3f}) | {v['s_per_step']:.3f} |")
-        out.append("")
-    dm = load("domain")
-    if dm:
-        out += ["| grid (h, cells per level, levels) | finest level | coarsest level | alpha | cL | cL vs fit | cD | cD vs fit | substeps |",
-                "|---|---|---|---|---|---|---|---|---|"]
-        for k, r in dm.items():
-            p, (fl, fd) = r["params"], fit(r["alpha"])
-            w, hgt = p["nx"] / p["cells_per_chord"], p["ny"] / p["cells_per_chord"]
-            big = 2 ** (p["levels"] - 1)
-            el = f"{100 * (r['cL'] / fl - 1):+.1f}%" if fl else "-"
-            out.append(f"| {k.split(' @ ')[0]} | {w:.2f}c x {hgt:.2f}c | {w * big:.0f}c x {hgt * big:.0f}c | {r['alpha']:g} | "
-                       f"{r['cL']:.3f} | {el} | {r['cD']:.3f} | {100 * (r['cD'] / fd - 1):+.1f}% | {r['mean_substeps']:.2f} |")
-        out.append("")
-    ep = load("episode")
-    if ep:
-        out.append(f"Controlled episode: {len(ep['rates'])} steps; final distance to B: low-order "
-                   f"{ep['low_order_final_distance'] / 0.01:.3f} c, CFD {ep['cfd_final_distance'] / 0.01:.3f} c.")
-    text = "\n".join(out)
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "tables.md").write_text(text + "\n")
-    return text
-
-
-STUDIES = {"sweep": sweep, "convergence": convergence, "addedmass": addedmass, "freeflight": freeflight, "episode": episode,
-           "domain": domain}
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("study", choices=[*STUDIES, "plots", "tables", "all"])
-    ap.add_argument("--force", action="store_true")
-    ap.add_argument("--cases", default="", help="domain study: run only the cases whose name contains this text")
+    ap.add_argument("action", choices=["run", "report"])
+    ap.add_argument("--only", default="", help="comma-separated studies: forces, flight, impulsive")
+    ap.add_argument("--cases", default="", help="comma-separated case names (c32, c50, c80, c50_L5, ...)")
+    ap.add_argument("--force", action="store_true", help="recompute cases whose file exists")
     a = ap.parse_args()
-    names = list(STUDIES) if a.study == "all" else ([] if a.study in ("plots", "tables") else [a.study])
-    for n in names:
-        log("study", n)
-        if n == "domain":
-            domain(a.force, a.cases)
-        else:
-            STUDIES[n](a.force)
-    plots()
-    print(tables())
+    if a.action == "run":
+        run({x for x in a.only.split(",") if x}, {x for x in a.cases.split(",") if x}, a.force)
+    print(report())
 
 
 if __name__ == "__main__":

@@ -25,7 +25,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.sparse as sp
 
 from aerorl.cfd.grid import NestedGrid
 
@@ -55,7 +54,13 @@ def marker_positions(chord: float, h: float, layout: str, retraction: float) -> 
 
 
 class PlateMarkers:
-    """Markers of one plate on the finest level of ``grid`` and their interpolation operators."""
+    """Markers of one plate on the finest level of ``grid`` and their interpolation operators.
+
+    The delta's support reaches 1.5 h around the markers, so E and E^T are stored as dense
+    matrices over a window of the grid around the plate: the node block ``window`` (rows i0:i1,
+    columns j0:j1 of the finest level's interior nodes) whose vorticity a spread force can
+    change, and the u- and v-edges around it.
+    """
 
     def __init__(self, grid: NestedGrid, chord: float, phi: float, layout: str = "midpoint", retraction: float = 0.0):
         h = grid.h
@@ -63,37 +68,49 @@ class PlateMarkers:
         self.nb = len(self.s)
         self.phi = phi
         self.bx, self.by = self.s * math.cos(phi), self.s * math.sin(phi)
-        self.shape_u = (grid.nx + 1, grid.ny)
-        self.shape_v = (grid.nx, grid.ny + 1)
         self.h = h
         gx, gy = grid.x[0], grid.y[0]
-        self.Eu = self._interp_matrix(gx, gy[:-1] + 0.5 * h)  # u at (x_i, y_j+1/2)
-        self.Ev = self._interp_matrix(gx[:-1] + 0.5 * h, gy)  # v at (x_i+1/2, y_j)
-        self.EuT = self.Eu.T.tocsr()
-        self.EvT = self.Ev.T.tocsr()
+        wu = self._weights(gx, gy[:-1] + 0.5 * h)  # u at (x_i, y_j+1/2): (nb, nx + 1, ny)
+        wv = self._weights(gx[:-1] + 0.5 * h, gy)  # v at (x_i+1/2, y_j): (nb, nx, ny + 1)
+        iu, ju = np.nonzero(wu.any(axis=0))
+        iv, jv = np.nonzero(wv.any(axis=0))
+        # nodes whose curl a spread force reaches: u-edge (i, j+1/2) -> nodes (i, j), (i, j+1);
+        # v-edge (i+1/2, j) -> nodes (i, j), (i+1, j)
+        i0, i1 = min(iu.min(), iv.min()), max(iu.max(), iv.max() + 1) + 1
+        j0, j1 = min(ju.min(), jv.min()), max(ju.max() + 1, jv.max()) + 1
+        if i0 < 1 or j0 < 1 or i1 > grid.nx or j1 > grid.ny:
+            raise ValueError("the plate's delta support reaches the finest level's boundary")
+        self.window = (i0, i1, j0, j1)
+        # u-edges (i0:i1, j0-1:j1) and v-edges (i0-1:i1, j0:j1) hold every non-zero weight
+        self.Eu = np.ascontiguousarray(wu[:, i0:i1, j0 - 1:j1].reshape(self.nb, -1))
+        self.Ev = np.ascontiguousarray(wv[:, i0 - 1:i1, j0:j1].reshape(self.nb, -1))
+        assert np.isclose(self.Eu.sum(), wu.sum()) and np.isclose(self.Ev.sum(), wv.sum())
 
-    def _interp_matrix(self, xe, ye):
+    def _weights(self, xe, ye):
         h = self.h
         wx = roma_delta((xe[None, :] - self.bx[:, None]) / h)
         wy = roma_delta((ye[None, :] - self.by[:, None]) / h)
-        dense = (wx[:, :, None] * wy[:, None, :]).reshape(self.nb, -1)
-        return sp.csr_matrix(dense)
+        return wx[:, :, None] * wy[:, None, :]
 
     def velocity(self, psi0: np.ndarray) -> np.ndarray:
         """Fluid velocity at the markers, (N, 2 nb) in float64, from the finest streamfunction (N, ...)."""
-        u, v = NestedGrid.edge_velocities(psi0, self.h)
-        n = psi0.shape[0]
-        U = np.asarray(u.reshape(n, -1), dtype=np.float64)
-        V = np.asarray(v.reshape(n, -1), dtype=np.float64)
-        return np.concatenate([(self.Eu @ U.T).T, (self.Ev @ V.T).T], axis=1)
+        i0, i1, j0, j1 = self.window
+        h, n = self.h, psi0.shape[0]
+        # edge velocities of the window only: u = dpsi/dy on (i, j+1/2), v = -dpsi/dx on (i+1/2, j)
+        pu = psi0[:, i0:i1, j0 - 1:j1 + 1].astype(np.float64)
+        pv = psi0[:, i0 - 1:i1 + 1, j0:j1].astype(np.float64)
+        u = (pu[:, :, 1:] - pu[:, :, :-1]).reshape(n, -1) / h
+        v = -(pv[:, 1:, :] - pv[:, :-1, :]).reshape(n, -1) / h
+        return np.concatenate([u @ self.Eu.T, v @ self.Ev.T], axis=1)
 
     def curl_of_spread(self, f: np.ndarray) -> np.ndarray:
-        """curl(E^T f) at the interior nodes of the finest level, (N, nx - 1, ny - 1), for f (N, 2 nb)."""
+        """curl(E^T f) on the window's nodes, (N, i1 - i0, j1 - j0), for f (N, 2 nb): zero elsewhere."""
+        i0, i1, j0, j1 = self.window
         n, h, nb = f.shape[0], self.h, self.nb
         w = self.ds / (h * h)
-        fx = (self.EuT @ f[:, :nb].T).T.reshape(n, *self.shape_u) * w
-        fy = (self.EvT @ f[:, nb:].T).T.reshape(n, *self.shape_v) * w
-        return (fy[:, 1:, 1:-1] - fy[:, :-1, 1:-1]) / h - (fx[:, 1:-1, 1:] - fx[:, 1:-1, :-1]) / h
+        fx = (f[:, :nb] @ self.Eu).reshape(n, i1 - i0, j1 - j0 + 1) * w
+        fy = (f[:, nb:] @ self.Ev).reshape(n, i1 - i0 + 1, j1 - j0) * w
+        return (fy[:, 1:, :] - fy[:, :-1, :]) / h - (fx[:, :, 1:] - fx[:, :, :-1]) / h
 
     def total(self, f: np.ndarray) -> np.ndarray:
         """sum_k f_k ds per plate, (N, 2): the force the plate exerts on the fluid, per density."""

@@ -29,8 +29,17 @@ import scipy.fft as sfft
 from aerorl.errors import require
 
 
+try:  # scipy.fft's own pocketfft, called without the dispatch layer (~0.1-0.3 ms a call)
+    from scipy.fft._pocketfft.pypocketfft import dst as _pocketfft_dst
+except ImportError:  # pragma: no cover - another scipy layout: the public function
+    _pocketfft_dst = None
+
+
 def dst2(a: np.ndarray) -> np.ndarray:
     """Orthonormal 2-D type-I sine transform (its own inverse) over the last two axes."""
+    if _pocketfft_dst is not None and a.dtype in (np.float32, np.float64):
+        # inorm=1 divides by sqrt(2 (n + 1)) per axis: with pocketfft's factor 2, the orthonormal DST-I
+        return _pocketfft_dst(a, 1, (a.ndim - 2, a.ndim - 1), 1, None, 1)
     return sfft.dstn(a, type=1, norm="ortho", axes=(-2, -1), workers=1)
 
 

@@ -61,6 +61,11 @@ SOLVER_VERSION = 2  # bump when the discretisation changes: invalidates cached i
 # of AB2's stability region to the advection (whose Courant number ``max_cfl`` bounds).
 MAX_DIFFUSION_NUMBER = 1.0 / 16.0
 
+# From this many plates on, the corrector adds the forcing's streamfunction from a stored basis
+# (one matrix product for the whole batch, memory-bound: 2 nb x all nodes) instead of solving a
+# second multi-level Poisson problem per plate (the two agree to round-off).
+BASIS_MIN_PLATES = 4
+
 # Resource limits of one solver (refused beyond, in the configuration and by the server).
 LIMITS = {"nx": 4096, "ny": 4096, "levels": 12, "cells": 1 << 24, "cells_per_chord": 1024,
           "substeps": 1000, "max_substeps": 1000, "plates": 256}
@@ -125,12 +130,12 @@ class CfdParams:
             if isinstance(f.default, str):
                 require(isinstance(v, str), p + f.name, "a string", v)
             elif isinstance(f.default, int):
-                require(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and int(v) == v,
+                require(not isinstance(v, bool) and (isinstance(v, int) or (isinstance(v, float) and v.is_integer())),
                         p + f.name, "an integer", v)
                 setattr(self, f.name, int(v))
             else:
-                require(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v),
-                        p + f.name, "a finite number", v)
+                ok = not isinstance(v, bool) and isinstance(v, (int, float)) and abs(v) < 1e300 and math.isfinite(v)
+                require(ok, p + f.name, "a finite number", v)
                 setattr(self, f.name, float(v))
         for key in ("chord", "speed0", "reynolds", "fluid_density", "span", "thickness_ratio", "density_ratio", "control_dt"):
             require(getattr(self, key) > 0, p + key, "a positive number", getattr(self, key))
@@ -248,25 +253,53 @@ class Operators:
         with self._lock:
             return self._by_n.setdefault(n, {})
 
-    def force_vorticity(self, f: np.ndarray, n: int, dtype=None) -> np.ndarray:
-        """Interior vorticity change on level 0 of multipliers f (N, 2 nb): dt A^-1 curl(E^T f)."""
-        src = self.body.curl_of_spread(f).astype(dtype or self.dtype)
+    def add_force_vorticity(self, omega0: np.ndarray, f: np.ndarray, n: int) -> None:
+        """omega0 += dt A^-1 curl(E^T f) on the finest level's interior, for multipliers f (N, 2 nb)
+        (A: the implicit-diffusion operator; the identity with explicit diffusion)."""
+        i0, i1, j0, j1 = self.body.window
+        src = self.dt(n) * self.body.curl_of_spread(f)
         if self.p.diffusion == "crank_nicolson":
-            cn0 = self.cn(n)[0]
-            return self.dt(n) * dst2(dst2(src) * (cn0 if dtype is None else cn0.astype(dtype)))
-        return self.dt(n) * src
+            full = np.zeros((f.shape[0], self.grid.nx - 1, self.grid.ny - 1), dtype=omega0.dtype)
+            full[:, i0 - 1:i1 - 1, j0 - 1:j1 - 1] = src
+            cn0 = self.cn(n)[0].astype(omega0.dtype, copy=False)
+            omega0[:, 1:-1, 1:-1] += dst2(dst2(full) * cn0)
+        else:
+            omega0[:, i0:i1, j0:j1] += src.astype(omega0.dtype, copy=False)
+
+    def _unit_responses(self, n: int) -> None:
+        """M (marker velocity per unit multiplier, float64) and, with explicit diffusion, the
+        streamfunction basis Psi (all levels, per unit multiplier and unit dt, field precision)."""
+        ops = self._ops(n)
+        g, n2 = self.grid, 2 * self.body.nb
+        cols, psis = [], []
+        for start in range(0, n2, 32):  # unit multipliers, 32 at a time
+            e = np.eye(n2)[start:start + 32]
+            om = g.zeros((len(e),))
+            self.add_force_vorticity(om[0], e, n)
+            g.restrict_all(om)
+            psi = g.poisson(om)
+            cols.append(self.body.velocity(psi[0]))
+            if self.p.diffusion == "explicit" and "psi_basis" not in self.__dict__:
+                psis.append(np.stack(psi, axis=1).reshape(len(e), -1) / self.dt(n))
+        ops["M"] = np.ascontiguousarray(np.concatenate(cols).T)
+        if psis:
+            self.psi_basis = np.concatenate(psis).astype(self.dtype)
 
     def response_matrix(self, n: int) -> np.ndarray:
         """M: velocity at the markers per unit multiplier (through all levels), float64."""
-        ops = self._ops(n)
         with self._lock:
-            if "M" not in ops:
-                g, n2 = self.grid, 2 * self.body.nb
-                om = g.zeros((n2,))
-                om[0][:, 1:-1, 1:-1] = self.force_vorticity(np.eye(n2), n, np.float64)
-                g.restrict_all(om)
-                ops["M"] = np.ascontiguousarray(self.body.velocity(g.poisson(om)[0]).T)
-            return ops["M"]
+            if "M" not in self._ops(n):
+                self._unit_responses(n)
+            return self._ops(n)["M"]
+
+    def corrected_psi(self, psi: list, f: np.ndarray, n: int) -> None:
+        """psi += the streamfunction of the forcing f (explicit diffusion): the forcing's vorticity
+        is dt times a fixed linear map of f, so its streamfunction on every level is dt Psi f."""
+        self.response_matrix(n)
+        d = (f * self.dt(n)).astype(self.dtype) @ self.psi_basis
+        d = d.reshape(f.shape[0], self.grid.levels, self.grid.nx + 1, self.grid.ny + 1)
+        for k, a in enumerate(psi):
+            a += d[:, k]
 
     def factor(self, n: int, mass: float | None):
         """LU factors of the force system: fixed motion (mass None) or free flight with mass m' per span."""
@@ -532,15 +565,19 @@ class PlateSolver:
         for m in masses:
             rows = slice(None) if m is None or len(masses) == 1 else self.mass == m
             f[rows] = sla.lu_solve(ops.factor(n, m), rhs[rows].T, check_finite=False).T  # a non-finite plate stays its own
-        new[0][:, 1:-1, 1:-1] += ops.force_vorticity(f, n)
+        ops.add_force_vorticity(new[0], f, n)
         g.restrict_all(new)
         if tm is not None:
             t4 = perf_counter()
             tm["body: interpolate, force solve, spread"] += t4 - t3
-        self.psi = g.poisson(new, psi)
+        if explicit and self.N >= BASIS_MIN_PLATES:
+            ops.corrected_psi(psi, f, n)
+            self.psi = psi
+        else:
+            self.psi = g.poisson(new, psi)
         if tm is not None:
             t5 = perf_counter()
-            tm["poisson (corrector)"] += t5 - t4
+            tm["corrector (streamfunction of the forcing)"] += t5 - t4
         self.omega = new
         self.nl_prev = nl
         self.has_prev = np.ones(self.N, bool)
