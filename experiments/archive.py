@@ -97,8 +97,8 @@ def write_provenance(archive, preset: str, agent: str, results: list[Path], mach
     import datetime
     import json
 
-    records = [rf.read_results(p) for p in results]
-    walls = [float(r["wall_time"]) for r in records if r.get("wall_time") is not None]
+    records = [json.loads(Path(p).read_text()) for p in results]  # only their wall_time is needed
+    walls = [float(r["wall_time"]) for r in records if isinstance(r, dict) and r.get("wall_time") is not None]
     last = max(Path(p).stat().st_mtime for p in results)
     prov = {**(machine or machine_provenance()),
             "date": datetime.datetime.fromtimestamp(last, datetime.timezone.utc).strftime("%Y-%m-%d"),
