@@ -26,14 +26,17 @@ cfd:
     density_ratio: 30.0  # plate mass m = density_ratio * fluid_density * c * span * thickness
     gravity: 9.806
     control_dt: 2.0e-5   # one control step [s]
-    substeps: 3          # solver time steps per control step
-    cells_per_chord: 50  # finest grid spacing h = c/50 (validated default)
+    substeps: 3          # the fewest solver time steps per control step
+    cells_per_chord: 50  # finest grid spacing h = c/50 (default grid; docs/cfd.md)
     nx: 200              # cells per grid level (finest level 4c x 2.56c)
     ny: 128
     levels: 4            # nested grids, each doubling the spacing (coarsest 32c x 20c)
     center_x: 0.75       # grid centre behind mid-chord [chords]
     center_y: 0.0
-    ib_retraction: 2.0   # immersed-boundary points end this many cells inside the edges
+    markers: midpoint    # one immersed-boundary marker at the centre of each of c/h segments (or: ends)
+    ib_retraction: 0.0   # marker span ends this many cells inside each edge (2.0 with ends: the first-generation solver)
+    diffusion: explicit  # AB2 diffusion (or crank_nicolson)
+    precision: float32   # vorticity and streamfunction fields (force solve and plate state: float64)
     max_cfl: 0.75        # more substeps when the flow's Courant number would exceed this
     max_substeps: 24
     warmup_convective: 20.0  # initial flow (alpha = 0 at U0): computed once, cached
