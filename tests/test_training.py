@@ -291,13 +291,21 @@ def test_sac_learns_to_reach_the_target(compose_cfg, tmp_path):
     assert 108.0 < res["test_return"] < 111.0  # paper: a path that reaches B returns about 109-110
 
 
-def test_readme_library_example_runs():
-    """The README's ten-line example of the agents as a library (shortened)."""
+def test_readme_library_example_runs(tmp_path, monkeypatch):
+    """The README's examples of the agents as a library, shortened: learn / save / load / predict,
+    then the hand-written loop."""
     import re
 
+    monkeypatch.chdir(tmp_path)  # the first example saves sac_pendulum.pt in the working directory
     src = (ROOT / "README.md").read_text()
-    code = re.findall(r"```python\n(.*?)```", src, re.S)[0]
-    assert "from aerorl.agents import SAC" in code
+    blocks = re.findall(r"```python\n(.*?)```", src, re.S)
+    first, loop = blocks[0], blocks[1]
+    assert "agent.learn(20_000)" in first and "SAC.load(" in first and "predict(obs, deterministic=True)" in first
     ns = {}
-    exec(code.replace("20_000", "1_100"), ns)
+    exec(first.replace("20_000", "1_100"), ns)
+    assert ns["agent"].num_timesteps == 1_100 and ns["agent"].updates.item() == 100
+    assert ns["action"].shape == (1,) and (tmp_path / "sac_pendulum.pt").is_file()
+    assert "from aerorl.agents import SAC" in loop
+    ns = {}
+    exec(loop.replace("20_000", "1_100"), ns)
     assert ns["agent"].updates.item() > 0 and len(ns["buffer"]) == 1_100

@@ -17,8 +17,11 @@ Conventions (Stable-Baselines3's structure, CleanRL's readability):
 from __future__ import annotations
 
 import copy
+import functools
+import types
 from dataclasses import dataclass
-from typing import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Sequence, Union
 
 import numpy as np
 import torch
@@ -26,6 +29,39 @@ import torch
 from aerorl.agents.networks import Critics, EnsembleMLP, layer_params, mlp_backward, mlp_forward_saving
 from aerorl.agents.optim import MemberAdam
 from aerorl.errors import require
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+
+    from aerorl.training.learner import Callback
+
+#: What an agent is built from: a Gymnasium env, a function that makes one (needed for members > 1
+#: in :meth:`OffPolicyAgent.learn`), or the observation size (then ``act_dim`` is given too).
+EnvLike = Union["gym.Env", Callable[[], "gym.Env"], int]
+
+
+class class_or_instance_method:
+    """A method that receives the class when called on the class and the instance when called on an
+    instance (``SAC.load(path)`` builds an agent; ``agent.load(path)`` loads into ``agent``)."""
+
+    def __init__(self, func: Callable) -> None:
+        self.func = func
+        functools.update_wrapper(self, func)
+
+    def __get__(self, obj, cls=None):
+        return types.MethodType(self.func, cls if obj is None else obj)
+
+
+def box_spaces(env) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """(obs_dim, act_dim, action low, action high) of a Gymnasium env with 1-D Box spaces."""
+    import gymnasium as gym
+
+    obs_space, act_space = getattr(env, "observation_space", None), getattr(env, "action_space", None)
+    require(isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1,
+            "env.observation_space", "a 1-D Box", obs_space)
+    require(isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1,
+            "env.action_space", "a 1-D Box with finite bounds", act_space)
+    return int(obs_space.shape[0]), int(act_space.shape[0]), act_space.low, act_space.high
 
 
 @dataclass
@@ -95,8 +131,40 @@ class OffPolicyAgent:
     actor_outputs = 1  # actor output width per action dimension (SAC: mean and log-std)
     config_class = AgentConfig
 
-    def __init__(self, obs_dim: int, act_dim: int, action_low=None, action_high=None,
-                 config: AgentConfig | None = None, seed: int = 0, **overrides):
+    def __init__(self, env: EnvLike, act_dim: int | None = None, action_low: Any = None, action_high: Any = None,
+                 config: AgentConfig | None = None, seed: int = 0, **overrides: Any) -> None:
+        """Build the agent for ``env`` (a Gymnasium env with 1-D Box observation and action spaces, or
+        a function returning a new such env, which :meth:`learn` needs for ``members`` > 1), or for
+        observations of ``env`` values (an int) and actions of ``act_dim`` values in
+        [``action_low``, ``action_high``] (default [-1, 1]).
+
+        ``config``: the agent's config dataclass (:attr:`config_class`); or its fields as keyword
+        arguments (``hidden_sizes=[64, 64], actor_lr=3e-4, members=4, device="cuda"``), every
+        default the one documented in docs/agents.md. ``seed`` draws the initial networks and
+        everything drawn while training.
+        """
+        self.env, self.env_factory = None, None
+        if isinstance(env, (int, np.integer)) and not isinstance(env, bool):
+            obs_dim = int(env)
+            require(act_dim is not None, "act_dim", "the number of action values, given with obs_dim", act_dim)
+        else:
+            require(act_dim is None and action_low is None and action_high is None, "act_dim",
+                    "not given with an env (its action space gives act_dim and the bounds)", act_dim)
+            import gymnasium as gym
+
+            if isinstance(env, gym.Env):
+                self.env = env
+            elif callable(env):
+                self.env_factory = env
+                self.env = env()
+            else:
+                require(False, "env", "a Gymnasium env, a function returning one, or obs_dim (an int)", env)
+            obs_dim, act_dim, action_low, action_high = box_spaces(self.env)
+        require(int(obs_dim) >= 1 and int(act_dim) >= 1, "obs_dim/act_dim", "integers >= 1", (obs_dim, act_dim))
+        obs_dim, act_dim = int(obs_dim), int(act_dim)
+        self.seed = int(seed)
+        self.num_timesteps = 0  # environment steps per member made by learn()
+        self._learner = None
         if config is None:
             fields = self.config_class.__dataclass_fields__
             unknown = sorted(set(overrides) - set(fields))
@@ -206,13 +274,62 @@ class OffPolicyAgent:
         self.updates.copy_(state["updates"])
         self.generator.set_state(state["generator"].cpu())  # RNG states are CPU byte tensors
 
-    def save(self, path) -> None:
-        torch.save(self.state_dict(), path)
+    def predict(self, obs, state: Any = None, episode_start: Any = None,
+                deterministic: bool = False) -> tuple[np.ndarray, None]:
+        """``(action, None)`` for observation(s) ``obs``: actions in the environment's bounds, as
+        :meth:`act` gives them (``deterministic``: the test policy, e.g. SAC's tanh(mean)). The
+        second value and the ``state`` and ``episode_start`` arguments stand for a recurrent state,
+        which these agents do not have (the shape of Stable-Baselines3's ``predict``)."""
+        return self.act(obs, deterministic=deterministic), None
 
-    def load(self, path) -> None:
-        from aerorl.tensorfile import load_tensors
+    def save(self, path: str | Path) -> None:
+        """Write the whole agent (networks, targets, optimisers, RNG, hyper-parameters, action bounds)
+        to ``path``: a torch file of tensors and plain values only, with ``aerorl.__version__`` and
+        the agent file format version (see :mod:`aerorl.agents.io`). ``SAC.load(path)`` rebuilds it."""
+        from aerorl.agents.io import save_agent
 
-        self.load_state_dict(load_tensors(path, map_location=self.device))
+        save_agent(self, path)
+
+    @class_or_instance_method
+    def load(self_or_cls, path: str | Path, env: Any = None, device: str | None = None):
+        """Load an agent file written by :meth:`save`.
+
+        On the class (``SAC.load(path)``): a new agent built from the file alone (its class,
+        spaces, hyper-parameters and state); ``env`` (a Gymnasium env or a factory) is kept for a
+        later :meth:`learn`, ``device`` overrides the saved one. On an agent (``agent.load(path)``):
+        the file's state is loaded into that agent, whose class, sizes and members must match it.
+        A file that is not an agent file, of another format version, or that does not match is
+        refused with a :class:`~aerorl.errors.FileFormatError` naming it. Returns the agent.
+        """
+        from aerorl.agents.io import load_agent, load_into
+
+        if isinstance(self_or_cls, type):
+            return load_agent(path, cls=self_or_cls, env=env, device=device)
+        load_into(self_or_cls, path)
+        return self_or_cls
+
+    def learn(self, total_steps: int, *, callback: "Callback | Sequence[Callback] | None" = None,
+              eval_env: Any = None, eval_freq: int = 0, n_eval_episodes: int = 5, learning_starts: int = 1000,
+              buffer_size: int = 100_000, progress_bar: bool = False, tensorboard_log: str | Path | None = None,
+              log_interval: int = 100, checkpoint_dir: str | Path | None = None, checkpoint_freq: int = 10_000,
+              resume: bool = False) -> "OffPolicyAgent":
+        """Train on the agent's env for ``total_steps`` more environment steps per member.
+
+        Every member steps its own env (``members`` > 1: the agent was built from an env factory,
+        one env per member); the first ``learning_starts`` steps (counted over every ``learn``
+        call) take uniform random actions and make no gradient step, then each step is followed by
+        one gradient step of ``batch_size`` transitions per member from a FIFO replay buffer of
+        ``buffer_size`` transitions per member. A later call continues with the same buffer and
+        episodes. See :func:`aerorl.training.learner.learn` for evaluation, progress bar,
+        TensorBoard, checkpoints and resume, and callbacks. Returns the agent.
+        """
+        from aerorl.training.learner import learn
+
+        learn(self, total_steps, callback=callback, eval_env=eval_env, eval_freq=eval_freq,
+              n_eval_episodes=n_eval_episodes, learning_starts=learning_starts, buffer_size=buffer_size,
+              progress_bar=progress_bar, tensorboard_log=tensorboard_log, log_interval=log_interval,
+              checkpoint_dir=checkpoint_dir, checkpoint_freq=checkpoint_freq, resume=resume)
+        return self
 
     def actor_state(self, member: int, actor: torch.nn.Module | None = None) -> dict:
         """A copy of one member's parameters of ``actor`` (default: the agent's actor)."""
@@ -271,12 +388,5 @@ class OffPolicyAgent:
 
     @classmethod
     def from_env(cls, env, **kwargs) -> "OffPolicyAgent":
-        """Build an agent for a Gymnasium env with Box observation and action spaces."""
-        import gymnasium as gym
-
-        require(isinstance(env.observation_space, gym.spaces.Box) and len(env.observation_space.shape) == 1,
-                "env.observation_space", "a 1-D Box", env.observation_space)
-        require(isinstance(env.action_space, gym.spaces.Box) and len(env.action_space.shape) == 1,
-                "env.action_space", "a 1-D Box", env.action_space)
-        return cls(env.observation_space.shape[0], env.action_space.shape[0],
-                   env.action_space.low, env.action_space.high, **kwargs)
+        """Build an agent for a Gymnasium env with Box observation and action spaces (``cls(env, **kwargs)``)."""
+        return cls(env, **kwargs)

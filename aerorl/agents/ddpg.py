@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
-from aerorl.agents.base import AgentConfig, OffPolicyAgent, polyak_update
+from aerorl.agents.base import AgentConfig, EnvLike, OffPolicyAgent, polyak_update
 from aerorl.agents.networks import layer_params, mlp_backward, mlp_forward_saving
 from aerorl.errors import require
 
@@ -24,11 +25,21 @@ class DDPGConfig(AgentConfig):
 
 
 class DDPG(OffPolicyAgent):
+    """DDPG: a deterministic actor mu(s), one critic Q(s, a), target copies of both (Polyak tau).
+
+    Exploration adds N(0, ``exploration_noise``) to the normalised action. Options and defaults:
+    :class:`DDPGConfig` (docs/agents.md). High-level use: ``DDPG(env).learn(50_000)``,
+    ``predict(obs, deterministic=True)``, ``save(path)``, ``DDPG.load(path)``; see
+    :class:`~aerorl.agents.base.OffPolicyAgent`.
+    """
+
     config_class = DDPGConfig
     n_critics = 1
 
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
+    def __init__(self, env: EnvLike, act_dim: int | None = None, action_low: Any = None, action_high: Any = None,
+                 config: DDPGConfig | None = None, seed: int = 0, **overrides: Any) -> None:
+        """See :meth:`OffPolicyAgent.__init__`; ``overrides``: fields of :class:`DDPGConfig`."""
+        super().__init__(env, act_dim, action_low, action_high, config=config, seed=seed, **overrides)
         self.actor_target = copy.deepcopy(self.actor)
         for p in self.actor_target.parameters():
             p.requires_grad_(False)

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 
-from aerorl.agents.base import AgentConfig, OffPolicyAgent, polyak_update
+from aerorl.agents.base import AgentConfig, EnvLike, OffPolicyAgent, polyak_update
 from aerorl.agents.networks import layer_params, mlp_backward, mlp_forward_saving
 from aerorl.agents.optim import MemberAdam
 from aerorl.errors import require
@@ -107,12 +108,36 @@ def _sample_backward(layers, saved, a, eps, d_a, d_logp, grads, input_grad=False
 
 
 class SAC(OffPolicyAgent):
+    """Soft Actor-Critic: a tanh-squashed Gaussian actor, twin critics with target copies (Polyak
+    tau), and a temperature alpha learned towards the entropy ``target_entropy`` (-dim(A)).
+
+    Build it from a Gymnasium env (``SAC(gym.make("Pendulum-v1"))``), from an env factory (needed
+    for ``members`` > 1 in :meth:`learn`), or from sizes (``SAC(obs_dim, act_dim, low, high)``);
+    options are the fields of :class:`SACConfig` (defaults: the paper's, docs/agents.md), as
+    keyword arguments or ``config=SACConfig(...)``. Then ``learn(total_steps)``,
+    ``predict(obs, deterministic=True)``, ``save(path)`` and ``SAC.load(path)``; the lower-level
+    ``act``, ``update(batch)``, ``state_dict()`` are those of
+    :class:`~aerorl.agents.base.OffPolicyAgent`.
+
+    Example::
+
+        import gymnasium as gym
+        from aerorl.agents import SAC
+
+        agent = SAC(gym.make("Pendulum-v1"), seed=0).learn(20_000)
+        action, _ = agent.predict(obs, deterministic=True)
+    """
+
     config_class = SACConfig
     n_critics = 2
     actor_outputs = 2
 
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
+    def __init__(self, env: EnvLike, act_dim: int | None = None, action_low: Any = None, action_high: Any = None,
+                 config: SACConfig | None = None, seed: int = 0, **overrides: Any) -> None:
+        """See :meth:`OffPolicyAgent.__init__`; ``overrides``: fields of :class:`SACConfig`
+        (``hidden_sizes``, ``actor_lr``, ``critic_lr``, ``gamma``, ``tau``, ``batch_size``,
+        ``members``, ``device``, ``alpha_lr``, ``init_alpha``, ``target_entropy``, ``learn_alpha``)."""
+        super().__init__(env, act_dim, action_low, action_high, config=config, seed=seed, **overrides)
         c = self.cfg
         self.target_entropy = -float(self.act_dim) if c.target_entropy is None else float(c.target_entropy)
         self.log_alpha = torch.full((self.members,), math.log(c.init_alpha), device=self.device, requires_grad=True)

@@ -26,6 +26,13 @@ class TD3Config(DDPGConfig):
 
 
 class TD3(DDPG):
+    """TD3: DDPG with twin critics (the smaller target), target-policy smoothing (clipped noise on
+    the target action) and an actor and target update every ``policy_delay`` critic updates.
+
+    Options and defaults: :class:`TD3Config` (docs/agents.md). Same constructor and high-level
+    methods as :class:`~aerorl.agents.ddpg.DDPG` (``TD3(env).learn(...)``, ``TD3.load(path)``).
+    """
+
     config_class = TD3Config
     n_critics = 2
 

@@ -1,0 +1,159 @@
+"""The agent file: what :meth:`OffPolicyAgent.save` writes and ``SAC.load(path)`` reads.
+
+A ``torch.save`` dict of tensors and plain values only, read back through
+:func:`aerorl.tensorfile.load_tensors` (PyTorch's ``weights_only`` unpickler, so a crafted file
+runs nothing):
+
+=====================  ====================================================================
+``format``             ``"aerorl.agent"``
+``format_version``     :data:`FORMAT_VERSION` (an int; bumped when the layout changes)
+``aerorl_version``     ``aerorl.__version__`` of the writer
+``metadata``           a JSON string: ``algo`` (``"SAC"``, ``"TD3"``, ``"DDPG"``), ``obs_dim``,
+                       ``act_dim``, ``action_low``, ``action_high``, ``config`` (the agent's
+                       config dataclass as a dict), ``seed``, ``num_timesteps``, ``env_id``
+                       (the env's Gymnasium id, or null)
+``state``              :meth:`OffPolicyAgent.state_dict` (networks, targets, optimisers,
+                       update counters, RNG state; SAC: log alpha)
+=====================  ====================================================================
+
+A file of another ``format_version`` is refused, naming the file, both versions and the aerorl
+version that wrote it; so is a file that is not an agent file, or whose contents do not match the
+agent they describe.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from aerorl.errors import ConfigError, FileFormatError
+from aerorl.tensorfile import load_tensors
+
+FORMAT = "aerorl.agent"
+FORMAT_VERSION = 1
+ENTRIES = ("format", "format_version", "aerorl_version", "metadata", "state")
+
+
+def _version() -> str:
+    from aerorl import __version__
+
+    return __version__
+
+
+def _plain(v):
+    """``v`` as JSON values (tuples as lists, NaN refused by json.dumps below)."""
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    return v
+
+
+def metadata(agent) -> dict:
+    env = agent.env
+    spec = getattr(env, "spec", None) if env is not None else None
+    return {"algo": type(agent).__name__, "obs_dim": agent.obs_dim, "act_dim": agent.act_dim,
+            "action_low": [float(x) for x in agent.action_low], "action_high": [float(x) for x in agent.action_high],
+            "config": _plain(dataclasses.asdict(agent.cfg)), "seed": int(agent.seed),
+            "num_timesteps": int(agent.num_timesteps), "env_id": getattr(spec, "id", None)}
+
+
+def save_agent(agent, path) -> None:
+    path = Path(path)
+    meta = json.dumps(metadata(agent), allow_nan=False)
+    torch.save({"format": FORMAT, "format_version": FORMAT_VERSION, "aerorl_version": _version(),
+                "metadata": meta, "state": agent.state_dict()}, path)
+
+
+def read_agent_file(path) -> tuple[dict, dict]:
+    """(metadata, state) of an agent file, after checking its format and version."""
+    path = Path(path)
+    obj = load_tensors(path)
+    if obj.get("format") != FORMAT:
+        raise FileFormatError(path, f"not an agent file written by aerorl's save() (its 'format' entry is "
+                                    f"{obj.get('format')!r}, expected {FORMAT!r})")
+    missing = [k for k in ENTRIES if k not in obj]
+    if missing:
+        raise FileFormatError(path, f"lacks the agent-file entries {missing}")
+    version, writer = obj["format_version"], obj["aerorl_version"]
+    if version != FORMAT_VERSION:
+        raise FileFormatError(path, f"agent file format version {version!r} (written by aerorl {writer}); this aerorl "
+                                    f"({_version()}) reads format version {FORMAT_VERSION} only: load it with aerorl "
+                                    f"{writer}, or train the agent again")
+    try:
+        meta = json.loads(obj["metadata"])
+    except (TypeError, ValueError) as err:
+        raise FileFormatError(path, f"its metadata is not JSON ({type(err).__name__}: {err})") from None
+    keys = ("algo", "obs_dim", "act_dim", "action_low", "action_high", "config", "seed")
+    if not isinstance(meta, dict) or any(k not in meta for k in keys) or not isinstance(meta["config"], dict):
+        raise FileFormatError(path, f"its metadata lacks some of {list(keys)}")
+    if not isinstance(obj["state"], dict):
+        raise FileFormatError(path, "its 'state' entry is not an agent state dict")
+    return meta, obj["state"]
+
+
+def _load_state(agent, state: dict, path) -> None:
+    try:
+        agent.load_state_dict(state)
+    except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as err:
+        if isinstance(err, FileFormatError):
+            raise
+        raise FileFormatError(path, f"does not match this agent: {type(err).__name__}: {err}") from None
+    for name, m in agent._modules().items():  # noqa: SLF001 - the agent's own parts
+        if not bool(torch.isfinite(m.flat).all()):
+            raise FileFormatError(path, f"network {name} holds NaN or infinite values")
+
+
+def load_into(agent, path) -> None:
+    """Load the state of agent file ``path`` into ``agent`` (same class, sizes and members)."""
+    meta, state = read_agent_file(path)
+    if meta["algo"] != type(agent).__name__:
+        raise FileFormatError(path, f"holds a {meta['algo']} agent, which does not match this {type(agent).__name__}")
+    _load_state(agent, state, path)
+    agent.num_timesteps = int(meta.get("num_timesteps", 0))
+
+
+def load_agent(path, cls=None, env=None, device: str | None = None):
+    """The agent of agent file ``path``, built from the file alone. ``cls``: the class asked for
+    (None or the base class: the file's own); ``env``: kept for a later ``learn``."""
+    from aerorl.agents import AGENTS
+    from aerorl.agents.base import OffPolicyAgent
+
+    path = Path(path)
+    meta, state = read_agent_file(path)
+    classes = {c.__name__: c for c in AGENTS.values()}
+    algo = meta["algo"]
+    if algo not in classes:
+        raise FileFormatError(path, f"holds an agent of algorithm {algo!r}; known: {sorted(classes)}")
+    if cls is not None and cls is not OffPolicyAgent and cls.__name__ != algo:
+        raise FileFormatError(path, f"holds a {algo} agent, not a {cls.__name__}: load it with aerorl.agents.{algo}.load")
+    cls = classes[algo]
+    config = dict(meta["config"])
+    if device is not None:
+        config["device"] = str(device)
+    try:
+        cfg = cls.config_class(**config)
+        low, high = [float(x) for x in meta["action_low"]], [float(x) for x in meta["action_high"]]
+        if not all(math.isfinite(x) for x in low + high):
+            raise ValueError("non-finite action bounds")
+        agent = cls(int(meta["obs_dim"]), int(meta["act_dim"]), low, high, config=cfg, seed=int(meta["seed"]))
+    except (TypeError, ValueError, ConfigError) as err:
+        raise FileFormatError(path, f"its metadata does not describe a {algo} agent ({type(err).__name__}: {err})") from None
+    _load_state(agent, state, path)
+    agent.num_timesteps = int(meta.get("num_timesteps", 0))
+    if env is not None:
+        import gymnasium as gym
+
+        from aerorl.agents.base import box_spaces
+
+        probe = env if isinstance(env, gym.Env) else env()
+        obs_dim, act_dim, _, _ = box_spaces(probe)
+        if (obs_dim, act_dim) != (agent.obs_dim, agent.act_dim):
+            raise ConfigError(f"env={probe!r} is not allowed: its spaces give obs_dim={obs_dim}, act_dim={act_dim}; "
+                              f"the agent of {path} has obs_dim={agent.obs_dim}, act_dim={agent.act_dim}")
+        agent.env, agent.env_factory = probe, (None if isinstance(env, gym.Env) else env)
+    return agent

@@ -1,0 +1,372 @@
+"""``agent.learn(total_steps)``: the agents trained on any Gymnasium env with Box spaces.
+
+The protocol is the trainer's, counted in steps instead of episodes: every member steps its own
+env (E members: E envs from the agent's env factory) in lock-step; the first ``learning_starts``
+steps take uniform random actions and make no gradient step, then each environment step is
+followed by one gradient step of ``batch_size`` transitions per member from the member's FIFO
+replay buffer. Critic targets bootstrap through time-limit truncation (``terminated`` alone stops
+the bootstrap). Each episode of member e starts with ``env.reset(seed=s)``, s drawn from
+(member seed, episode index), so that a run repeats and a resume restarts an episode exactly.
+
+Evaluation (``eval_freq`` > 0): every ``eval_freq`` steps each member's deterministic policy
+plays ``n_eval_episodes`` episodes on its evaluation env, started from the same seeds each time;
+the mean return (and, where the env's last ``info`` has ``won``, the fraction won) is logged and
+kept in :attr:`Learner.evaluations`.
+
+TensorBoard (``tensorboard_log=DIR``; ``DIR/member_XX`` per member when E > 1): the trainer's
+names (docs/outputs.md): ``train/return``, ``train/length`` per episode, ``eval/return`` and
+``eval/won``, the per-episode means ``loss/critic``, ``loss/actor``, ``q/mean``, ``sac/*``, the
+means over every ``log_interval`` gradient steps ``updates/*``, ``perf/steps_per_second``, and at
+the end the hyper-parameters with ``final/eval_return`` for the HParams tab.
+
+Checkpoints (``checkpoint_dir=DIR``): every ``checkpoint_freq`` steps, at the end, and on SIGTERM
+or Ctrl-C, the agent, the replay buffer and this loop's counters and RNG states are written to
+``DIR/checkpoint/`` with the trainer's checkpoint code (manifest of sha256, checked on reading).
+``learn(..., checkpoint_dir=DIR, resume=True)`` continues from it to the total of the call that
+wrote it; the episodes in progress restart (a Gymnasium env's state cannot be saved in general).
+
+Callbacks: ``callback(learner)`` after every step (a callable or a list of them); returning
+``False`` stops training. :class:`Learner` exposes ``agent``, ``num_timesteps``, ``episodes``,
+``last_returns``, ``evaluations``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence, Union
+
+import numpy as np
+import torch
+
+from aerorl import run_format as rf
+from aerorl.buffers import ReplayBuffer
+from aerorl.errors import ConfigError, FileFormatError, require
+from aerorl.training import checkpoint
+from aerorl.training.metrics import EpisodeMetrics
+from aerorl.training.signals import CheckpointOnSignal
+from aerorl.training.tblog import StepMetrics, log_hparams, log_updates
+
+Callback = Callable[["Learner"], Union[bool, None]]
+
+# the arguments a resume must repeat (they change the numbers)
+RESUME_KEYS = ("learning_starts", "buffer_size", "eval_freq", "n_eval_episodes")
+
+
+def _as_int(value, key: str, low: int) -> int:
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= low
+    require(bool(ok), key, f"an integer >= {low}", value)
+    return int(value)
+
+
+def make_envs(env, members: int, what: str) -> list:
+    """``members`` envs from ``env``: an env (members = 1 only) or a factory called once per member."""
+    import gymnasium as gym
+
+    if isinstance(env, gym.Env):
+        require(members == 1, what, f"a function returning a new env for members={members} (one env per member), "
+                "e.g. lambda: gymnasium.make('Pendulum-v1')", env)
+        return [env]
+    require(callable(env), what, "a Gymnasium env, or a function returning one", env)
+    return [env() for _ in range(members)]
+
+
+def _reset_seed(member_seed: int, episode: int, stream: int) -> int:
+    return int(np.random.SeedSequence([member_seed, stream, episode]).generate_state(1)[0])
+
+
+TRAIN_STREAM, EVAL_STREAM, ACTION_STREAM = 0, 1, 2
+
+
+class Learner:
+    """The state of ``learn`` on an agent: its envs, replay buffer, counters and RNG streams (kept
+    on the agent between calls, so that a second ``learn`` continues)."""
+
+    def __init__(self, agent, buffer_size: int, learning_starts: int):
+        self.agent = agent
+        E = self.E = agent.members
+        if agent.env_factory is not None:
+            envs = [agent.env] + make_envs(agent.env_factory, E - 1, "env") if E > 1 else [agent.env]
+        else:
+            require(agent.env is not None, "env", "a Gymnasium env given to the agent (SAC(env, ...)) before learn()", None)
+            envs = make_envs(agent.env, E, "env")
+        self.envs = envs
+        self.buffer_size, self.learning_starts = int(buffer_size), int(learning_starts)
+        self.buffer = ReplayBuffer(self.buffer_size, agent.obs_dim, agent.act_dim, E, agent.device, generator=agent.generator)
+        self.member_seeds = [agent.member_seed(agent.seed, e) for e in range(E)]
+        self.rng = [np.random.default_rng(np.random.SeedSequence([s, ACTION_STREAM])) for s in self.member_seeds]
+        self.episodes = np.zeros(E, dtype=np.int64)
+        self.ep_return = np.zeros(E)
+        self.ep_length = np.zeros(E, dtype=np.int64)
+        self.last_returns = np.full(E, np.nan)  # each member's last finished training episode
+        self.evaluations: list[dict] = []  # {"steps", "returns" (E,), "won" (E,) or None}
+        self.obs = None
+        self.metrics = EpisodeMetrics(E, agent.device)
+        self.eval_envs = None
+        self.target = agent.num_timesteps
+
+    @property
+    def num_timesteps(self) -> int:
+        return self.agent.num_timesteps
+
+    # ------------------------------------------------------------------ envs
+    def reset(self, e: int) -> np.ndarray:
+        obs, _ = self.envs[e].reset(seed=_reset_seed(self.member_seeds[e], int(self.episodes[e]), TRAIN_STREAM))
+        return np.asarray(obs, dtype=np.float32).reshape(-1)
+
+    def start_episodes(self) -> None:
+        self.obs = np.stack([self.reset(e) for e in range(self.E)])
+        self.ep_return[:] = 0.0
+        self.ep_length[:] = 0
+
+    def to_env(self, a: np.ndarray) -> np.ndarray:
+        ag = self.agent
+        return ag.action_low + (a + 1.0) * 0.5 * (ag.action_high - ag.action_low)
+
+    # ------------------------------------------------------------------ one step of every member
+    def step(self, batch_size: int, step_metrics: StepMetrics | None, writers) -> None:
+        ag, E = self.agent, self.E
+        with torch.no_grad():
+            o = torch.as_tensor(self.obs, device=ag.device).view(E, 1, -1)
+            a = ag.policy(o, deterministic=False).view(E, -1).cpu().numpy()
+        if ag.num_timesteps < self.learning_starts:
+            a = np.stack([g.uniform(-1.0, 1.0, size=ag.act_dim) for g in self.rng]).astype(np.float32)
+        act = self.to_env(a)
+        next_obs = np.empty_like(self.obs)
+        reward, term, trunc = np.zeros(E), np.zeros(E, dtype=bool), np.zeros(E, dtype=bool)
+        for e, env in enumerate(self.envs):
+            o2, r, te, tr, _ = env.step(act[e])
+            next_obs[e], reward[e], term[e], trunc[e] = np.asarray(o2, dtype=np.float32).reshape(-1), float(r), te, tr
+        self.buffer.add(self.obs, a, reward, next_obs, term)
+        ag.num_timesteps += 1
+        step = ag.num_timesteps
+        if step > self.learning_starts:
+            m = ag.update(self.buffer.sample(batch_size))
+            learn = np.ones(E, dtype=bool)
+            self.metrics.add(m, learn)
+            if step_metrics is not None:
+                for e in step_metrics.add(m, learn):
+                    means = step_metrics.pop(e)
+                    if writers is not None:
+                        log_updates(writers[e], means, step)
+        self.ep_return += reward
+        self.ep_length += 1
+        self.obs = next_obs
+        for e in np.flatnonzero(term | trunc):
+            self.last_returns[e] = self.ep_return[e]
+            means = self.metrics.pop(e)
+            if writers is not None:
+                w = writers[e]
+                w.add_scalar(rf.TB_TRAIN_RETURN, self.ep_return[e], step)
+                w.add_scalar(rf.TB_TRAIN_LENGTH, self.ep_length[e], step)
+                for k, v in means.items():
+                    w.add_scalar(rf.TENSORBOARD_NAMES.get(k, k), v, step)
+            self.episodes[e] += 1
+            self.ep_return[e], self.ep_length[e] = 0.0, 0
+            self.obs[e] = self.reset(e)
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, n_episodes: int) -> dict:
+        """Each member's deterministic policy on its evaluation env, ``n_episodes`` episodes from
+        the same seeds at every evaluation; {"steps", "returns" (E,), "won" (E,) or None}."""
+        ag, E = self.agent, self.E
+        returns, won = np.zeros((E, n_episodes)), np.full((E, n_episodes), np.nan)
+        for i in range(n_episodes):
+            obs = np.stack([np.asarray(env.reset(seed=_reset_seed(self.member_seeds[e], i, EVAL_STREAM))[0],
+                                       dtype=np.float32).reshape(-1) for e, env in enumerate(self.eval_envs)])
+            active = np.ones(E, dtype=bool)
+            while active.any():
+                with torch.no_grad():
+                    a = ag.policy(torch.as_tensor(obs, device=ag.device).view(E, 1, -1), True).view(E, -1).cpu().numpy()
+                act = self.to_env(a)
+                for e in np.flatnonzero(active):
+                    o2, r, te, tr, info = self.eval_envs[e].step(act[e])
+                    obs[e] = np.asarray(o2, dtype=np.float32).reshape(-1)
+                    returns[e, i] += float(r)
+                    if te or tr:
+                        active[e] = False
+                        if isinstance(info, dict) and "won" in info:
+                            won[e, i] = float(bool(info["won"]))
+        result = {"steps": int(ag.num_timesteps), "returns": returns.mean(axis=1).tolist(),
+                  "won": None if np.isnan(won).any() else won.mean(axis=1).tolist()}
+        self.evaluations.append(result)
+        return result
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        return {"learn": {"target": int(self.target), "num_timesteps": int(self.agent.num_timesteps),
+                          "args": {"learning_starts": self.learning_starts, "buffer_size": self.buffer_size},
+                          "rng": [g.bit_generator.state for g in self.rng], "evaluations": self.evaluations,
+                          "last_returns": [None if np.isnan(x) else float(x) for x in self.last_returns]},
+                "episodes": self.episodes.copy(), "agent": self.agent.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.agent.load_state_dict(state["agent"])
+        plain = state["learn"]
+        self.target = int(plain["target"])
+        self.agent.num_timesteps = int(plain["num_timesteps"])
+        for g, s in zip(self.rng, plain["rng"], strict=True):
+            g.bit_generator.state = s
+        self.evaluations = list(plain["evaluations"])
+        self.last_returns = np.array([np.nan if x is None else x for x in plain["last_returns"]], dtype=np.float64)
+        self.episodes = state["episodes"].copy()
+
+
+def _callbacks(callback) -> list:
+    if callback is None:
+        return []
+    cbs = list(callback) if isinstance(callback, (list, tuple)) else [callback]
+    for cb in cbs:
+        require(callable(cb), "callback", "a callable taking the Learner (or a list of them)", cb)
+    return cbs
+
+
+def _resume(learner: Learner, d: Path, args: dict) -> None:
+    plain = checkpoint.read_meta(d)
+    saved = (plain.get("learn") or {}).get("args", {})
+    for k in ("learning_starts", "buffer_size"):
+        if k in saved and saved[k] != args[k]:
+            raise ConfigError(f"{k}={args[k]!r} is not allowed with resume=True: the checkpoint in {d} was written "
+                              f"with {k}={saved[k]!r}; repeat it, or use a new checkpoint_dir")
+    state = checkpoint.load(d, plain, learner.state_dict(), learner.agent.device)
+    learner.buffer.load(d / rf.CHECKPOINT_BUFFER)
+    try:
+        learner.load_state_dict(state)
+    except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as err:
+        if isinstance(err, (FileFormatError, ConfigError)):
+            raise
+        raise FileFormatError(d, f"does not hold a learn() checkpoint of this agent ({type(err).__name__}: {err})") from None
+
+
+def learn(agent, total_steps: int, *, callback: Callback | Sequence[Callback] | None = None, eval_env: Any = None,
+          eval_freq: int = 0, n_eval_episodes: int = 5, learning_starts: int = 1000, buffer_size: int = 100_000,
+          progress_bar: bool = False, tensorboard_log=None, log_interval: int = 100, checkpoint_dir=None,
+          checkpoint_freq: int = 10_000, resume: bool = False) -> Learner:
+    """Train ``agent`` for ``total_steps`` more environment steps per member (see the module's text).
+
+    ``eval_env``: an env, or a factory (one env per member; required for members > 1); default: a
+    new env of the training env's Gymnasium id (``gymnasium.make(env.spec)``) when ``eval_freq`` > 0.
+    ``log_interval``: gradient steps per ``updates/*`` TensorBoard point (0: none).
+    """
+    total_steps = _as_int(total_steps, "total_steps", 0)
+    eval_freq = _as_int(eval_freq, "eval_freq", 0)
+    n_eval_episodes = _as_int(n_eval_episodes, "n_eval_episodes", 1)
+    learning_starts = _as_int(learning_starts, "learning_starts", 0)
+    buffer_size = _as_int(buffer_size, "buffer_size", 1)
+    log_interval = _as_int(log_interval, "log_interval", 0)
+    checkpoint_freq = _as_int(checkpoint_freq, "checkpoint_freq", 0)
+    require(buffer_size >= agent.cfg.batch_size, "buffer_size", f"at least batch_size={agent.cfg.batch_size}", buffer_size)
+    require(not resume or checkpoint_dir is not None, "resume", "True only with a checkpoint_dir", resume)
+    cbs = _callbacks(callback)
+    ln = agent._learner  # noqa: SLF001 - the agent keeps its learning state between calls
+    if ln is None or ln.buffer_size != buffer_size or ln.learning_starts != learning_starts:
+        ln = agent._learner = Learner(agent, buffer_size, learning_starts)
+    E = agent.members
+    ckpt_dir = None if checkpoint_dir is None else Path(checkpoint_dir)
+    resumed = False
+    if resume:
+        d = checkpoint.find(ckpt_dir)
+        if d is not None:
+            _resume(ln, d, {"learning_starts": learning_starts, "buffer_size": buffer_size})
+            resumed = True
+    if not resumed:
+        ln.target = agent.num_timesteps + total_steps
+    if resumed or ln.obs is None:
+        ln.start_episodes()
+    if eval_freq:
+        if eval_env is None:
+            spec = getattr(ln.envs[0], "spec", None)
+            require(spec is not None, "eval_env", "an env or an env factory (the training env has no Gymnasium id "
+                    "to make one from)", None)
+            import gymnasium as gym
+
+            eval_env = lambda: gym.make(spec)  # noqa: E731
+        if ln.eval_envs is None or eval_env is not getattr(ln, "_eval_source", None):
+            ln.eval_envs, ln._eval_source = make_envs(eval_env, E, "eval_env"), eval_env
+    writers = None
+    if tensorboard_log is not None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writers = [SummaryWriter(str(rf.member_dir(tensorboard_log, e, E)), purge_step=agent.num_timesteps + 1 if resumed else None)
+                   for e in range(E)]
+    step_metrics = StepMetrics(E, log_interval, agent.device) if log_interval and writers is not None else None
+    bar = None
+    if progress_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(total=ln.target, initial=agent.num_timesteps, unit="step", dynamic_ncols=True,
+                   desc=f"{type(agent).__name__} seed {agent.seed}" + (f" ({E} members)" if E > 1 else ""))
+    B = int(agent.cfg.batch_size)
+    t0, start = time.perf_counter(), agent.num_timesteps
+    stopped = False
+    with CheckpointOnSignal(enabled=ckpt_dir is not None) as stop:
+        while agent.num_timesteps < ln.target and not stopped:
+            ln.step(B, step_metrics, writers)
+            n = agent.num_timesteps
+            if eval_freq and n % eval_freq == 0:
+                ev = ln.evaluate(n_eval_episodes)
+                if writers is not None:
+                    for e in range(E):
+                        writers[e].add_scalar(rf.TB_EVAL_RETURN, ev["returns"][e], n)
+                        if ev["won"] is not None:
+                            writers[e].add_scalar(rf.TB_EVAL_WON, ev["won"][e], n)
+                if bar is not None:
+                    bar.set_postfix(_eval_postfix(ev))
+            if writers is not None and n % 1000 == 0:
+                rate = (n - start) / max(time.perf_counter() - t0, 1e-9)
+                for w in writers:
+                    w.add_scalar(rf.TB_STEPS_PER_SECOND, rate, n)
+            if bar is not None:
+                bar.update(1)
+            for cb in cbs:
+                if cb(ln) is False:
+                    stopped = True
+            killed = stop.received is not None
+            if ckpt_dir is not None and ((checkpoint_freq and n % checkpoint_freq == 0) or killed):
+                _save(ln, ckpt_dir)
+                if killed:
+                    stop.pass_on()
+    if bar is not None:
+        bar.close()
+    if ckpt_dir is not None:
+        _save(ln, ckpt_dir)
+    if writers is not None:
+        _final_hparams(ln, writers)
+        for w in writers:
+            w.close()
+    return ln
+
+
+def _eval_postfix(ev: dict) -> dict:
+    r = np.asarray(ev["returns"])
+    if len(r) == 1:
+        out = {"eval_return": f"{r[0]:.1f}"}
+    else:
+        out = {"eval_mean": f"{r.mean():.1f}", "eval_min": f"{r.min():.1f}"}
+    if ev["won"] is not None:
+        w = np.asarray(ev["won"])
+        out["won"] = f"{int((w == 1.0).sum())}/{len(w)}"
+    return out
+
+
+def _save(ln: Learner, d: Path) -> None:
+    d.mkdir(parents=True, exist_ok=True)
+    checkpoint.save(d, ln.state_dict(), ln.buffer)
+
+
+def _final_hparams(ln: Learner, writers) -> None:
+    import dataclasses
+
+    ag = ln.agent
+    for e, w in enumerate(writers):
+        hp = {"agent": type(ag).__name__.lower(), "seed": ag.seed, "member_seed": ln.member_seeds[e], "members": ln.E,
+              "env": getattr(getattr(ln.envs[e], "spec", None), "id", None) or type(ln.envs[e]).__name__,
+              "learning_starts": ln.learning_starts, "buffer_size": ln.buffer_size,
+              "agent_cfg": {k: v for k, v in dataclasses.asdict(ag.cfg).items() if k not in ("members", "device")}}
+        metrics = {"train_return": ln.last_returns[e]} if np.isfinite(ln.last_returns[e]) else {}
+        if ln.evaluations:
+            metrics["eval_return"] = ln.evaluations[-1]["returns"][e]
+            if ln.evaluations[-1]["won"] is not None:
+                metrics["won"] = ln.evaluations[-1]["won"][e]
+        if metrics:
+            log_hparams(w, hp, metrics, ag.num_timesteps)
