@@ -388,6 +388,7 @@ def test_archive_packs_finished_cells_small_and_restores_them(tmp_path, capsys):
         fake_trial(cell / f"member_{s:02d}", "baseline", "sac", s, s == 0)
         (cell / f"member_{s:02d}" / "tb").mkdir()
         (cell / f"member_{s:02d}" / "tb" / "events.out").write_bytes(b"x" * 1000)
+        (cell / f"member_{s:02d}" / "policy.pt").write_bytes(bytes(range(256)) * (s + 1))  # binary, kept exactly
     (cell / "config.yaml").write_text("agent: sac\n")
     (cell / "checkpoint").mkdir()
     (cell / "checkpoint" / "agent.pt").write_bytes(b"y" * 1000)
@@ -398,7 +399,7 @@ def test_archive_packs_finished_cells_small_and_restores_them(tmp_path, capsys):
     assert sorted(p.relative_to(arch).as_posix() for p in arch.rglob("*.tar.*")) == ["baseline/sac.tar.xz"]
     with tarfile.open(arch / "baseline" / "sac.tar.xz") as tar:
         names = sorted(tar.getnames())
-    assert names == ["config.yaml"] + [f"member_{s:02d}/{f}" for s in range(2) for f in ("eval.csv", "results.json")]
+    assert names == ["config.yaml"] + [f"member_{s:02d}/{f}" for s in range(2) for f in ("eval.csv", "policy.pt", "results.json")]
     before = T.table_rows(RUNS.collect(root), "table2", presets=["baseline"])
     import shutil
 
@@ -410,6 +411,7 @@ def test_archive_packs_finished_cells_small_and_restores_them(tmp_path, capsys):
     assert "restored 1 finished cell(s)" in out and "baseline/sac" in out and "archived" not in out
     assert (arch / "baseline" / "sac.tar.xz").read_bytes() == packed
     assert R.plan(["table2"], root, seeds=2, presets=["baseline"], agents=["sac"]) == []
+    assert [(cell / f"member_{s:02d}" / "policy.pt").read_bytes() for s in range(2)] == [bytes(range(256)) * (s + 1) for s in range(2)]
     after = T.table_rows(RUNS.collect(root), "table2", presets=["baseline"])
     assert [(r["agent"], r["n"], r["won"]) for r in after if r["agent"] == "sac"] == [("sac", 2, 1)]
     assert [r for r in before if r["agent"] == "sac"][0]["steps_to_won"] == [r for r in after if r["agent"] == "sac"][0]["steps_to_won"]
