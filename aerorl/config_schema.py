@@ -424,6 +424,7 @@ SCHEMA = Node({
     "buffer": Node({"capacity": Integer(1, what="transitions per member")}, required=("capacity",)),
     "checkpoint_every": Integer(0, what="episodes; 0 disables checkpoints"),
     "progress": Boolean(),
+    "tb_loss_every": Integer(0, what="gradient steps per TensorBoard point of the losses (updates/*); 0: none"),
     "record_training": Boolean(),
     "resume": Optional(Text("a run directory"), "a new run"),
     "agent": Switch("name", AGENT_COMMON["name"], _agent_node),

@@ -15,6 +15,7 @@ buffer:
   capacity: 500000   # FIFO replay buffer capacity per member (paper: 500000, 5000, 500)
 checkpoint_every: 50 # episodes between checkpoints (0: none; else also on SIGTERM/Ctrl-C); a killed run resumes from the last
 progress: true       # progress bar (turn off in batch jobs: progress=false)
+tb_loss_every: 100   # gradient steps per TensorBoard point of the losses (updates/*); 0: per-episode means only
 record_training: false # true: member 0's every training step to training_paths.npz, drawn in training.png (Figs. 8-9)
 resume: null         # a run directory: continue that killed run from its last checkpoint, with its own config.yaml
 

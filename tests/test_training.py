@@ -309,3 +309,29 @@ def test_readme_library_example_runs(tmp_path, monkeypatch):
     ns = {}
     exec(loop.replace("20_000", "1_100"), ns)
     assert ns["agent"].updates.item() > 0 and len(ns["buffer"]) == 1_100
+
+
+def test_tensorboard_has_losses_every_n_steps_config_and_hparams(compose_cfg, tmp_path):
+    """tb_loss_every=10: updates/* every 10 gradient steps; the config as text; the HParams tab's
+    records with the final verdict as metrics; the documented per-episode names kept."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (res,) = Trainer(compose_cfg("agent=td3", "episodes=3", "warmup_episodes=1", "progress=false", "checkpoint_every=0",
+                                 "tb_loss_every=10"), tmp_path).run()
+    acc = EventAccumulator(str(tmp_path / "tb"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"train/return", "eval/return", "eval/won", "loss/critic", "loss/actor", "q/mean"} <= tags
+    warm = int(np.loadtxt(tmp_path / "eval.csv", delimiter=",", skiprows=1, ndmin=2)[0, 1])  # steps of the warm-up episode
+    steps = [e.step for e in acc.Scalars("updates/critic_loss")]
+    assert steps == list(range(warm + 10, res["steps"] + 1, 10))
+    assert "config/text_summary" in acc.Tags()["tensors"]
+    assert {"_hparams_/experiment", "_hparams_/session_start_info"} <= set(acc.PluginTagToContent("hparams"))
+    assert acc.Scalars("final/test_return")[-1].value == pytest.approx(res["test_return"], rel=1e-6)
+    assert acc.Scalars("final/won")[-1].value == float(res["won"])
+
+
+def test_tb_loss_every_is_validated(compose_cfg, tmp_path):
+    for bad in ("-1", "1.5", "true"):
+        with pytest.raises(ConfigError, match="tb_loss_every"):
+            Trainer(compose_cfg(f"tb_loss_every={bad}", "progress=false"), tmp_path)

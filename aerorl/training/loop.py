@@ -39,6 +39,9 @@ from aerorl.training.recorder import TrainingRecorder
 from aerorl.training.rollout import test_policy
 from aerorl.training.settings import agent_kwargs, key_settings, run_config
 from aerorl.training.signals import CheckpointOnSignal
+from aerorl.training.tblog import StepMetrics, flat_hparams, log_config_text, log_hparams, log_updates
+
+TB_LOSS_EVERY = 100  # the default of the configuration key tb_loss_every (conf/config.yaml)
 
 
 @dataclass
@@ -102,6 +105,8 @@ class Trainer:
         self.best = [(-np.inf, -1, None) for _ in range(E)]  # (score, episode, actor state)
         self.recorder = TrainingRecorder() if cfg.get("record_training", False) else None  # member 0's episodes
         self.metrics = EpisodeMetrics(E, self.agent.device)
+        every = int(cfg.get("tb_loss_every", TB_LOSS_EVERY))  # TensorBoard only: not in a checkpoint
+        self.step_metrics = StepMetrics(E, every, self.agent.device) if every else None
         self.elapsed = 0.0
         self._writers = None
         self._checkpointed = 0  # evaluations of the slowest member at the last checkpoint
@@ -144,6 +149,10 @@ class Trainer:
         OmegaConf.save(self.cfg, self.run_dir / rf.CONFIG, resolve=True)
         if not resumed:
             self.obs = self.train_env.reset(np.arange(self.E))
+        for e in range(self.E):  # now: a resumed run's writers drop the events logged after its checkpoint
+            w = self.writer(e)
+            if not resumed:
+                log_config_text(w, OmegaConf.to_yaml(self.cfg, resolve=True))
         bar = self._progress_bar()
         t0 = time.perf_counter() - self.elapsed
         cfg, E = self.cfg, self.E
@@ -195,14 +204,20 @@ class Trainer:
             self.recorder.end(self.train_env.state[0], self.train_env.targets[0])
         self.buffer.add(self.obs, a, r, obs2, term, mask)
         learn = training & ~warm
+        m = None
         if E > 1:
             # Members are independent: each tick makes the same calls, hence the same random draws
             # and the same arithmetic, whatever the other members do; a member not learning now is
             # masked out (its parameters, moments and targets stay bit-identical).
-            self.metrics.add(self.agent.update(self.buffer.sample(B), torch.as_tensor(learn, device=self.agent.device)), learn)
+            m = self.agent.update(self.buffer.sample(B), torch.as_tensor(learn, device=self.agent.device))
+            self.metrics.add(m, learn)
         elif learn[0]:
-            self.metrics.add(self.agent.update(self.buffer.sample(B)), learn)
+            m = self.agent.update(self.buffer.sample(B))
+            self.metrics.add(m, learn)
         self.env_steps += training
+        if m is not None and self.step_metrics is not None:
+            for e in self.step_metrics.add(m, learn):
+                log_updates(self.writer(e), self.step_metrics.pop(e), int(self.env_steps[e]))
         for e in np.flatnonzero(training):
             self.cur[e].ret += float(r[e])
             self.cur[e].length += 1
@@ -297,6 +312,9 @@ class Trainer:
                 "settings": self._key_settings(),
             }
             rf.write_results(d / rf.RESULTS, res)
+            if self._writers:
+                log_hparams(self.writer(e), self._hparams(res), {"won": float(res["won"]), "test_return": res["test_return"],
+                            "best_eval_return": res["best_eval_return"]}, int(self.env_steps[e]))
             rf.write_test_trajectories(d / rf.TEST_TRAJECTORY, tests, e)
             t = tests[primary]
             T = t["won"].shape[1]
@@ -323,6 +341,16 @@ class Trainer:
         training_figure(d / rf.TRAINING_FIGURE, self.recorder.episodes, self.recorder.targets, h[:, 2], h[:, 4],
                         np.array(test["paths"][0]), test["actions"][0], test["targets"][0], res["test_return"],
                         f"{self.cfg.agent.name} seed {res['member_seed']}", self.task.cfg.chord)
+
+    def _hparams(self, res: dict) -> dict:
+        """What TensorBoard's HParams tab compares runs by: the agent and its options, the seeds,
+        the environment and the settings of results.json."""
+        from omegaconf import OmegaConf
+
+        agent = {k: v for k, v in flat_hparams(OmegaConf.to_container(self.cfg.agent, resolve=True)).items() if k != "name"}
+        return {"agent": self.cfg.agent.name, "seed": int(self.cfg.seed), "member_seed": res["member_seed"],
+                "members": self.E, "env": str(self.cfg.env.name), "episodes": int(self.cfg.episodes),
+                **{f"agent.{k}": v for k, v in agent.items()}, **flat_hparams(res["settings"])}
 
     def _key_settings(self) -> dict:
         return {**key_settings(self.cfg), "device": str(self.cfg.device)}

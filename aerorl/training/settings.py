@@ -32,7 +32,7 @@ def run_config(cfg) -> dict:
     from omegaconf import OmegaConf
 
     c = OmegaConf.to_container(cfg, resolve=True)
-    for k in ("progress", "threads", "checkpoint_every"):
+    for k in ("progress", "threads", "checkpoint_every", "tb_loss_every"):
         c.pop(k, None)
     if not c.get("record_training", False):  # as in checkpoints written before the key existed
         c.pop("record_training", None)
