@@ -1,7 +1,8 @@
 """Reload a run's policy and test it: ``python -m aerorl.evaluate RUN_DIR [--set NAME ...]``.
 
-RUN_DIR is a single run's directory (or one ``member_XX`` directory of an ensemble run). The
-tested policy (``policy.pt``: the final one for Task 1, the best one for Task 2) is run
+RUN_DIR is a single run's directory, one ``member_XX`` directory of an ensemble run, or an
+ensemble run's top directory (then every member is evaluated in turn, each figure in its member
+directory, and a last line counts the members that won). The tested policy (``policy.pt``: the final one for Task 1, the best one for Task 2) is run
 deterministically on the run's test sets (or on the named sets: fixed, eval4, eval11,
 random100, ood); won/lost and the returns are printed and ``test.png`` is written.
 """
@@ -28,7 +29,8 @@ def load_run(run_dir: Path):
 
     cfg_file = rf.config_path(run_dir)
     if cfg_file is None or not (run_dir / rf.POLICY).exists():
-        raise FileNotFoundError(f"{run_dir} is not a finished run directory (needs {rf.CONFIG} and {rf.POLICY})")
+        raise FileNotFoundError(f"{run_dir} is not a finished run directory (needs {rf.CONFIG} and {rf.POLICY}, "
+                                f"or {rf.MEMBER_PREFIX}XX/ directories holding them)")
     cfg = OmegaConf.load(cfg_file)
     cfg.members = 1
     cfg.device = "cpu"
@@ -40,39 +42,60 @@ def load_run(run_dir: Path):
     return cfg, task, agent, policy
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m aerorl.evaluate", description=__doc__.splitlines()[0])
-    ap.add_argument("run_dir", type=Path)
-    ap.add_argument("--set", action="append", dest="sets", help="test set name (repeatable); default: the run's test sets")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the action noise, if the env has any")
-    ap.add_argument("--out", type=Path, default=None, help="figure path (default RUN_DIR/test.png)")
-    args = ap.parse_args(argv)
-    try:
-        cfg, task, agent, policy = load_run(args.run_dir)
-    except (FileNotFoundError, KeyError, FileFormatError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    names = args.sets or list(cfg.env.test_sets)
-    sets = {n: task.check_target(eval_set(n, task), f"--set {n}").reshape(-1, 2) for n in names}
-    tests = test_policy(agent, task, cfg.env, sets, np.random.default_rng(args.seed))
-    print(f"{cfg.agent.name} ({policy.get('policy', 'final')} policy of {args.run_dir}):")
+def member_dirs(run_dir: Path) -> list[Path]:
+    """The member directories of an ensemble run's top directory (none for any other directory)."""
+    if (run_dir / rf.POLICY).exists():
+        return []
+    return sorted(d for d in run_dir.glob(rf.MEMBER_PREFIX + "[0-9]*") if d.is_dir() and (d / rf.POLICY).exists())
+
+
+def evaluate_run(run_dir: Path, sets, seed: int, out: Path | None, label: str = "") -> bool:
+    """Test the policy of one run (or member) directory, print its verdicts, write its figure;
+    whether every set was won. Raises FileNotFoundError, KeyError or FileFormatError on bad input."""
+    cfg, task, agent, policy = load_run(run_dir)
+    names = sets or list(cfg.env.test_sets)
+    sets_xy = {n: task.check_target(eval_set(n, task), f"--set {n}").reshape(-1, 2) for n in names}
+    hist = rf.read_eval(run_dir / rf.EVAL) if (run_dir / rf.EVAL).exists() else None
+    tests = test_policy(agent, task, cfg.env, sets_xy, np.random.default_rng(seed))
+    print(f"{label}{cfg.agent.name} ({policy.get('policy', 'final')} policy of {run_dir}):")
     for n, t in tests.items():
         won, ret = t["won"][0], t["return"][0]
         verdict = "WON" if won.all() else "LOST"
         print(f"  {verdict}  {n}: {int(won.sum())}/{len(won)} targets reached, mean return {ret.mean():.2f}")
     first = tests[names[0]]
     T = len(first["targets"])
-    out = args.out or args.run_dir / rf.TEST_FIGURE
-    try:
-        hist = rf.read_eval(args.run_dir / rf.EVAL) if (args.run_dir / rf.EVAL).exists() else None
-    except FileFormatError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    out = out or run_dir / rf.TEST_FIGURE
     run_figure(out, [np.array(p) for p in first["paths"][:T]], first["targets"], hist["steps"] if hist else [],
                hist["eval_return"] if hist else [], f"{cfg.agent.name}: {names[0]} {'WON' if first['won'][0].all() else 'LOST'}",
                task.cfg.chord, tolerance=task.cfg.won_tolerance * float(task.rho0(first["targets"][:1])[0]), won=first["won"][0])
     print(f"figure: {out}")
-    return 0 if all(t["won"][0].all() for t in tests.values()) else 1
+    return all(t["won"][0].all() for t in tests.values())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m aerorl.evaluate", description=__doc__.splitlines()[0])
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("--set", action="append", dest="sets", help="test set name (repeatable); default: the run's test sets")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the action noise, if the env has any")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="figure path (default RUN_DIR/test.png); for an ensemble's top directory, a folder "
+                         "receiving member_XX.png (default: each member's directory)")
+    args = ap.parse_args(argv)
+    members = member_dirs(args.run_dir)
+    try:
+        if not members:
+            return 0 if evaluate_run(args.run_dir, args.sets, args.seed, args.out) else 1
+        if args.out is not None:
+            args.out.mkdir(parents=True, exist_ok=True)
+        won = []
+        for i, d in enumerate(members):
+            out = None if args.out is None else args.out / f"{d.name}.png"
+            won.append(evaluate_run(d, args.sets, args.seed, out, label=f"[{d.name}, {i + 1}/{len(members)}] "))
+    except (FileNotFoundError, KeyError, FileFormatError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"ensemble of {len(members)} members in {args.run_dir}: {sum(won)}/{len(members)} won every test set")
+    return 0 if all(won) else 1
 
 
 if __name__ == "__main__":

@@ -18,9 +18,11 @@ def _plate_segment(x, y, beta, chord):
 PLATE_GLYPH = 0.3  # plate outlines are drawn at this fraction of the chord, so that the path stays visible
 
 
-def plot_trajectory(ax, path, target, chord=0.01, label=None, color=None, tolerance=None, plates=6):
+def plot_trajectory(ax, path, target, chord=0.01, label=None, color=None, tolerance=None, plates=6,
+                    target_label="B", target_color="r"):
     """Draw a path (array (T, 5): x, y, u, v, beta) in chords, with A, B and a few plate outlines
-    (at 0.3 of the chord, pitch angle to scale)."""
+    (at 0.3 of the chord, pitch angle to scale). ``target_label``, ``target_color``: B's name and
+    colour (``None``: the path's colour)."""
     path = np.asarray(path)
     x, y = path[:, 0] / chord, path[:, 1] / chord
     (line,) = ax.plot(x, y, label=label, color=color, lw=1.5)
@@ -30,10 +32,11 @@ def plot_trajectory(ax, path, target, chord=0.01, label=None, color=None, tolera
     ax.plot(0, 0, "ko")
     ax.annotate("A", (0, 0), textcoords="offset points", xytext=(4, 4))
     tx, ty = np.asarray(target) / chord
-    ax.plot(tx, ty, "r*", ms=12)
-    ax.annotate("B", (tx, ty), textcoords="offset points", xytext=(4, 4), color="r")
+    tc = line.get_color() if target_color is None else target_color
+    ax.plot(tx, ty, "*", color=tc, ms=12)
+    ax.annotate(target_label, (tx, ty), textcoords="offset points", xytext=(4, 4), color=tc)
     if tolerance is not None:
-        ax.add_patch(plt.Circle((tx, ty), tolerance / chord, color="r", fill=False, lw=0.8))
+        ax.add_patch(plt.Circle((tx, ty), tolerance / chord, color=tc, fill=False, lw=0.8))
     ax.set_xlabel("x / c")
     ax.set_ylabel("y / c")
     ax.set_aspect("equal", adjustable="datalim")
@@ -44,11 +47,17 @@ def plot_trajectory(ax, path, target, chord=0.01, label=None, color=None, tolera
 def run_figure(path_file, paths, targets, eval_steps, eval_returns, title, chord=0.01, tolerance=None, won=None):
     """The figure of a run: test trajectories beside the evaluation-return curve. Saves a PNG."""
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
+    several = len(paths) > 1  # Task 2: path i and its target B_i share a colour and a number
+    colors = plt.get_cmap("tab10")
     for i, (p, t) in enumerate(zip(paths, targets)):
-        plot_trajectory(ax1, p, t, chord, tolerance=tolerance,
-                        label=None if won is None else ("won" if won[i] else "lost"))
-    ax1.set_title("test trajectory" if len(paths) == 1 else f"test trajectories ({len(paths)} targets)")
-    if won is not None and len(paths) <= 6:
+        outcome = None if won is None else ("won" if won[i] else "lost")
+        if several:
+            plot_trajectory(ax1, p, t, chord, tolerance=tolerance, color=colors(i % 10), target_color=None,
+                            target_label=f"B{i + 1}", label=f"to B{i + 1}" + (f": {outcome}" if outcome else ""))
+        else:
+            plot_trajectory(ax1, p, t, chord, tolerance=tolerance, label=outcome)
+    ax1.set_title("test trajectory" if not several else f"test trajectories ({len(paths)} targets; path to B_i in B_i's colour)")
+    if (won is not None or several) and len(paths) <= 12:
         ax1.legend(fontsize=8)
     if len(eval_returns):
         ax2.plot(eval_steps, eval_returns, lw=1)

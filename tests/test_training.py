@@ -335,3 +335,58 @@ def test_tb_loss_every_is_validated(compose_cfg, tmp_path):
     for bad in ("-1", "1.5", "true"):
         with pytest.raises(ConfigError, match="tb_loss_every"):
             Trainer(compose_cfg(f"tb_loss_every={bad}", "progress=false"), tmp_path)
+
+
+def test_ensemble_progress_bar_and_evaluate_of_the_top_directory(compose_cfg, tmp_path, capsys):
+    """members=2: the bar counts both members' evaluations and shows won k/E, the mean and the min of
+    their last evaluation returns; evaluate on the ensemble's top directory tests every member."""
+    from aerorl import evaluate
+
+    run = tmp_path / "ens"
+    trainer = Trainer(compose_cfg("members=2", "episodes=2", "warmup_episodes=1", "progress=true", "checkpoint_every=0"), run)
+    results = trainer.run()
+    err = capsys.readouterr().err
+    last = [np.loadtxt(run / f"member_0{e}" / "eval.csv", delimiter=",", skiprows=1, ndmin=2)[-1] for e in range(2)]
+    returns, won = np.array([r[4] for r in last]), np.array([r[5] for r in last])
+    assert "(2 members)" in err and "4/4" in err  # 2 members x 2 episodes
+    want = {"won": f"{int((won == 1.0).sum())}/2", "eval_mean": f"{returns.mean():.1f}", "eval_min": f"{returns.min():.1f}"}
+    assert trainer.ensemble_postfix() == want
+    assert f"eval_mean={want['eval_mean']}" in err and f"eval_min={want['eval_min']}" in err
+    code = evaluate.main([str(run)])
+    out = capsys.readouterr().out
+    assert "[member_00, 1/2]" in out and "[member_01, 2/2]" in out
+    assert f"ensemble of 2 members in {run}: {sum(r['won'] for r in results)}/2 won" in out
+    assert code == (0 if all(r["won"] for r in results) else 1)
+    assert (run / "member_00" / "test.png").is_file() and (run / "member_01" / "test.png").is_file()
+    assert evaluate.main([str(tmp_path)]) == 2  # no run there: the error names what a run directory holds
+    assert "member_XX/" in capsys.readouterr().err
+
+
+def test_multirun_says_job_k_of_n_and_logs_the_summary(tmp_path):
+    sweep = tmp_path / "sweep"
+    p = subprocess.run([sys.executable, "-m", "aerorl.train", "-m", "seed=0,1", "episodes=1", "warmup_episodes=0",
+                        "progress=false", f"hydra.sweep.dir={sweep}"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    for k, seed in ((1, 0), (2, 1)):
+        job = sweep / f"episodes=1,seed={seed},warmup_episodes=0"
+        log = (job / "train.log").read_text()
+        assert f"job {k}/2: sac seed {seed}" in log
+        assert f"sac seed {seed}: test return" in log and f"outputs in {job}" in log
+        assert f"job {k}/2" in p.stdout
+
+
+def test_task2_figure_pairs_paths_with_targets():
+    """Each Task 2 path is drawn in its target's colour, the target labelled B_i."""
+    import matplotlib.pyplot as plt
+
+    from aerorl.plots import plot_trajectory
+
+    fig, ax = plt.subplots()
+    path = np.zeros((3, 5))
+    path[:, 0] = [0.0, -0.01, -0.02]
+    line = plot_trajectory(ax, path, [-0.02, 0.0], target_label="B2", color="tab:green", target_color=None)
+    star = [ln for ln in ax.lines if ln.get_marker() == "*"][0]
+    assert star.get_color() == line.get_color() == "tab:green"
+    assert [t.get_text() for t in ax.texts] == ["A", "B2"]
+    plt.close(fig)

@@ -37,6 +37,7 @@ from aerorl.training.evaluator import DONE, TRAIN, SnapshotEvaluator
 from aerorl.training.metrics import EpisodeMetrics
 from aerorl.training.recorder import TrainingRecorder
 from aerorl.training.rollout import test_policy
+from aerorl.training.report import job_label, log, to_log_files
 from aerorl.training.settings import agent_kwargs, key_settings, run_config
 from aerorl.training.signals import CheckpointOnSignal
 from aerorl.training.tblog import StepMetrics, flat_hparams, log_config_text, log_hparams, log_updates
@@ -107,6 +108,9 @@ class Trainer:
         self.metrics = EpisodeMetrics(E, self.agent.device)
         every = int(cfg.get("tb_loss_every", TB_LOSS_EVERY))  # TensorBoard only: not in a checkpoint
         self.step_metrics = StepMetrics(E, every, self.agent.device) if every else None
+        self.job = ""  # "job k/N" in a Hydra multirun (set when the run starts)
+        self.last_eval = np.full(E, np.nan)  # each member's last evaluation return (the ensemble's bar)
+        self.last_won = np.zeros(E)
         self.elapsed = 0.0
         self._writers = None
         self._checkpointed = 0  # evaluations of the slowest member at the last checkpoint
@@ -153,6 +157,10 @@ class Trainer:
             w = self.writer(e)
             if not resumed:
                 log_config_text(w, OmegaConf.to_yaml(self.cfg, resolve=True))
+        self.job = job_label()
+        if self.job:
+            log.info(f"{self.job}: {self.cfg.agent.name} seed {self.cfg.seed}" + (f", {self.E} members" if self.E > 1 else "")
+                     + f" in {self.run_dir}" + (" (resumed)" if resumed else ""))
         bar = self._progress_bar()
         t0 = time.perf_counter() - self.elapsed
         cfg, E = self.cfg, self.E
@@ -186,7 +194,17 @@ class Trainer:
         if self._writers:
             for w in self._writers:
                 w.close()
+        self._log_summary(results)
         return results
+
+    def _log_summary(self, results: list[dict]) -> None:
+        """The summary that ``python -m aerorl.train`` prints, also into the job's log file."""
+        import logging
+
+        if any(isinstance(h, logging.FileHandler) for h in logging.getLogger().handlers):
+            from aerorl.train import summary
+
+            to_log_files(summary(results) + f"\noutputs in {self.run_dir}")
 
     def _train_tick(self, training: np.ndarray, warmup: int, B: int) -> None:
         E = self.E
@@ -256,22 +274,44 @@ class Trainer:
             w.add_scalar(rf.TENSORBOARD_NAMES.get(k, k), v, step)
         w.add_scalar(rf.TB_STEPS_PER_SECOND, float(self.env_steps.sum()) / max(wall, 1e-9) / self.E, step)
         self.evaluator.release(e, self._trained(e))
-        if e == 0 and bar is not None:
+        self.last_eval[e], self.last_won[e] = score, won
+        if bar is not None and self.E == 1:
             bar.update(1)
             bar.set_postfix(eval_return=f"{score:.1f}", won="yes" if won == 1.0 else "no")
+        elif bar is not None:  # the ensemble: every member's evaluations, and the members' last ones
+            bar.update(1)
+            bar.set_postfix(self.ensemble_postfix())
         # checkpoint each time the slowest member has completed another ckpt_every evaluations
         slowest = min(len(h) for h in self.history)
         if ckpt_every and slowest % ckpt_every == 0 and slowest > self._checkpointed and np.any(self.phase != DONE):
             self._checkpointed = slowest
             self._checkpoint_due = True
 
+    def ensemble_postfix(self) -> dict:
+        """The ensemble's progress: members whose last evaluation reached every target (of E), and
+        the mean and minimum over the members evaluated so far of their last evaluation return."""
+        seen = np.isfinite(self.last_eval)
+        if not seen.any():
+            return {}
+        r = self.last_eval[seen]
+        return {"won": f"{int((self.last_won[seen] == 1.0).sum())}/{self.E}", "eval_mean": f"{r.mean():.1f}",
+                "eval_min": f"{r.min():.1f}"}
+
     def _progress_bar(self):
         if not self.progress:
             return None
         from tqdm import tqdm
 
-        return tqdm(total=int(self.cfg.episodes), initial=int(self.episode[0]), desc=f"{self.cfg.agent.name} seed {self.cfg.seed}",
-                    unit="ep", dynamic_ncols=True)
+        desc = f"{self.job + ' ' if self.job else ''}{self.cfg.agent.name} seed {self.cfg.seed}"
+        if self.E == 1:
+            return tqdm(total=int(self.cfg.episodes), initial=int(self.episode[0]), desc=desc, unit="ep", dynamic_ncols=True)
+        for e, h in enumerate(self.history):  # a resumed ensemble: the members' last evaluations
+            if h:
+                self.last_eval[e], self.last_won[e] = h[-1][4], h[-1][5]
+        bar = tqdm(total=int(self.cfg.episodes) * self.E, initial=sum(len(h) for h in self.history),
+                   desc=f"{desc} ({self.E} members)", unit="ep", dynamic_ncols=True)
+        bar.set_postfix(self.ensemble_postfix())
+        return bar
 
     # ------------------------------------------------------------------ final test and outputs
     def test_policies(self) -> dict:
