@@ -18,10 +18,10 @@ XB, YB = -0.02, 0.002
 
 
 def run(env, actions, **reset_kw):
-    obs, info = env.reset(**reset_kw)
+    _, info = env.reset(**reset_kw)
     total, steps, infos = 0.0, 0, [info]
     for a in actions:
-        obs, r, term, trunc, info = env.step(np.array([a], dtype=np.float32))
+        _, r, term, trunc, info = env.step(np.array([a], dtype=np.float32))
         total += r
         steps += 1
         infos.append(info)
@@ -270,21 +270,25 @@ def solver_children() -> set:
 def test_cfd_ids_make_step_and_close_without_leftover_processes(env_id, target, tmp_path):
     import time
 
+    from aerorl.envs import Physics
     from aerorl.envs.cfd import CfdGliderEnv
 
     before = solver_children()
     env = gym.make(env_id, cfd={"solver": TINY_CFD, "cache_dir": str(tmp_path)})
     try:
         assert isinstance(env.unwrapped, CfdGliderEnv) and env.unwrapped.task.cfg.target == target
+        assert isinstance(env.unwrapped.physics, Physics)
+        assert {k: env.unwrapped.physics.params[k] for k in ("chord", "speed0")} == {"chord": 0.01, "speed0": 10.0}  # the task's
         assert env.spec.max_episode_steps == 150
         started = solver_children() - before
         assert started, "the env starts its own solver server"
         obs, info = env.reset(seed=0)
         assert env.observation_space.contains(obs)
         for _ in range(3):
-            obs, r, term, trunc, info = env.step(env.action_space.sample())
+            obs, r, _, _, info = env.step(env.action_space.sample())
             assert env.observation_space.contains(obs) and np.isfinite(r)
         assert info["x"] < 0  # the plate has flown towards -x
+        assert info["force"].shape == (2,) and np.isfinite(info["force"]).all()  # the solver's fluid force
         check_env(env.unwrapped)
     finally:
         env.close()

@@ -11,7 +11,12 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from aerorl.errors import ConfigError
-from aerorl.quasi_steady import PlateParams, QuasiSteadyPhysics, coefficients, derivatives
+from aerorl.quasi_steady import (
+    PlateParams,
+    QuasiSteadyPhysics,
+    coefficients,
+    derivatives,
+)
 
 RHO_F, CHORD, SPAN, THICK, RATIO, G = 1.0, 0.01, 0.01, 2e-4, 30.0, 9.806
 MASS = RATIO * RHO_F * CHORD * SPAN * THICK  # 6e-7 kg
@@ -32,7 +37,10 @@ def paper_accel(u, v, beta, mass=MASS, area=AREA, rho=RHO_F, g=G):
     return dudt, dvdt
 
 
-def lib_accel(u, v, beta, p=PlateParams()):
+PAPER = PlateParams()  # the paper's plate
+
+
+def lib_accel(u, v, beta, p=PAPER):
     k = p.fluid_density * p.area / (2 * p.mass)
     return derivatives(u, v, math.cos(2 * beta), math.sin(2 * beta), k, p.gravity, p.cl_amp, p.cd_mean, p.cd_amp)
 

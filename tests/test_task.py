@@ -5,8 +5,19 @@ import math
 import numpy as np
 import pytest
 
-from aerorl.envs.task import (LOST_BACKWARDS, LOST_PASSED, RUNNING, WON, GliderTask, TaskConfig, eval_points_4,
-                              eval_points_11, eval_set, out_of_domain_points, random_points_100)
+from aerorl.envs.task import (
+    LOST_BACKWARDS,
+    LOST_PASSED,
+    RUNNING,
+    WON,
+    GliderTask,
+    TaskConfig,
+    eval_points_4,
+    eval_points_11,
+    eval_set,
+    out_of_domain_points,
+    random_points_100,
+)
 from aerorl.errors import ConfigError
 from aerorl.quasi_steady import QuasiSteadyPhysics
 

@@ -1,4 +1,4 @@
-"""Client side of the CFD coupling: *physics* objects for :mod:`aerorl.envs.glider` and :mod:`aerorl.envs.batch`.
+"""Client side of the CFD coupling: :class:`~aerorl.envs.physics.Physics` objects over a socket.
 
 ``CfdBatchPhysics`` speaks version 2 of the protocol of docs/cfd_protocol.md: N plates on one
 connection, advanced by the server in one array computation; each control step is one request
@@ -71,7 +71,7 @@ class ServerProcess:
         env = dict(os.environ)
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env[var] = str(int(threads))
-        self._stderr = tempfile.TemporaryFile()
+        self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 - open for the server's life, closed by stop()
         # a session of its own: a kill or Ctrl-C meant for the trainer's process group leaves the solver
         # answering while the trainer checkpoints; the server exits with its parent (--exit-with-parent)
         self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=self._stderr, stdin=subprocess.DEVNULL, env=env,
@@ -158,13 +158,15 @@ TOKEN_ENV = "AERORL_CFD_TOKEN"
 
 
 class CfdBatchPhysics:
-    """N plates over one socket (protocol version 2): the batched physics interface of
-    :mod:`aerorl.envs.batch`: ``reset(state (n, 5), idx)`` and ``advance(beta_dot (N,), mask)``
-    return the full (N, 5) state; ``last_forces`` (N, 2) holds the fluid forces [N].
+    """N plates over one socket (protocol version 2), a :class:`~aerorl.envs.physics.Physics`:
+    ``reset(state (n, 5), idx)`` and ``advance(beta_dot (N,), mask)`` return the full (N, 5)
+    state; ``last_forces`` (N, 2) holds the fluid forces [N]. A context manager (``close()`` on exit).
 
     Args:
         plates: N.
         params: CFD parameters sent in the handshake (keys of :class:`aerorl.cfd.solver.CfdParams`).
+        plate: the task's :class:`~aerorl.envs.physics.Plate`: its chord and speed0 are the
+            solver's (different ones in ``params`` are refused, named ``env.cfd.solver.*``).
         host, port: connect to this server; ``host=None`` uses ``server`` or starts a local one.
         server: a shared :class:`ServerProcess` to connect to (acquired, released on close).
         connect_timeout: deadline [s] for the TCP connection and the handshake together (which
@@ -179,13 +181,13 @@ class CfdBatchPhysics:
     states are taken in; reset it to go on.
     """
 
-    batched = True
+    batched = True  # an attribute older callers test for; the Physics protocol has no such flag
     VERSION = 2
 
     def __init__(self, plates: int = 1, params: dict | None = None, host: str | None = None, port: int | None = None,
                  server: ServerProcess | None = None, start_timeout: float = 60.0, connect_timeout: float = 120.0,
                  step_timeout: float = 60.0, reset_timeout: float = 1800.0, cache_dir: str | None = None,
-                 server_cmd=None, threads: int = 1, token: str | None = None):
+                 server_cmd=None, threads: int = 1, token: str | None = None, plate=None):
         self.sock = None
         self.server = None
         require(isinstance(plates, (int, np.integer)) and not isinstance(plates, bool) and plates >= 1, "plates",
@@ -199,7 +201,7 @@ class CfdBatchPhysics:
         token = os.environ.get(TOKEN_ENV) if token is None else token
         require(token is None or isinstance(token, str), "env.cfd.token", "a string", token)
         self.n = int(plates)
-        self.params = dict(params or {})
+        self.params = dict(params or {}) if plate is None else plate.fill(params or {}, "env.cfd.solver")
         self.token = token or None
         self.timeouts = {"connect": float(connect_timeout), "step": float(step_timeout), "reset": float(reset_timeout)}
         self.server_info = None
@@ -224,7 +226,7 @@ class CfdBatchPhysics:
         try:
             self.sock = socket.create_connection((self.host, self.port), timeout=self.timeouts["connect"])
             self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        except socket.timeout:
+        except TimeoutError:
             where = self._where()
             self.close()
             raise CfdTimeoutError(f"could not connect to the {where} within {self.timeouts['connect']:g} s "
@@ -240,7 +242,7 @@ class CfdBatchPhysics:
             hello["token"] = self.token
         try:
             self.server_info = self.request(hello, "connect", expect="ready", deadline=deadline)
-        except Exception:
+        except BaseException:
             self.close()
             raise
 
@@ -359,8 +361,8 @@ class CfdBatchPhysics:
                 deadline = time.monotonic() + 2.0
                 P.send_message(self.sock, {"type": "close"}, deadline)
                 P.recv_message(self.sock, deadline)
-            except Exception:  # noqa: BLE001 - closing: a dead server needs no goodbye
-                pass
+            except (OSError, P.ConnectionClosed, P.FramingError, P.ProtocolError):
+                pass  # closing: a dead or confused server needs no goodbye (TimeoutError is an OSError)
             self._drop()
         if self.server is not None:
             server, self.server = self.server, None
@@ -386,7 +388,8 @@ class CfdBatchPhysics:
 class CfdClientPhysics(CfdBatchPhysics):
     """One plate over a socket: ``reset(state (1, 5))``, ``advance(beta_dot (1,))``, ``close()``.
 
-    The N = 1 case of :class:`CfdBatchPhysics` (same arguments, without ``plates``).
+    The N = 1 case of :class:`CfdBatchPhysics` (same arguments, without ``plates``); a context
+    manager like it.
     """
 
     def __init__(self, params: dict | None = None, **kwargs):

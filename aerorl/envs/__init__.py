@@ -1,5 +1,10 @@
 """Environments: the shared glider task over the low-order model and over the CFD solver.
 
+The task is :mod:`aerorl.envs.task` (with ``make_task``), the physics interface, the plate and
+``make_physics`` are :mod:`aerorl.envs.physics`, N plates stepped together :mod:`aerorl.envs.batch`,
+the Gymnasium environment :mod:`aerorl.envs.glider` (over :mod:`~aerorl.envs.low_order` and
+:mod:`~aerorl.envs.cfd`).
+
 Registered Gymnasium ids (available after ``import aerorl``):
 
 - ``aerorl/GliderFixedTarget-v0``: Task 1, B = (-2c, 0.2c), low-order model;
@@ -20,54 +25,11 @@ import gymnasium as gym
 
 from aerorl.envs.glider import GliderEnv
 from aerorl.envs.low_order import LowOrderGliderEnv
-from aerorl.envs.task import GliderTask, TaskConfig
-from aerorl.errors import require
+from aerorl.envs.physics import PHYSICS_MODELS, Physics, Plate, PlateList, make_physics
+from aerorl.envs.task import GliderTask, TaskConfig, make_task
 
-__all__ = ["ENV_IDS", "GliderEnv", "GliderTask", "LowOrderGliderEnv", "TaskConfig", "make_physics", "make_task", "register_envs"]
-
-PHYSICS_MODELS = ("low_order", "cfd")
-
-
-def _plain(node) -> dict:
-    try:
-        from omegaconf import OmegaConf
-
-        if OmegaConf.is_config(node):
-            return OmegaConf.to_container(node, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    return dict(node or {})
-
-
-def make_task(env_cfg) -> GliderTask:
-    """The shared task from an ``env`` config node (its ``task`` mapping of TaskConfig fields)."""
-    task = _plain(env_cfg.get("task"))
-    unknown = sorted(set(task) - set(TaskConfig.__dataclass_fields__))
-    require(not unknown, "env.task", f"keys among {sorted(TaskConfig.__dataclass_fields__)}", unknown)
-    return GliderTask(TaskConfig(**task))
-
-
-def make_physics(env_cfg, n: int):
-    """A physics object advancing ``n`` plates, from an ``env`` config node.
-
-    ``env.physics_model``: ``low_order`` (the quasi-steady model, ``env.physics`` holds PlateParams
-    fields) or ``cfd`` (one Navier-Stokes solver client per plate, see :mod:`aerorl.envs.cfd`).
-    """
-    from aerorl.quasi_steady import PlateParams, QuasiSteadyPhysics
-
-    model = env_cfg.get("physics_model", "low_order")
-    require(model in PHYSICS_MODELS, "env.physics_model", f"one of {PHYSICS_MODELS}", model)
-    if model == "cfd":
-        from aerorl.envs.cfd import make_cfd_physics
-
-        return make_cfd_physics(env_cfg, n)
-    phys = _plain(env_cfg.get("physics"))
-    unknown = sorted(set(phys) - set(PlateParams.__dataclass_fields__))
-    require(not unknown, "env.physics", f"keys among {sorted(PlateParams.__dataclass_fields__)}", unknown)
-    params = PlateParams(**phys)
-    chord = _plain(env_cfg.get("task")).get("chord", TaskConfig.chord)
-    require(params.chord == chord, "env.physics.chord", f"equal to env.task.chord={chord}", params.chord)
-    return QuasiSteadyPhysics(params)
+__all__ = ["ENV_IDS", "PHYSICS_MODELS", "GliderEnv", "GliderTask", "LowOrderGliderEnv", "Physics", "Plate", "PlateList",
+           "TaskConfig", "make_physics", "make_task", "register_envs"]
 
 
 MAX_EPISODE_STEPS = 150  # TaskConfig.max_steps: the paper's time limit

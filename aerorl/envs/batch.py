@@ -1,81 +1,48 @@
 """N plates of the glider task stepped together: the vectorised form behind every environment.
 
-``GliderBatch`` applies the task (:mod:`aerorl.envs.task`) to N plates advanced by one physics
-object, with array operations only. The Gymnasium environment is its N = 1 case; the trainer
-uses it with one plate per ensemble member (and evaluation plates beside them).
+``GliderBatch`` applies the task (:mod:`aerorl.envs.task`) to N plates advanced by one
+:class:`~aerorl.envs.physics.Physics`, with array operations only. The Gymnasium environment is
+its N = 1 case; the trainer uses it with one plate per ensemble member (and evaluation plates
+beside them).
 
-Physics objects advance N plates (see :mod:`aerorl.envs.glider`). ``PlateList`` turns N
-single-plate physics objects (e.g. N CFD solver clients) into one N-plate physics object.
+Seeding: a list of N numpy Generators, one per plate, so that each plate's target draws and
+action noise depend on that plate alone.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from aerorl.envs.physics import Physics
 from aerorl.envs.task import RUNNING, GliderTask
 from aerorl.errors import require
 
 
-def as_batched(physics, n: int = 1):
-    """A physics object that advances N plates: batched ones as they are, a single plate in a PlateList."""
-    if getattr(physics, "batched", False):
-        return physics
-    require(n == 1, "physics", "a batched physics object for more than one plate", n)
-    return PlateList([physics])
-
-
-class PlateList:
-    """N single-plate physics objects seen as one N-plate physics object (``reset``/``advance``
-    of each take and return arrays of one row)."""
-
-    batched = True
-
-    def __init__(self, plates: list):
-        self.plates = list(plates)
-        self.control_dt = self.plates[0].control_dt
-        self.state = np.zeros((len(self.plates), 5))
-
-    def reset(self, state, idx=None):
-        idx = range(len(self.plates)) if idx is None else idx
-        for j, i in enumerate(idx):
-            self.state[i] = self.plates[i].reset(np.asarray(state)[j : j + 1])[0]
-        return self.state.copy()
-
-    def advance(self, beta_dot, mask=None):
-        for i, p in enumerate(self.plates):
-            if mask is None or mask[i]:
-                self.state[i] = p.advance(np.asarray(beta_dot)[i : i + 1])[0]
-        return self.state.copy()
-
-    @property
-    def last_forces(self):
-        forces = [getattr(p, "last_forces", None) for p in self.plates]
-        return None if any(f is None for f in forces) else np.concatenate([np.asarray(f) for f in forces])
-
-    def close(self):
-        for p in self.plates:
-            p.close()
-
-
 class GliderBatch:
-    """N plates of the glider task.
+    """N plates of the glider task; a context manager (closes its physics on exit).
 
     Args:
         task: the shared :class:`GliderTask`.
-        physics: advances the N plates; ``reset(state, idx)`` and ``advance(beta_dot, mask)``.
+        physics: the :class:`~aerorl.envs.physics.Physics` advancing the N plates.
         n: number of plates.
         action_noise: std of the Gaussian noise on the pitch rate, fraction of ``pitch_rate_max``.
-        rng: numpy Generator for target draws and action noise, or a list of N Generators, one
-            per plate: then each plate's draws depend on that plate alone (independent members).
+        rng: a list of N numpy Generators for target draws and action noise, plate i drawing
+            from ``rng[i]`` (active plates only); None: N fresh unseeded ones. A lone Generator
+            is still taken, as one stream drawn for all N plates at once, for the callers outside
+            :mod:`aerorl.envs` whose recorded numbers come from it (``evaluate``, ``noise_robustness``).
     """
 
-    def __init__(self, task: GliderTask, physics, n: int, action_noise: float = 0.0, rng=None):
+    def __init__(self, task: GliderTask, physics: Physics, n: int, action_noise: float = 0.0, rng=None):
         require(action_noise >= 0, "env.action_noise", "a standard deviation >= 0 (fraction of pitch_rate_max)", action_noise)
+        require(isinstance(physics, Physics), "physics", "a Physics (aerorl.envs.physics: control_dt, last_forces, "
+                "reset, advance, close)", type(physics).__name__)
         self.task, self.physics, self.n = task, physics, int(n)
         self.action_noise = float(action_noise)
-        self.rng = rng if rng is not None else np.random.default_rng()
-        if isinstance(self.rng, (list, tuple)):
-            require(len(self.rng) == self.n, "rng", f"one Generator or a list of {self.n}", len(self.rng))
+        if rng is None:
+            rng = [np.random.default_rng(s) for s in np.random.SeedSequence().spawn(self.n)]
+        self.shared_rng = isinstance(rng, np.random.Generator)
+        self.rng = [rng] if self.shared_rng else list(rng)
+        require(self.shared_rng or len(self.rng) == self.n, "rng", f"a list of {self.n} Generators, one per plate", len(self.rng))
         self.state = task.initial_state(self.n)
         self.targets = np.tile(task.default_target(), (self.n, 1))
         self.rho0 = task.rho0(self.targets)
@@ -86,10 +53,10 @@ class GliderBatch:
         """Reset plates ``idx`` to A; place their targets (or draw them); return their observations."""
         idx = np.atleast_1d(np.asarray(idx, dtype=np.int64))
         if targets is None:
-            if isinstance(self.rng, (list, tuple)):
-                targets = np.concatenate([self.task.sample_targets(self.rng[i], 1) for i in idx])
+            if self.shared_rng:
+                targets = self.task.sample_targets(self.rng[0], len(idx))
             else:
-                targets = self.task.sample_targets(self.rng, len(idx))
+                targets = np.concatenate([self.task.sample_targets(self.rng[i], 1) for i in idx])
         self.targets[idx] = targets
         self.rho0[idx] = self.task.rho0(self.targets[idx])
         self.steps[idx] = 0
@@ -112,13 +79,13 @@ class GliderBatch:
         beta_dot = a * self.task.cfg.pitch_rate_max
         if self.action_noise > 0:
             std = self.action_noise * self.task.cfg.pitch_rate_max
-            if isinstance(self.rng, (list, tuple)):  # per plate, active plates only
+            if self.shared_rng:
+                beta_dot = beta_dot + self.rng[0].normal(0.0, std, size=self.n)
+            else:  # per plate, active plates only
                 active_idx = range(self.n) if mask is None else np.flatnonzero(mask)
                 beta_dot = beta_dot.copy()
                 for i in active_idx:
                     beta_dot[i] += self.rng[i].normal(0.0, std)
-            else:
-                beta_dot = beta_dot + self.rng.normal(0.0, std, size=self.n)
         prev = self.state
         self.state = self.physics.advance(beta_dot, mask)
         reward, code = self.task.outcome(prev, self.state, self.targets, self.rho0)
@@ -139,15 +106,20 @@ class GliderBatch:
 
     def state_dict(self) -> dict:
         """:meth:`get_state` and the states of the random generators (JSON-able dicts)."""
-        gens = self.rng if isinstance(self.rng, (list, tuple)) else [self.rng]
-        return {**self.get_state(), "rng": [g.bit_generator.state for g in gens]}
+        return {**self.get_state(), "rng": [g.bit_generator.state for g in self.rng]}
 
     def load_state_dict(self, d: dict) -> None:
-        gens = self.rng if isinstance(self.rng, (list, tuple)) else [self.rng]
-        require(len(d["rng"]) == len(gens), "rng", f"states of {len(gens)} generators", len(d["rng"]))
-        for g, s in zip(gens, d["rng"]):
+        require(len(d["rng"]) == len(self.rng), "rng", f"states of {len(self.rng)} generators", len(d["rng"]))
+        for g, s in zip(self.rng, d["rng"]):
             g.bit_generator.state = s
         self.set_state(d)
 
-    def close(self):
+    def close(self) -> None:
         self.physics.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False

@@ -1,29 +1,32 @@
 """The Gymnasium environment of the glider task, over any physics model.
 
-``GliderEnv`` is the task of :mod:`aerorl.envs.task` wired to a *physics* object that advances the
-plate. Physics objects implement three methods over N plates (N = 1 here):
-
-    reset(state: ndarray (N, 5)) -> ndarray (N, 5)       place the plates (x, y, u, v, beta)
-    advance(beta_dot: ndarray (N,)) -> ndarray (N, 5)    one control step at these pitch rates
-    close() -> None
-
-and carry the attribute ``control_dt`` (seconds per control step). ``QuasiSteadyPhysics``
-(low-order) and the CFD socket client both implement it; the environments differ in nothing else.
-Batched physics objects (attribute ``batched = True``) take ``reset(state, idx)`` and
-``advance(beta_dot, mask)`` over N plates; any other is wrapped as a single plate.
-A physics object may also expose ``last_forces`` (ndarray (N, 2), fluid force on the plate [N]),
-which is then reported in ``info``.
+``GliderEnv`` is the task of :mod:`aerorl.envs.task` wired to a one-plate
+:class:`~aerorl.envs.physics.Physics` (the interface every physics model implements):
+``QuasiSteadyPhysics`` (low-order) and the CFD socket client implement it, and the environments
+differ in nothing else. A model's ``last_forces`` (fluid force on the plate [N]), where it reports
+one, is given in ``info["force"]``.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 
-from aerorl.envs.batch import GliderBatch, as_batched
-from aerorl.envs.task import BETA, LOST_BACKWARDS, LOST_PASSED, RUNNING, STATE_FIELDS, WON, GliderTask, TaskConfig
+from aerorl.envs.batch import GliderBatch
+from aerorl.envs.physics import Physics
+from aerorl.envs.task import (
+    BETA,
+    LOST_BACKWARDS,
+    LOST_PASSED,
+    RUNNING,
+    STATE_FIELDS,
+    WON,
+    GliderTask,
+    TaskConfig,
+    task_config,
+)
 from aerorl.errors import require
 
 OUTCOMES = {RUNNING: "running", WON: "won", LOST_PASSED: "passed", LOST_BACKWARDS: "backwards"}
@@ -43,18 +46,17 @@ class GliderEnv(gym.Env):
     state (``x, y, u, v, beta``), ``target`` and ``time``.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 30}
 
-    def __init__(self, physics, task: TaskConfig | dict | None = None, action_noise: float = 0.0,
+    def __init__(self, physics: Physics, task: TaskConfig | dict | None = None, action_noise: float = 0.0,
                  render_mode: str | None = None):
-        if task is None:
-            task = TaskConfig()
-        elif isinstance(task, dict):
-            task = TaskConfig(**task)
+        task = task_config(task)
+        require(isinstance(physics, Physics), "physics", "a Physics (aerorl.envs.physics: control_dt, last_forces, "
+                "reset, advance, close)", type(physics).__name__)
         require(action_noise >= 0, "env.action_noise", "a standard deviation >= 0 (fraction of pitch_rate_max)", action_noise)
         require(render_mode in (None, "rgb_array"), "render_mode", "None or 'rgb_array'", render_mode)
         self.task = GliderTask(task)
-        self.physics = as_batched(physics)
+        self.physics = physics
         self.action_noise = float(action_noise)
         self.render_mode = render_mode
         # Generous finite bounds: |rho/k1|, |rho_dot/k2|, |v_theta/k3| and |beta| stay far below 1e3.
@@ -69,8 +71,8 @@ class GliderEnv(gym.Env):
     # ------------------------------------------------------------------------------ API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        if self._batch is None or self._batch.rng is not self.np_random:
-            self._batch = GliderBatch(self.task, self.physics, 1, self.action_noise, self.np_random)
+        if self._batch is None or self._batch.rng[0] is not self.np_random:
+            self._batch = GliderBatch(self.task, self.physics, 1, self.action_noise, [self.np_random])
         options = options or {}
         target = None
         if options.get("target") is not None:
@@ -95,7 +97,7 @@ class GliderEnv(gym.Env):
         info = {name: float(s[i]) for i, name in enumerate(STATE_FIELDS)}
         info.update(won=code == WON, lost=code in (LOST_PASSED, LOST_BACKWARDS), outcome=OUTCOMES[code],
                     target=b.targets[0].copy(), time=int(b.steps[0]) * self.physics.control_dt, steps=int(b.steps[0]))
-        forces = getattr(self.physics, "last_forces", None)
+        forces = self.physics.last_forces
         if forces is not None:
             info["force"] = np.asarray(forces)[0].copy()
         return info

@@ -16,8 +16,8 @@ beta in radians, counter-clockwise, measured from the -x axis as in the paper's 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -89,6 +89,41 @@ class TaskConfig:
         require(0 < self.won_tolerance < 1, p + "won_tolerance", "a fraction of rho0 in (0, 1)", self.won_tolerance)
         require(int(self.max_steps) == self.max_steps and self.max_steps >= 1, p + "max_steps", "an integer >= 1", self.max_steps)
         self.max_steps = int(self.max_steps)
+
+
+def config_dict(node, key: str) -> dict:
+    """A configuration node (an OmegaConf node or a mapping; None: empty) as a plain dict;
+    anything else is refused, naming ``key``."""
+    if node is None:
+        return {}
+    try:
+        from omegaconf import OmegaConf
+
+        if OmegaConf.is_config(node):
+            node = OmegaConf.to_container(node, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    require(isinstance(node, Mapping), key, "a mapping of keys to values", node)
+    return dict(node)
+
+
+def task_config(task=None, target: str | None = None) -> TaskConfig:
+    """A :class:`TaskConfig` from one, or from the ``env.task`` node (a mapping of its fields; None:
+    the defaults); ``target`` (``"fixed"`` or ``"variable"``) replaces the task's."""
+    if isinstance(task, TaskConfig):
+        fields = dict(task.__dict__)
+    else:
+        fields = config_dict(task, "env.task")
+        unknown = sorted(set(fields) - set(TaskConfig.__dataclass_fields__))
+        require(not unknown, "env.task", f"keys among {sorted(TaskConfig.__dataclass_fields__)}", unknown)
+    if target is not None:
+        fields["target"] = target
+    return TaskConfig(**fields)
+
+
+def make_task(env_cfg) -> GliderTask:
+    """The shared task from an ``env`` config node (its ``task`` mapping of TaskConfig fields)."""
+    return GliderTask(task_config(config_dict(env_cfg, "env").get("task")))
 
 
 class GliderTask:

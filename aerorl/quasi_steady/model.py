@@ -21,6 +21,7 @@ A control step spans ``substeps`` physical steps with the pitch rate held.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -77,7 +78,10 @@ class PlateParams:
         return self.dt * self.substeps
 
 
-def coefficients(alpha, p: PlateParams = PlateParams()):
+BASELINE = PlateParams()  # the paper's plate
+
+
+def coefficients(alpha, p: PlateParams = BASELINE):
     """Lift and drag coefficients of Eq. 3 at angle of attack alpha [rad]."""
     return p.cl_amp * np.sin(2 * alpha), p.cd_mean - p.cd_amp * np.cos(2 * alpha)
 
@@ -122,18 +126,30 @@ def advance(x, y, u, v, beta, beta_dot, p: PlateParams):
 
 
 class QuasiSteadyPhysics:
-    """The low-order model behind the environment interface shared with the CFD solver.
+    """The low-order model, a :class:`~aerorl.envs.physics.Physics` of any number of plates.
 
     ``reset(state)`` places N plates (state of shape (N, 5): x, y, u, v, beta), ``reset(state,
     idx)`` replaces plates ``idx`` only, and ``advance(beta_dot, mask)`` moves the plates (where
     ``mask``) by one control step at pitch rates ``beta_dot`` (shape (N,)). Both return the state
     of all N plates.
+
+    Args:
+        params: a :class:`PlateParams`, or a dict of its fields (``overrides`` are added to it).
+        plate: the task's :class:`~aerorl.envs.physics.Plate`: its chord is the model's (a
+            different ``chord`` in ``params`` is refused, named ``env.physics.chord``).
     """
 
-    batched = True
+    last_forces = None  # the model reports no fluid force
 
-    def __init__(self, params: PlateParams | None = None, **overrides):
-        self.params = params if params is not None else PlateParams(**overrides)
+    def __init__(self, params: PlateParams | dict | None = None, plate=None, **overrides):
+        if isinstance(params, PlateParams) and plate is None and not overrides:
+            self.params = params
+        else:
+            fields = dataclasses.asdict(params) if isinstance(params, PlateParams) else dict(params or {})
+            fields.update(overrides)
+            if plate is not None:
+                fields = plate.fill(fields, "env.physics", ("chord",))
+            self.params = PlateParams(**fields)
         self.control_dt = self.params.control_dt
         self.state = None
 
@@ -159,4 +175,4 @@ class QuasiSteadyPhysics:
         return s.copy()
 
     def close(self) -> None:
-        pass
+        """Nothing to release."""
