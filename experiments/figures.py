@@ -43,11 +43,16 @@ def _plt():
     return plt
 
 
+PDF = False  # also write each figure as PDF beside its PNG (python -m experiments.reproduce ... --pdf)
+
+
 def _save(fig, stem: Path) -> Path:
+    """``stem``.png (and ``stem``.pdf when PDF is set: the committed results keep the PNGs only)."""
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(stem.with_suffix(".png"), dpi=120, bbox_inches="tight")
-    fig.savefig(stem.with_suffix(".pdf"), bbox_inches="tight", metadata={"CreationDate": None})  # reproducible bytes
+    if PDF:
+        fig.savefig(stem.with_suffix(".pdf"), bbox_inches="tight", metadata={"CreationDate": None})  # reproducible bytes
     _plt().close(fig)
     return stem.with_suffix(".png")
 

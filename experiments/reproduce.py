@@ -318,6 +318,7 @@ def main(argv=None) -> int:
     ap.add_argument("--analyse-only", action="store_true", help="aggregate the runs under --root, train nothing")
     ap.add_argument("--no-analyse", action="store_true", help="train, do not aggregate")
     ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--pdf", action="store_true", help="also write every figure as PDF beside its PNG")
     ap.add_argument("--keep-rows", action="store_true",
                     help="cells without runs under ROOT keep their row of the table already in --out (marked †)")
     ap.add_argument("--out", type=Path, default=None, help="tables and figures (default ROOT/results)")
@@ -335,6 +336,10 @@ def main(argv=None) -> int:
     if args.carry_limit is not None and (args.carry_limit < 0 or args.archive is None):
         ap.error(f"--carry-limit {args.carry_limit:g}: needs --archive and a size >= 0 MB")
     tables = list(ALL_TABLES) if args.table == "all" else [args.table]
+    if args.pdf:
+        from experiments import figures
+
+        figures.PDF = True
     root = (args.root or default_root(args.seeds, args.episodes)).resolve()
     presets = args.presets.split(",") if args.presets else None
     agents = [a for a in args.agents.split(",") if a]

@@ -243,7 +243,7 @@ def test_ood_and_random_metrics(tmp_path):
     assert [T.trial_metric(t, "won_ood_" + y) for y in OOD_LABELS] == [False] * 5 + [True]
 
 
-def test_analyse_writes_markdown_csv_and_figures(tmp_path):
+def test_analyse_writes_markdown_csv_and_figures(tmp_path, monkeypatch):
     make_synthetic(tmp_path / "runs")
     out = tmp_path / "out"
     res = REP.analyse("table2", [tmp_path / "runs"], out, n_boot=200)
@@ -256,8 +256,14 @@ def test_analyse_writes_markdown_csv_and_figures(tmp_path):
     assert len(rows) == 27 and rows[0]["preset"] == "baseline"
     for name in ("table2_learning_curves", "table2_wins", "table2_sample_efficiency", "table2_baseline_history_sac_seed0"):
         assert (out / "figures" / f"{name}.png").stat().st_size > 1000
-        assert (out / "figures" / f"{name}.pdf").exists()
+        assert not (out / "figures" / f"{name}.pdf").exists()  # PNG only, unless asked (--pdf)
     assert len(res["figures"]) >= 4
+    from experiments import figures as F
+
+    monkeypatch.setattr(F, "PDF", True)
+    REP.analyse("table2", [tmp_path / "runs"], tmp_path / "pdf", n_boot=200)
+    assert (tmp_path / "pdf" / "figures" / "table2_wins.pdf").stat().st_size > 1000
+    monkeypatch.setattr(F, "PDF", False)
     # the baseline is a row of Table 3 too, but its trials' own figures are drawn once, with Table 2
     REP.analyse("table3", [tmp_path / "runs"], out, n_boot=200)
     assert (out / "figures" / "table3_learning_curves.png").exists()
@@ -724,7 +730,7 @@ def test_task_comparison_flies_task_2_policies_to_task_1_target(tmp_path):
     assert n == 1 and mid[np.argmax(dens)] == pytest.approx(-0.9, abs=0.03) and "sac" not in F.action_densities(base)
     assert [w for _, w, _ in F._episodes(bvar, "fixed")] == [True, False]
     out = F.task_comparison(trials, ["baseline", "rb_500", "bvar_lo"], tmp_path / "fig19")
-    assert out.stat().st_size > 1000 and out.with_suffix(".pdf").exists()
+    assert out.stat().st_size > 1000 and not out.with_suffix(".pdf").exists()
     assert F.task_comparison(trials, ["rb_500"], tmp_path / "none") is None
 
 
