@@ -26,7 +26,7 @@ from omegaconf import DictConfig
 from aerorl.errors import ConfigError, FileFormatError
 
 RESUME = "resume"
-FREE_ON_RESUME = ("progress", "threads", "checkpoint_every")  # keys a resume may change: not the run's numbers
+FREE_ON_RESUME = ("progress", "threads", "checkpoint_every", "tb_loss_every")  # keys a resume may change: not the run's numbers
 
 
 def config_dir() -> str:
