@@ -775,9 +775,11 @@ def test_a_killed_study_stops_every_parallel_run_at_a_checkpoint(tmp_path, runni
     group = None
     try:
         deadline = time.time() + 300
-        while not all((d / "member_01" / "tb").exists() for d in runs):  # both workers have ended an episode
+        while not all((d / "member_01" / "tb").exists() for d in runs):  # both workers have started training
             assert p.poll() is None and time.time() < deadline, p.stdout.read()
             time.sleep(0.2)
+        time.sleep(3.0)  # tb/ is made at the start (the config as text): give each worker time to end an episode
+        assert p.poll() is None, p.stdout.read()  # 400 episodes take far longer
         group = os.getpgid(running(f"hydra.sweep.dir={root}")[0])  # the multirun's own process group
         assert group != os.getpgid(0)
         p.send_signal(signal.SIGTERM)
