@@ -73,6 +73,7 @@ VARIANTS = {
     "c50_ends": {"markers": "ends"},
     "c50_ends_r2": {"markers": "ends", "ib_retraction": 2.0},  # the first-generation boundary
     "gen1": {"markers": "ends", "ib_retraction": 2.0, "diffusion": "crank_nicolson", "precision": "float64"},
+    "c50_aligned": {"aligned": True},                      # the grid aligned with the free stream
 }
 IMPULSIVE_GRIDS = [16, 24, 32, 48, 64, 96, 128]
 
@@ -185,23 +186,31 @@ def celik(h: list[float], phi: list[float]) -> dict:
 
 # ------------------------------------------------------------------------------ cases
 def forces_case(params: dict) -> dict:
+    """All angles in one batched solver (grid fixed to the plate, as in flight), or with
+    ``aligned`` one solver per angle whose grid is aligned with the free stream."""
+    params = dict(params)
+    aligned = params.pop("aligned", False)
     p = CfdParams(**params)
-    s = PlateSolver(p, plates=len(ALPHAS))
-    s.set_body([0, 0], [-p.speed0, 0], -np.radians(ALPHAS))
     n = int(round(T_FORCES * p.chord / p.speed0 / p.control_dt))
     t = np.empty(n)
     cl, cd = np.empty((n, len(ALPHAS))), np.empty((n, len(ALPHAS)))
-    subs = 0
+    subs = np.zeros(len(ALPHAS))
+    groups = [[j] for j in range(len(ALPHAS))] if aligned else [list(range(len(ALPHAS)))]
     t0 = time.perf_counter()
-    for i in range(n):
-        s.advance(0.0, free=False)
-        subs += s.last_substeps
-        t[i] = s.t[0] * p.speed0 / p.chord
-        cl[i], cd[i] = s.coefficients()
-        if (i + 1) % 250 == 0:
-            log(f"  forces: step {i + 1}/{n}, cL {np.round(cl[i], 3)}")
+    for cols in groups:
+        angles = np.array([ALPHAS[j] for j in cols], dtype=float)
+        q = CfdParams(**{**params, "plate_angle_deg": -float(angles[0])}) if aligned else p
+        s = PlateSolver(q, plates=len(cols))
+        s.set_body([0, 0], [-p.speed0, 0], -np.radians(angles))
+        for i in range(n):
+            s.advance(0.0, free=False)
+            subs[cols] += s.last_substeps
+            t[i] = s.t[0] * p.speed0 / p.chord
+            cl[i, cols], cd[i, cols] = s.coefficients()
+            if (i + 1) % 250 == 0:
+                log(f"  forces {angles}: step {i + 1}/{n}, cL {np.round(cl[i, cols], 3)}")
     wall = time.perf_counter() - t0
-    out = {"params": p.__dict__, "alphas": ALPHAS, "per_alpha": {}, **provenance(wall)}
+    out = {"params": p.__dict__, "aligned": aligned, "alphas": ALPHAS, "per_alpha": {}, **provenance(wall)}
     for j, a in enumerate(ALPHAS):
         out["per_alpha"][str(a)] = {"cL": period_mean(t, cl[:, j], cl[:, j], T_START), "cD": period_mean(t, cd[:, j], cl[:, j], T_START),
                                     "cL_rms": float(cl[t >= T_START, j].std()), "mean_substeps": float(subs[j] / n),
@@ -269,7 +278,7 @@ def low_order_path(rates, density_ratio):
 
 
 def flight_case(params: dict) -> dict:
-    p = CfdParams(**params)
+    p = CfdParams(**{k: v for k, v in params.items() if k != "aligned"})
     plates = flight_plates()
     N = len(plates)
     s = PlateSolver(p, plates=N)
@@ -323,7 +332,8 @@ def cases() -> list[tuple[str, str, callable]]:
     out = []
     for name, kw in {**GRIDS, **VARIANTS}.items():
         out.append(("forces", name, lambda kw=kw: forces_case(kw)))
-        out.append(("flight", name, lambda kw=kw: flight_case(kw)))
+        if "aligned" not in kw:  # flight is always in the plate-fixed grid
+            out.append(("flight", name, lambda kw=kw: flight_case(kw)))
     out.append(("impulsive", "midpoint", lambda: impulsive_case()))
     out.append(("impulsive", "ends", lambda: impulsive_case("ends")))
     out.append(("impulsive", "ends_r2", lambda: impulsive_case("ends", 2.0)))
