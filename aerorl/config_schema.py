@@ -26,7 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from typing import Any, Callable
+from typing import Callable
 
 from aerorl.errors import ConfigError
 
@@ -79,7 +79,7 @@ class Integer(Check):
         if not _is_number(value) or (isinstance(value, float) and not (math.isfinite(value) and value.is_integer())):
             fail(key, value, self.allowed, "" if _is_number(value) else f"; {_given(value)} was given")
         if isinstance(value, float) and abs(value) > _MAX_EXACT and (self.hi is None or value <= self.hi):
-            fail(key, value, self.allowed, f"; a float this large is not an exact integer: write it in digits")
+            fail(key, value, self.allowed, "; a float this large is not an exact integer: write it in digits")
         v = int(value)
         if (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi) or v % self.multiple:
             fail(key, value, self.allowed)

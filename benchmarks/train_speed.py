@@ -51,7 +51,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import aerorl  # noqa: E402  (registers the Gymnasium ids)
+import aerorl  # noqa: E402, F401  (registers the Gymnasium ids)
 
 WARMUP_EPISODES = 8
 LEARNING_STARTS = 900  # SB3: ~ 8 episodes of the glider task

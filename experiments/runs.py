@@ -200,7 +200,7 @@ def collect(*roots) -> list[Trial]:
         try:
             res = rf.read_results(p)
         except FileFormatError as err:
-            warnings.warn(f"skipping {p}: {err}")
+            warnings.warn(f"skipping {p}: {err}", stacklevel=2)
             continue
         t = Trial(preset=identify_preset(res, p.parent), agent=str(res["agent"]), seed=int(res.get("member_seed", res.get("seed", 0))),
                   won=bool(res["won"]), test_return=float(res["test_return"]), tests=res.get("tests", {}),
@@ -208,7 +208,7 @@ def collect(*roots) -> list[Trial]:
                   wall_time=float(res.get("wall_time", float("nan"))), dir=p.parent, res=res)
         key = (t.preset, t.agent, t.seed)
         if key in seen:
-            warnings.warn(f"duplicate trial {key}: {p.parent} (keeping {seen[key]})")
+            warnings.warn(f"duplicate trial {key}: {p.parent} (keeping {seen[key]})", stacklevel=2)
             continue
         seen[key] = p.parent
         trials.append(t)

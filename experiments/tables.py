@@ -185,7 +185,7 @@ def reliability(trials, presets, n_boot: int = 2000, seed: int = 0) -> dict:
         }
     raw = {a: {p: np.array([t.test_return for t in group(trials, p, a)]) for p in presets} for a in AGENTS}
     pairs = {}
-    for i, x in enumerate(AGENTS):
+    for x in AGENTS:
         for y in AGENTS:
             if x != y and x in per_agent and y in per_agent:
                 pairs[f"P({x} > {y})"] = prob_improvement(raw[x], raw[y], n_boot, seed)

@@ -280,7 +280,7 @@ def test_a_plate_that_diverges_leaves_the_others_untouched():
     alone.set_body([0, 0], [-10.0, 0.0], 0.0)
     ok = np.ones(3, bool)
     with np.errstate(all="ignore"):
-        for k in range(40):
+        for _ in range(40):
             batch.advance(np.array([200.0, 1e5, 200.0]), active=ok)
             ok &= batch.finite()
             alone.advance(np.array([200.0]))

@@ -1,6 +1,5 @@
 """Ensembles: E members in one process are E independent learners."""
 
-import copy
 
 import numpy as np
 import pytest
@@ -60,7 +59,9 @@ def test_perturbing_one_member_leaves_the_others_unchanged(compose_cfg, tmp_path
 
     pert.train_env.step = perturbed_step
     pert.run()
-    h = lambda d, e: read_csv(d / f"member_{e:02d}" / "eval.csv")
+    def h(d, e):
+        return read_csv(d / f"member_{e:02d}" / "eval.csv")
+
     for e in (0, 2):
         np.testing.assert_array_equal(h(tmp_path / "ref", e), h(tmp_path / "pert", e))
     assert not np.array_equal(h(tmp_path / "ref", 1), h(tmp_path / "pert", 1))

@@ -240,7 +240,7 @@ def test_low_order_ids_truncate_at_the_registered_limit(env_id):
     assert isinstance(env, gym.wrappers.TimeLimit) and env.spec.max_episode_steps == 150
     check_env(env.unwrapped)
     env.reset(seed=1, options={"target": [-0.5, 0.0]})  # 50 chords ahead: not reached (nor passed) in 150 steps
-    for n in range(1, 151):
+    for n in range(1, 151):  # noqa: B007 (n is the step count after the loop)
         _, _, term, trunc, _ = env.step(np.array([-1.0], dtype=np.float32))
         if term or trunc:
             break

@@ -7,7 +7,6 @@ import os
 import shutil
 import subprocess
 import sys
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -91,7 +90,7 @@ def test_a_truncated_buffer_file_is_refused(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ checkpoints
-O = ["agent=td3", "members=2", "episodes=4", "warmup_episodes=1", "progress=false", "checkpoint_every=2", "seed=3"]
+OVERRIDES = ["agent=td3", "members=2", "episodes=4", "warmup_episodes=1", "progress=false", "checkpoint_every=2", "seed=3"]
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +99,7 @@ def killed_run(tmp_path_factory):
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose("config", overrides=O)
+        cfg = compose("config", overrides=OVERRIDES)
     run = tmp_path_factory.mktemp("killed") / "run"
 
     class Killed(Exception):
@@ -128,7 +127,7 @@ def snapshot(d: Path) -> dict:
 def resume_refused(run, compose_cfg, match, path_end):
     before = snapshot(run)
     with pytest.raises(FileFormatError, match=match) as err:
-        Trainer(compose_cfg(*O), run).run()
+        Trainer(compose_cfg(*OVERRIDES), run).run()
     assert err.value.path.endswith(path_end), err.value.path
     assert snapshot(run) == before  # a refused checkpoint overwrites nothing in the run directory
 
@@ -139,7 +138,7 @@ def test_a_checkpoint_lists_a_checksum_per_file_and_resumes(run_copy, compose_cf
     assert set(files) == {p.name for p in ck.iterdir()} - {rf.MANIFEST}
     assert {rf.CHECKPOINT_AGENT, rf.CHECKPOINT_BUFFER, rf.CHECKPOINT_META, rf.CHECKPOINT_ARRAYS} <= set(files)
     assert all(v["sha256"] == rf.sha256(ck / k) for k, v in files.items())
-    res = Trainer(compose_cfg(*O), run_copy).run()
+    res = Trainer(compose_cfg(*OVERRIDES), run_copy).run()
     assert [r["episodes"] for r in res] == [4, 4]
 
 
@@ -232,7 +231,7 @@ def test_the_cli_reports_a_refused_checkpoint_and_exits_2(run_copy):
     f = run_copy / rf.CHECKPOINT / rf.CHECKPOINT_BUFFER
     f.write_bytes(b"garbage")
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    p = subprocess.run([sys.executable, "-m", "aerorl.train", *O, f"hydra.run.dir={run_copy}"], cwd=ROOT,
+    p = subprocess.run([sys.executable, "-m", "aerorl.train", *OVERRIDES, f"hydra.run.dir={run_copy}"], cwd=ROOT,
                        capture_output=True, text=True, env=env, timeout=600)
     assert p.returncode == 2 and "refused file" in p.stderr and "buffer.npz" in p.stderr, p.stderr[-2000:]
     assert "Traceback" not in p.stderr

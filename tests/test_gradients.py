@@ -128,7 +128,7 @@ def assert_grads(got_flat, ref_grads, params, E, members, what):
         r = r.detach().reshape(E, -1)
         g, r = g[members], r[members]
         torch.testing.assert_close(g, r, rtol=RTOL, atol=RTOL * r.abs().max().item(),
-                                   msg=lambda m: f"{what}, parameter {i}: {m}")
+                                   msg=lambda m, i=i: f"{what}, parameter {i}: {m}")
 
 
 def member_rows(module, E):
@@ -354,4 +354,4 @@ def test_squashed_gaussian_sample_gradient(E):
     torch.testing.assert_close(logp, logp_ref, rtol=RTOL, atol=ACT * 2 * math.log1p(math.exp(-20.0)))
     for i, (x, r) in enumerate(zip(got, ref)):
         torch.testing.assert_close(x, r, rtol=RTOL, atol=RTOL * r.abs().max().item(),
-                                   msg=lambda m: f"sample, {'observation' if i == 0 else f'parameter {i - 1}'}: {m}")
+                                   msg=lambda m, i=i: f"sample, {'observation' if i == 0 else f'parameter {i - 1}'}: {m}")

@@ -3,7 +3,6 @@ synthetic run directories, restart/skip, a tiny end-to-end table, the parallel l
 
 import csv
 import json
-import math
 import os
 import shutil
 import sys

@@ -162,7 +162,7 @@ def test_rewards_telescope_over_an_episode(target_kind):
     phys = QuasiSteadyPhysics()
     s = phys.reset(task.initial_state(1))
     total, code = 0.0, RUNNING
-    for t in range(task.cfg.max_steps):
+    for _ in range(task.cfg.max_steps):
         prev = s
         s = phys.advance(np.array([rng.uniform(-0.3, 0.1) * 500.0]))
         r, c = task.outcome(prev, s, tgt, rho0)

@@ -59,8 +59,8 @@ def test_multirun_writes_every_output(tmp_path):
     # a rerun of the same sweep skips finished jobs (restartable) and reports the same verdicts
     again = run_cli("aerorl.train", "-m", "agent=sac,td3,ddpg", "seed=0,1", *SHORT, f"hydra.sweep.dir={sweep}")
     assert again.returncode == 0
-    assert sorted(l for l in again.stdout.splitlines() if l[:3] in ("WON", "LOS")) == \
-        sorted(l for l in p.stdout.splitlines() if l[:3] in ("WON", "LOS"))
+    assert sorted(s for s in again.stdout.splitlines() if s[:3] in ("WON", "LOS")) == \
+        sorted(s for s in p.stdout.splitlines() if s[:3] in ("WON", "LOS"))
 
 
 @pytest.mark.parametrize("agent,members", [("sac", 1), ("td3", 1), ("ddpg", 2)])
@@ -228,10 +228,6 @@ def test_bad_config_fails_before_training_naming_the_key(compose_cfg, tmp_path, 
     overrides = [override, "progress=false"]
     if "batch_size" in override:
         overrides.append("buffer.capacity=500")
-    if key is None:
-        with pytest.raises(Exception):
-            Trainer(compose_cfg(*overrides), tmp_path)
-        return
     with pytest.raises(ConfigError, match=key.replace("[", r"\[")):
         Trainer(compose_cfg(*overrides), tmp_path)
     assert not (tmp_path / "checkpoint").exists()
