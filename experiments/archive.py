@@ -43,12 +43,15 @@ import time
 from pathlib import Path
 
 from aerorl import run_format as rf
+from aerorl.errors import FileFormatError
 from experiments.paper import ROOT
 
 DEFAULT_ARCHIVE = ROOT / "docs" / "results" / "study" / "archive"
 UNFINISHED = "unfinished"
 CHECKPOINT = rf.CHECKPOINT
 CARRY_LIMIT_MB = 16.0
+UNPACK_LIMIT_BYTES = 1 << 30  # what one archive may unpack to (a cell of 20 trials: a few MB)
+UNPACK_LIMIT_MEMBERS = 20000
 TOP_FILES = (rf.CONFIG, ".hydra/overrides.yaml")
 TRIAL_FILES = (rf.RESULTS, rf.EVAL, rf.TEST_TRAJECTORY, rf.POLICY)
 
@@ -185,25 +188,43 @@ def _up_to_date(dest: Path, files) -> bool:
     return dest.exists() and dest.stat().st_mtime >= max(Path(f).stat().st_mtime for f in files)
 
 
-def unpack(src: Path, cell: Path, replace=()) -> list[Path]:
+def unpack(src: Path, cell: Path, replace=(), max_bytes: int = UNPACK_LIMIT_BYTES) -> list[Path]:
     """Unpack an archived cell into ``cell`` (only regular files with relative paths inside the
-    cell are accepted); returns the files written. Files already there are kept, except under the
-    directories ``replace`` (relative to the cell): there the archive's copies win."""
+    cell are accepted, at most ``max_bytes`` unpacked in all and UNPACK_LIMIT_MEMBERS files);
+    returns the files written. Files already there are kept, except under the directories
+    ``replace`` (relative to the cell): there the archive's copies win. An archive that breaks a
+    rule is refused (FileFormatError naming it) before anything is written."""
     cell, replace = Path(cell), {Path(r) for r in replace}
     written = []
     stamp = Path(src).stat().st_mtime  # restored files are as old as their archive: not repacked
-    with tarfile.open(src, "r:*") as tar:
-        for m in tar.getmembers():
-            p = Path(m.name)
-            if not m.isfile() or p.is_absolute() or ".." in p.parts:
-                raise ValueError(f"{src}: refusing archive member {m.name!r} (only relative regular files)")
-            out = cell / p
-            if out.exists() and p.parent not in replace:
-                continue
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_bytes(tar.extractfile(m).read())
-            os.utime(out, (stamp, stamp))
-            written.append(out)
+    try:
+        with tarfile.open(src, "r:*") as tar:
+            members = tar.getmembers()
+            if len(members) > UNPACK_LIMIT_MEMBERS:
+                raise FileFormatError(src, f"{len(members)} members, more than {UNPACK_LIMIT_MEMBERS}")
+            for m in members:
+                p = Path(m.name)
+                if not m.isfile() or p.is_absolute() or ".." in p.parts:
+                    raise FileFormatError(src, f"refusing archive member {m.name!r} (only relative regular files)")
+            total = sum(m.size for m in members)
+            if total > max_bytes:
+                raise FileFormatError(src, f"unpacks to {total} bytes, more than the limit of {max_bytes}")
+            for m in members:
+                p = Path(m.name)
+                out = cell / p
+                if out.exists() and p.parent not in replace:
+                    continue
+                data = tar.extractfile(m).read(m.size + 1)
+                if len(data) != m.size:
+                    raise FileFormatError(src, f"member {m.name!r} holds {len(data)} bytes, its header says {m.size}")
+                out.parent.mkdir(parents=True, exist_ok=True)
+                out.write_bytes(data)
+                os.utime(out, (stamp, stamp))
+                written.append(out)
+    except (tarfile.TarError, EOFError, OSError, ValueError) as err:
+        if isinstance(err, FileFormatError):
+            raise
+        raise FileFormatError(src, f"not a readable archive ({type(err).__name__}: {err})") from None
     return written
 
 

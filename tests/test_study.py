@@ -578,6 +578,30 @@ def test_archive_refuses_paths_outside_the_cell(tmp_path):
     assert not (tmp_path / "escape.txt").exists()
 
 
+def test_archive_refuses_what_unpacks_too_large_or_is_not_an_archive_and_writes_nothing(tmp_path):
+    import io
+    import tarfile
+
+    from aerorl.errors import FileFormatError
+    from experiments import archive as AR
+
+    big = tmp_path / "big.tar.gz"
+    with tarfile.open(big, "w:gz") as tar:
+        for name, n in (("seed_0/results.json", 100), ("seed_0/eval.csv", 3000)):
+            info = tarfile.TarInfo(name)
+            info.size = n
+            tar.addfile(info, io.BytesIO(b"x" * n))
+    with pytest.raises(FileFormatError, match="more than the limit of 2048") as err:
+        AR.unpack(big, tmp_path / "cell", max_bytes=2048)
+    assert str(big) in str(err.value)
+    assert not (tmp_path / "cell").exists()  # checked before anything is written
+    assert len(AR.unpack(big, tmp_path / "cell", max_bytes=4096)) == 2
+    junk = tmp_path / "junk.tar.xz"
+    junk.write_bytes(b"\xfd7zXZ\x00 not really")
+    with pytest.raises(FileFormatError, match="not a readable archive"):
+        AR.unpack(junk, tmp_path / "cell2")
+
+
 def test_analysis_keeps_earlier_rows_of_lost_cells(tmp_path):
     """--keep-rows: a cell whose runs are gone keeps its published row (marked †); cells with
     runs are recomputed; without the flag the lost cell reads 'not run'."""
