@@ -1,6 +1,7 @@
 """Physics checks of the immersed-boundary plate solver on coarse grids (the full study: docs/cfd.md)."""
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -198,6 +199,50 @@ def test_initial_flow_is_cached_on_disk(tmp_path):
     p2 = CfdParams(warmup_convective=0.2, **{**C24, "reynolds": 200.0})
     initial_flow(PlateSolver(p2), cache=tmp_path)
     assert len(list(tmp_path.glob("ibpm_*.npz"))) == 2  # keyed by the physical parameters
+
+
+@pytest.mark.parametrize("spoil", ["garbage", "nan", "shape", "pickle"])
+def test_a_spoilt_initial_flow_file_is_reported_and_recomputed(tmp_path, caplog, spoil):
+    """The cache folder is user-settable: a file that is not a valid flow for this grid (not an
+    archive, non-finite values, another grid's shapes, an object array) is never used: it is
+    logged with its name and the problem, and recomputed in its place."""
+    p = CfdParams(warmup_convective=0.2, **C24)
+    s = PlateSolver(p)
+    good = initial_flow(s, cache=tmp_path)
+    (f,) = tmp_path.glob("ibpm_*.npz")
+    if spoil == "garbage":
+        f.write_bytes(b"PK\x03\x04 not a zip")
+    else:
+        arrays = dict(np.load(f))
+        if spoil == "nan":
+            arrays["omega"][0, 5, 5] = np.nan
+        elif spoil == "shape":
+            arrays["omega"] = arrays["omega"][:, :-1]
+        else:
+            arrays["omega"] = np.array([object()], dtype=object)
+        np.savez(f, **arrays)
+    with caplog.at_level("WARNING", logger="aerorl.cfd.flow_cache"):
+        again = initial_flow(s, cache=tmp_path)
+    assert str(f) in caplog.text and "recomputing" in caplog.text
+    np.testing.assert_array_equal(again["omega"], good["omega"])
+    assert np.all(np.isfinite(np.load(f)["omega"]))  # replaced by the recomputed flow
+
+
+def test_the_initial_flow_cache_keeps_the_most_recently_used(tmp_path, monkeypatch):
+    from aerorl.cfd import flow_cache
+
+    monkeypatch.setattr(flow_cache, "MAX_ENTRIES", 2)
+    s = PlateSolver(CfdParams(warmup_convective=0.05, **C24))
+    for beta in (0.0, 0.1):
+        initial_flow(s, beta=beta, cache=tmp_path)
+    time.sleep(0.01)
+    initial_flow(s, beta=0.0, cache=tmp_path)  # used again: now the most recent
+    time.sleep(0.01)
+    initial_flow(s, beta=0.2, cache=tmp_path)
+    def name(beta):
+        return f"ibpm_{s.p.key({'vel': [-s.p.speed0, 0.0], 'beta': beta})}.npz"
+
+    assert {f.name for f in tmp_path.glob("ibpm_*.npz")} == {name(0.0), name(0.2)}  # 0.1 was the least recent
 
 
 @pytest.mark.parametrize("bad", [{"nx": 30}, {"cells_per_chord": 0}, {"reynolds": -1.0}, {"nx": 16, "cells_per_chord": 16},
