@@ -20,14 +20,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import io
 import json
 import os
 import platform
 import statistics
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from collections import defaultdict
@@ -40,8 +38,8 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from aerorl.cfd.solver import CfdParams, PlateSolver  # noqa: E402
+from experiments.cfd_validation import archived_episodes  # noqa: E402
 
-ARCHIVE = ROOT / "docs" / "results" / "study" / "archive" / "cfd"
 GRID_KEYS = ("cells_per_chord", "nx", "ny", "levels")
 
 
@@ -70,23 +68,16 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def recorded_sequences(n_plates: int, steps: int, pitch_rate_max: float = 500.0) -> np.ndarray:
+def recorded_sequences(n_plates: int, steps: int) -> np.ndarray:
     """(steps, n_plates) pitch rates [rad/s]: archived test episodes' actions, cyclically shifted."""
-    episodes = []
-    for tar in sorted(ARCHIVE.glob("*.tar.xz")):
-        with tarfile.open(tar) as t:
-            for m in t.getmembers():
-                if m.name.endswith("test_trajectory.csv"):
-                    rows = np.genfromtxt(io.BytesIO(t.extractfile(m).read()), delimiter=",", names=True, dtype=None, encoding="utf-8")
-                    a = np.asarray(rows["action"], dtype=float)
-                    episodes.append(a[np.isfinite(a)])
+    episodes = [np.asarray(a) for a in archived_episodes()]
     if not episodes:
-        raise SystemExit(f"no archived CFD test trajectories under {ARCHIVE}")
+        raise SystemExit("no archived CFD test trajectories under docs/results/study/archive/cfd")
     out = np.empty((steps, n_plates))
     for j in range(n_plates):
         a = episodes[j % len(episodes)]
         shift = j // len(episodes)
-        out[:, j] = np.resize(np.roll(a, -shift), steps) * pitch_rate_max
+        out[:, j] = np.resize(np.roll(a, -shift), steps)
     return out
 
 

@@ -62,6 +62,16 @@ def _grid(n: int):
     return (n + cols - 1) // cols, cols
 
 
+def _panels(n: int, height: float):
+    """A figure of n panels, three a row, those past n switched off: (plt, fig, the n axes)."""
+    plt = _plt()
+    r, c = _grid(n)
+    fig, axes = plt.subplots(r, c, figsize=(4.2 * c, height * r), squeeze=False)
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    return plt, fig, list(axes.flat)[:n]
+
+
 def ensemble_curve(trials: list[Trial], points: int = 200):
     """(grid, mean, std, count) of the eval-return curves of the trials, each interpolated onto a
     common grid of control steps from 0 to the shortest trial's last step (no extrapolation)."""
@@ -78,10 +88,8 @@ def learning_curves(trials, presets, stem, winners_only: bool = True) -> Path | 
     presets = [p for p in presets if group(trials, p)]
     if not presets:
         return None
-    plt = _plt()
-    r, c = _grid(len(presets))
-    fig, axes = plt.subplots(r, c, figsize=(4.2 * c, 3.2 * r), squeeze=False)
-    for ax, p in zip(axes.flat, presets):
+    plt, fig, axes = _panels(len(presets), 3.2)
+    for ax, p in zip(axes, presets):
         for a in AGENTS:
             ts = [t for t in group(trials, p, a) if t.won or not winners_only]
             cur = ensemble_curve(ts)
@@ -95,8 +103,6 @@ def learning_curves(trials, presets, stem, winners_only: bool = True) -> Path | 
         ax.set_ylabel("evaluation return")
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(presets):]:
-        ax.axis("off")
     fig.suptitle("Evaluation return of the winning trials: ensemble mean and std" if winners_only
                  else "Evaluation return: ensemble mean and std")
     fig.tight_layout()
@@ -214,14 +220,10 @@ def action_pdfs(trials, presets, stem, winners_only: bool = True, bins: int = 41
     presets = [p for p in presets if group(trials, p)]
     if not presets:
         return None
-    plt = _plt()
-    r, c = _grid(len(presets))
-    fig, axes = plt.subplots(r, c, figsize=(4.2 * c, 3.0 * r), squeeze=False)
-    for ax, p in zip(axes.flat, presets):
+    plt, fig, axes = _panels(len(presets), 3.0)
+    for ax, p in zip(axes, presets):
         _draw_pdfs(ax, group(trials, p), winners_only=winners_only, bins=bins)
         ax.set_title(case_label(p))
-    for ax in list(axes.flat)[len(presets):]:
-        ax.axis("off")
     fig.tight_layout()
     return _save(fig, stem)
 

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from aerorl import run_format as rf
-from aerorl.errors import FileFormatError
+from aerorl.errors import ConfigError, FileFormatError
 from aerorl.tensorfile import load_tensors
 
 GROWING = ("recorder",)  # top-level parts whose arrays change length as training goes on
@@ -160,6 +160,19 @@ def load(d: Path, plain: dict, template: dict, map_location) -> dict:
                 if t.is_floating_point() and not bool(torch.isfinite(t).all()):
                     raise FileFormatError(file, f"tensor {leaf} holds NaN or infinite values")
     return state
+
+
+def restore(d: Path, plain: dict, owner, buffer, map_location, what: str) -> None:
+    """Load checkpoint ``d`` into ``owner`` (a trainer or a learner: ``state_dict``/``load_state_dict``)
+    and its replay buffer; a file whose contents do not fit is refused naming ``d`` and ``what``."""
+    state = load(d, plain, owner.state_dict(), map_location)
+    buffer.load(d / rf.CHECKPOINT_BUFFER)
+    try:
+        owner.load_state_dict(state)
+    except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as err:
+        if isinstance(err, (FileFormatError, ConfigError)):
+            raise
+        raise FileFormatError(d, f"does not hold {what} ({type(err).__name__}: {err})") from None
 
 
 def _tensor_leaves(v, path: str = ""):

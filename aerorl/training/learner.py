@@ -41,7 +41,7 @@ import torch
 
 from aerorl import run_format as rf
 from aerorl.buffers import ReplayBuffer
-from aerorl.errors import ConfigError, FileFormatError, require
+from aerorl.errors import ConfigError, require
 from aerorl.training import checkpoint
 from aerorl.training.metrics import EpisodeMetrics
 from aerorl.training.signals import CheckpointOnSignal
@@ -228,14 +228,7 @@ def _resume(learner: Learner, d: Path, args: dict) -> None:
         if k in saved and saved[k] != args[k]:
             raise ConfigError(f"{k}={args[k]!r} is not allowed with resume=True: the checkpoint in {d} was written "
                               f"with {k}={saved[k]!r}; repeat it, or use a new checkpoint_dir")
-    state = checkpoint.load(d, plain, learner.state_dict(), learner.agent.device)
-    learner.buffer.load(d / rf.CHECKPOINT_BUFFER)
-    try:
-        learner.load_state_dict(state)
-    except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as err:
-        if isinstance(err, (FileFormatError, ConfigError)):
-            raise
-        raise FileFormatError(d, f"does not hold a learn() checkpoint of this agent ({type(err).__name__}: {err})") from None
+    checkpoint.restore(d, plain, learner, learner.buffer, learner.agent.device, "a learn() checkpoint of this agent")
 
 
 def learn(agent, total_steps: int, *, callback: Callback | Sequence[Callback] | None = None, eval_env: Any = None,

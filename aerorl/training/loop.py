@@ -31,7 +31,7 @@ from aerorl.buffers import ReplayBuffer
 from aerorl.envs import make_physics, make_task
 from aerorl.envs.batch import GliderBatch
 from aerorl.envs.task import eval_set
-from aerorl.errors import ConfigError, FileFormatError
+from aerorl.errors import ConfigError
 from aerorl.training import checkpoint
 from aerorl.training.evaluator import DONE, TRAIN, SnapshotEvaluator
 from aerorl.training.metrics import EpisodeMetrics
@@ -454,12 +454,5 @@ class Trainer:
         if plain.get("config") != self._run_config():
             raise ConfigError(f"{self.run_dir} holds a checkpoint of another configuration; resume it with the "
                               f"same settings (see {self.run_dir / rf.CONFIG}) or use a new run directory")
-        state = checkpoint.load(d, plain, self.state_dict(), self.agent.device)
-        self.buffer.load(d / rf.CHECKPOINT_BUFFER)
-        try:
-            self.load_state_dict(state)
-        except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as err:
-            if isinstance(err, (FileFormatError, ConfigError)):
-                raise
-            raise FileFormatError(d, f"does not hold a checkpoint of this run ({type(err).__name__}: {err})") from None
+        checkpoint.restore(d, plain, self, self.buffer, self.agent.device, "a checkpoint of this run")
         return True
