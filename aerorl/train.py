@@ -7,7 +7,7 @@ outputs into Hydra's run directory.
 
 ``resume=<run dir>`` continues a killed run from its last checkpoint, with the configuration saved
 in that directory (``config.yaml``; overrides beside it may only repeat it, or set ``progress``,
-``threads``, ``checkpoint_every``), and skips a finished one. The directory is taken literally:
+``threads``, ``checkpoint_every``, ``tb_loss_every``), and skips a finished one. The directory is taken literally:
 a sweep's job directory (``multirun/<date>/<time>/agent=sac,seed=0``) needs no quoting. A sweep
 resumes as a whole when the same multirun is rerun with its ``hydra.sweep.dir``.
 
@@ -24,9 +24,9 @@ import hydra
 from omegaconf import DictConfig
 
 from aerorl.errors import ConfigError, FileFormatError
+from aerorl.training.settings import FREE_ON_RESUME
 
 RESUME = "resume"
-FREE_ON_RESUME = ("progress", "threads", "checkpoint_every", "tb_loss_every")  # keys a resume may change: not the run's numbers
 
 
 def config_dir() -> str:

@@ -50,7 +50,7 @@ from aerorl.training.tblog import StepMetrics, log_hparams, log_updates
 Callback = Callable[["Learner"], Union[bool, None]]
 
 # the arguments a resume must repeat (they change the numbers)
-RESUME_KEYS = ("learning_starts", "buffer_size", "eval_freq", "n_eval_episodes")
+RESUME_KEYS = ("learning_starts", "buffer_size")  # what a resumed learn() must repeat
 
 
 def _as_int(value, key: str, low: int) -> int:
@@ -224,7 +224,7 @@ def _callbacks(callback) -> list:
 def _resume(learner: Learner, d: Path, args: dict) -> None:
     plain = checkpoint.read_meta(d)
     saved = (plain.get("learn") or {}).get("args", {})
-    for k in ("learning_starts", "buffer_size"):
+    for k in RESUME_KEYS:
         if k in saved and saved[k] != args[k]:
             raise ConfigError(f"{k}={args[k]!r} is not allowed with resume=True: the checkpoint in {d} was written "
                               f"with {k}={saved[k]!r}; repeat it, or use a new checkpoint_dir")

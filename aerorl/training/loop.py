@@ -143,7 +143,21 @@ class Trainer:
 
     # ------------------------------------------------------------------ main loop
     def run(self, on_checkpoint=None) -> list[dict]:
-        """Train every member to the end (resuming from a checkpoint if one exists), test, write."""
+        """Train every member to the end (resuming from a checkpoint if one exists), test, write;
+        the training and evaluation plates (on the CFD: their solver servers) are closed after."""
+        try:
+            return self._run(on_checkpoint)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Close the plates' physics (a CFD server this trainer started stops) and the writers."""
+        for env in (self.train_env, self.evaluator.env):
+            env.close()
+        for w in self._writers or []:
+            w.close()
+
+    def _run(self, on_checkpoint=None) -> list[dict]:
         from omegaconf import OmegaConf
 
         done = [self.member_dir(e) / rf.RESULTS for e in range(self.E)]
@@ -191,9 +205,6 @@ class Trainer:
         if ckpt_every:
             self.save_checkpoint()
         results = self.finish()
-        if self._writers:
-            for w in self._writers:
-                w.close()
         self._log_summary(results)
         return results
 

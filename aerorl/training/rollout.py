@@ -94,11 +94,10 @@ def test_policy(agent, task, env_cfg, test_sets: dict, rng) -> dict:
         if isinstance(rng, (list, tuple)):  # one generator per (member, target): rng[e * Tmax + j]
             t_max = len(rng) // E
             plate_rng = [rng[e * t_max + j] for e in range(E) for j in range(T)]
-        env = GliderBatch(task, make_physics(env_cfg, E * T), E * T, float(env_cfg.action_noise), plate_rng)
-        rollout = Rollout(env, E, record=True)
-        rollout.start(np.arange(E * T), np.tile(targets, (E, 1)))
-        rollout.run(agent)
-        env.close()
+        with GliderBatch(task, make_physics(env_cfg, E * T), E * T, float(env_cfg.action_noise), plate_rng) as env:
+            rollout = Rollout(env, E, record=True)
+            rollout.start(np.arange(E * T), np.tile(targets, (E, 1)))
+            rollout.run(agent)
         out[name] = {"targets": targets, "return": rollout.ret.reshape(E, T), "won": rollout.won().reshape(E, T),
                      "paths": rollout.paths, "actions": rollout.actions}
     return out

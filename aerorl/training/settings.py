@@ -27,12 +27,15 @@ def key_settings(cfg) -> dict:
             "action_noise": float(env.action_noise), "target": str(env.task.target)}
 
 
+FREE_ON_RESUME = ("progress", "threads", "checkpoint_every", "tb_loss_every")  # keys a resume may change: not the run's numbers
+
+
 def run_config(cfg) -> dict:
     """The configuration that determines a run's numbers (what a resume must match)."""
     from omegaconf import OmegaConf
 
     c = OmegaConf.to_container(cfg, resolve=True)
-    for k in ("progress", "threads", "checkpoint_every", "tb_loss_every"):
+    for k in FREE_ON_RESUME:
         c.pop(k, None)
     if not c.get("record_training", False):  # as in checkpoints written before the key existed
         c.pop("record_training", None)
