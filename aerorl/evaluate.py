@@ -14,9 +14,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import torch
+
 from aerorl import run_format as rf
 from aerorl.agents import AGENTS
-from aerorl.errors import FileFormatError
+from aerorl.cfd.client import CfdServerError
+from aerorl.errors import ConfigError, FileFormatError
 from aerorl.envs import make_task
 from aerorl.envs.task import eval_set
 from aerorl.plots import run_figure
@@ -36,9 +39,18 @@ def load_run(run_dir: Path):
     cfg.device = "cpu"
     task = make_task(cfg.env)
     agent = AGENTS[cfg.agent.name](task.obs_dim, task.act_dim, seed=int(cfg.seed), **agent_kwargs(cfg))
-    policy = load_tensors(run_dir / rf.POLICY)
-    require_keys(policy, ("actor",), run_dir / rf.POLICY)
-    agent.load_actor_state(0, policy["actor"])
+    path = run_dir / rf.POLICY
+    policy = load_tensors(path)
+    require_keys(policy, ("actor",), path)
+    actor = policy["actor"]
+    want = {k: tuple(v.shape[1:]) for k, v in agent.actor.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in actor.items()} if isinstance(actor, dict) and all(
+        isinstance(v, torch.Tensor) for v in actor.values()) else None
+    if got != want:
+        raise FileFormatError(path, f"its actor does not match the run's configuration: {got} instead of {want}")
+    if not all(bool(torch.isfinite(v).all()) for v in actor.values()):
+        raise FileFormatError(path, "its actor holds NaN or infinite values")
+    agent.load_actor_state(0, actor)
     return cfg, task, agent, policy
 
 
@@ -91,7 +103,7 @@ def main(argv=None) -> int:
         for i, d in enumerate(members):
             out = None if args.out is None else args.out / f"{d.name}.png"
             won.append(evaluate_run(d, args.sets, args.seed, out, label=f"[{d.name}, {i + 1}/{len(members)}] "))
-    except (FileNotFoundError, KeyError, FileFormatError) as err:
+    except (FileNotFoundError, KeyError, FileFormatError, ConfigError, CfdServerError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"ensemble of {len(members)} members in {args.run_dir}: {sum(won)}/{len(members)} won every test set")

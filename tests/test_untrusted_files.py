@@ -1,5 +1,6 @@
 """Files a user may receive from someone else are refused when they carry code, and never run it."""
 
+import json
 import os
 import subprocess
 import sys
@@ -8,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from aerorl import run_format as rf
 from aerorl.agents import SAC
 from aerorl.errors import FileFormatError
 from aerorl.tensorfile import load_tensors
@@ -88,8 +90,34 @@ def test_evaluate_and_resume_refuse_crafted_files_and_run_nothing(tmp_path):
     ck = torch.load(run / "checkpoint" / "agent.pt", weights_only=True)
     ck["payload"] = Payload(marker)
     torch.save(ck, run / "checkpoint" / "agent.pt")
+    # a consistent manifest, as a sender would write it: only weights_only stands in the way
+    names = json.loads((run / "checkpoint" / rf.MANIFEST).read_text())["files"]
+    rf.write_manifest(run / "checkpoint", list(names))
     r = subprocess.run([sys.executable, "-m", "aerorl.train", "episodes=2", "warmup_episodes=1", "progress=false",
                         "checkpoint_every=1", f"hydra.run.dir={run}"], cwd=ROOT, capture_output=True, text=True,
                        env=env, timeout=600)
-    assert r.returncode == 2 and "agent.pt" in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert r.returncode == 2 and "agent.pt" in r.stderr and "not a valid tensor file" in r.stderr, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
     assert not marker.exists()
+
+
+def test_evaluate_refuses_a_policy_that_does_not_fit_the_run(tmp_path):
+    """A policy.pt of other sizes or with NaN is refused naming the file (exit 2), not a traceback."""
+    run = tmp_path / "run"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    p = subprocess.run([sys.executable, "-m", "aerorl.train", "episodes=2", "warmup_episodes=1", "progress=false",
+                        f"hydra.run.dir={run}"], cwd=ROOT, capture_output=True, text=True, env=env, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    policy = torch.load(run / "policy.pt", weights_only=True)
+    for spoil, message in (("shape", "does not match the run's configuration"), ("nan", "NaN or infinite")):
+        bad = {**policy, "actor": {k: v.clone() for k, v in policy["actor"].items()}}
+        first = next(iter(bad["actor"]))
+        if spoil == "shape":
+            bad["actor"][first] = bad["actor"][first][:-1]
+        else:
+            bad["actor"][first][0] = float("nan")
+        torch.save(bad, run / "policy.pt")
+        q = subprocess.run([sys.executable, "-m", "aerorl.evaluate", str(run)], cwd=ROOT, capture_output=True, text=True,
+                           env=env, timeout=600)
+        assert q.returncode == 2 and message in q.stderr and "policy.pt" in q.stderr, q.stderr[-2000:]
+        assert "Traceback" not in q.stderr
