@@ -199,9 +199,11 @@ def unpack(src: Path, cell: Path, replace=(), max_bytes: int = UNPACK_LIMIT_BYTE
     stamp = Path(src).stat().st_mtime  # restored files are as old as their archive: not repacked
     try:
         with tarfile.open(src, "r:*") as tar:
-            members = tar.getmembers()
-            if len(members) > UNPACK_LIMIT_MEMBERS:
-                raise FileFormatError(src, f"{len(members)} members, more than {UNPACK_LIMIT_MEMBERS}")
+            members = []
+            while (m := tar.next()) is not None:  # headers one by one: a flood of members stops at the limit
+                members.append(m)
+                if len(members) > UNPACK_LIMIT_MEMBERS:
+                    raise FileFormatError(src, f"more than {UNPACK_LIMIT_MEMBERS} members")
             for m in members:
                 p = Path(m.name)
                 if not m.isfile() or p.is_absolute() or ".." in p.parts:

@@ -152,9 +152,7 @@ class ServerProcess:
             self._stderr = None
 
 
-
-
-TOKEN_ENV = "AERORL_CFD_TOKEN"
+TOKEN_ENV = P.TOKEN_ENV
 
 
 class CfdBatchPhysics:

@@ -17,6 +17,7 @@ import socket
 import struct
 import time
 
+TOKEN_ENV = "AERORL_CFD_TOKEN"  # where the client and our server find the shared token when none is given
 PROTOCOL_VERSION = 2  # the newest version this code speaks
 PROTOCOL_VERSIONS = (1, 2)  # the versions a server answers
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB; longer frames are refused (the connection is then closed)

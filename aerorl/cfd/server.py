@@ -48,7 +48,7 @@ BODY_FIELDS = {"density_ratio", "gravity", "thickness_ratio", "span"}
 # per-plate parameters of a version-2 "reset" (the plate's mass); gravity and span are per session
 PLATE_FIELDS = {"density_ratio", "thickness_ratio"}
 SERVER_NAME = "aerorl-ibpm"
-TOKEN_ENV = "AERORL_CFD_TOKEN"
+TOKEN_ENV = P.TOKEN_ENV
 
 # Limits of this server beyond the solver's LIMITS (refused with bad_value / busy).
 SERVER_LIMITS = {
@@ -457,10 +457,12 @@ def _client_thread(conn, addr, session, idle_timeout, frame_timeout, done):
             serve_connection(conn, session, idle_timeout, frame_timeout)
         except (P.ConnectionClosed, P.Deadline, ClientGone, OSError) as e:
             log.info("client %s:%d gone: %s", addr[0], addr[1], e)
+        except Exception:  # noqa: BLE001 - a bug must end this connection only, and be logged
+            log.error("connection %s:%d ended by an internal error: %s", addr[0], addr[1], traceback.format_exc())
         finally:
             session.close()
+            done()  # the connection's slot is free again, whatever happened
     log.info("client %s:%d done", *addr[:2])
-    done()
 
 
 def is_loopback(host: str) -> bool:
@@ -580,6 +582,9 @@ def main(argv=None) -> None:
         serve(a.host, a.port, a.once, a.cache_dir, a.idle_timeout, a.exit_with_parent, a.max_connections, a.frame_timeout, token)
     except KeyboardInterrupt:
         pass
+    except OSError as err:  # the address cannot be bound (in use, not this machine's)
+        print(f"aerorl-cfd-server: cannot listen on {a.host}:{a.port}: {err}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":
