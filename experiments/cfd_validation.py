@@ -6,7 +6,8 @@
 ``run`` computes every case that has no file yet under docs/results/cfd/<study>/<case>.json (each
 file is written when its case finishes, so a killed run loses at most the case in progress and a
 rerun resumes); ``--force`` recomputes. Each file records the solver version, the parameters, the
-commit, the CPU, the date and the wall time. ``report`` reads only the files.
+commit the study started from and the last commit of the solver's files (``solver_commit``), the
+CPU, the date and the wall time. ``report`` reads only the files.
 
 Studies, each run on the grids of ``GRIDS`` (c/32, c/50 = the default, c/80: h ratios 1.6 and
 1.5625, finest level ~4c x 2.56c, 4 levels) and on the setting variants of ``VARIANTS`` (the
@@ -75,7 +76,7 @@ VARIANTS = {
     "gen1": {"markers": "ends", "ib_retraction": 2.0, "diffusion": "crank_nicolson", "precision": "float64"},
     "c50_aligned": {"aligned": True},                      # the grid aligned with the free stream
 }
-IMPULSIVE_GRIDS = [16, 24, 32, 48, 64, 96, 128]
+IMPULSIVE_GRIDS = [16, 24, 32, 48, 50, 64, 80, 96, 128]
 
 
 def fit(alpha_deg):
@@ -88,21 +89,35 @@ def log(*a):
     print(time.strftime("%H:%M:%S"), *a, flush=True)
 
 
-def provenance(wall: float) -> dict:
+SOLVER_FILES = ["aerorl/cfd/solver.py", "aerorl/cfd/body.py", "aerorl/cfd/grid.py", "aerorl/cfd/flow_cache.py"]
+
+
+def _git(*args) -> str:
     try:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "aerorl/cfd"], capture_output=True,
-                               text=True).stdout.strip()
-        commit += "+local changes" if dirty else ""
+        return subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
+        return ""
+
+
+def _code_version() -> dict:
+    """The commit of the solver code this process imported (read once, when the study starts)."""
+    commit = _git("rev-parse", "--short", "HEAD") or "unknown"
+    solver = _git("log", "-1", "--format=%h", "--", *SOLVER_FILES) or "unknown"
+    if _git("status", "--porcelain", "--", *SOLVER_FILES):
+        solver += "+local changes"
+    return {"commit": commit, "solver_commit": solver}
+
+
+CODE = _code_version()
+
+
+def provenance(wall: float) -> dict:
     cpu = "unknown"
     try:
         cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    return {"solver_version": SOLVER_VERSION, "commit": commit, "cpu": cpu, "date": time.strftime("%Y-%m-%d"), "wall_s": round(wall, 1)}
+    return {"solver_version": SOLVER_VERSION, **CODE, "cpu": cpu, "date": time.strftime("%Y-%m-%d"), "wall_s": round(wall, 1)}
 
 
 def _rounded(x, digits=6):
