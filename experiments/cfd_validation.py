@@ -7,7 +7,10 @@
 file is written when its case finishes, so a killed run loses at most the case in progress and a
 rerun resumes); ``--force`` recomputes. Each file records the solver version, the parameters, the
 commit the study started from and the last commit of the solver's files (``solver_commit``), the
-CPU, the date and the wall time. ``report`` reads only the files.
+CPU, the date and the wall time (the first cases of the second-generation study record, instead of
+the start commit, ``commit_at_write``: the checkout's commit when the file was written, later than
+the code that ran, whose ``solver_commit`` the solver files' history gives: b316174).
+``report`` reads only the files.
 
 Studies, each run on the grids of ``GRIDS`` (c/32, c/50 = the default, c/80: h ratios 1.6 and
 1.5625, finest level ~4c x 2.56c, 4 levels) and on the setting variants of ``VARIANTS`` (the
