@@ -80,15 +80,22 @@ def write_results(path, record: dict) -> None:
     Path(path).write_text(json.dumps(record, indent=2))
 
 
+def read_json_object(path, what: str) -> dict:
+    """The JSON object of file ``path``; refused naming the file (``what`` it should have been)."""
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise FileFormatError(path, f"not {what} ({type(err).__name__}: {err})") from None
+    if not isinstance(obj, dict):
+        raise FileFormatError(path, f"holds a {type(obj).__name__}, expected a JSON object")
+    return obj
+
+
 def read_results(path) -> dict:
     """A results.json (the run record); refused naming the file if it is not one."""
     path = Path(path)
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise FileFormatError(path, f"not a readable run record ({type(err).__name__}: {err})") from None
-    if not isinstance(record, dict):
-        raise FileFormatError(path, f"holds a {type(record).__name__}, expected a JSON object")
+    record = read_json_object(path, "a readable run record")
     missing = [k for k in RESULTS_KEYS if k not in record]
     if missing:
         raise FileFormatError(path, f"lacks the run-record entries {missing}")

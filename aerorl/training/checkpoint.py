@@ -114,14 +114,7 @@ def read_meta(d: Path) -> dict:
     for required in (rf.CHECKPOINT_META, rf.CHECKPOINT_ARRAYS, rf.CHECKPOINT_BUFFER):
         if required not in names:
             raise FileFormatError(d / rf.MANIFEST, f"does not list {required}")
-    path = d / rf.CHECKPOINT_META
-    try:
-        plain = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise FileFormatError(path, f"not a checkpoint's JSON ({type(err).__name__}: {err})") from None
-    if not isinstance(plain, dict):
-        raise FileFormatError(path, f"holds a {type(plain).__name__}, expected a JSON object")
-    return plain
+    return rf.read_json_object(d / rf.CHECKPOINT_META, "a checkpoint's JSON")
 
 
 def load(d: Path, plain: dict, template: dict, map_location) -> dict:
