@@ -22,7 +22,6 @@ import argparse
 import importlib
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -38,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from aerorl.cfd.solver import CfdParams, PlateSolver  # noqa: E402
+from experiments.archive import machine_provenance  # noqa: E402
 from experiments.cfd_validation import archived_episodes  # noqa: E402
 
 GRID_KEYS = ("cells_per_chord", "nx", "ny", "levels")
@@ -56,16 +56,6 @@ def parse_kv(items):
         else:
             out[k] = v
     return out
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def recorded_sequences(n_plates: int, steps: int) -> np.ndarray:
@@ -144,7 +134,7 @@ def main():
     t0 = time.perf_counter()
     flow = old.initial_flow(old.PlateSolver(old_p), cache=cache)  # the same initial flow for (a) and (b)
     print(f"initial flow {time.perf_counter() - t0:.1f} s (cached in {cache})", flush=True)
-    res = {"cpu": cpu_model(), "date": time.strftime("%Y-%m-%d"), "plates": a.plates, "steps": a.steps,
+    res = {"cpu": machine_provenance()["cpu"], "date": time.strftime("%Y-%m-%d"), "plates": a.plates, "steps": a.steps,
            "baseline_commit": a.baseline_commit, "baseline_params": old_p.__dict__, "params": new_p.__dict__,
            "baseline_s": [], "batched_s": [], "ratio": []}
     ops = None

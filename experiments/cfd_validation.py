@@ -53,6 +53,7 @@ import numpy as np  # noqa: E402
 from aerorl.cfd.flow_cache import initial_flow  # noqa: E402
 from aerorl.cfd.solver import SOLVER_VERSION, CfdParams, PlateSolver  # noqa: E402
 from aerorl.quasi_steady import PlateParams, QuasiSteadyPhysics  # noqa: E402
+from experiments.archive import machine_provenance  # noqa: E402
 
 OUT = ROOT / "docs" / "results" / "cfd"
 IMG = ROOT / "docs" / "img"
@@ -115,11 +116,7 @@ CODE = _code_version()
 
 
 def provenance(wall: float) -> dict:
-    cpu = "unknown"
-    try:
-        cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
+    cpu = machine_provenance()["cpu"]
     return {"solver_version": SOLVER_VERSION, **CODE, "cpu": cpu, "date": time.strftime("%Y-%m-%d"), "wall_s": round(wall, 1)}
 
 
