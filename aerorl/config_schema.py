@@ -427,6 +427,7 @@ SCHEMA = Node({
     "tb_loss_every": Integer(0, what="gradient steps per TensorBoard point of the losses (updates/*); 0: none"),
     "record_training": Boolean(),
     "resume": Optional(Text("a run directory"), "a new run"),
+    "init_from": Optional(Text("a finished run's directory"), "networks drawn from the seed"),
     "agent": Switch("name", AGENT_COMMON["name"], _agent_node),
     "env": Switch("physics_model", Choice("low_order", "cfd"), _env_node, default="low_order"),
 }, required=("seed", "members", "device", "threads", "episodes", "warmup_episodes", "buffer", "checkpoint_every",

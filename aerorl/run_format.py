@@ -6,7 +6,7 @@ reader and writer of these files goes through this module, which imports neither
 agents, so that analyses of finished runs load fast. docs/outputs.md describes the same files.
 
 Per member: ``results.json`` (the run record), ``eval.csv`` (one row per training episode,
-:data:`EVAL_COLUMNS`), ``test_trajectory.csv`` (:data:`TRAJECTORY_COLUMNS`), ``policy.pt``,
+:data:`EVAL_COLUMNS`), ``test_trajectory.csv`` (:data:`TRAJECTORY_COLUMNS`), ``policy.pt``, ``networks.pt``,
 ``tb/`` (TensorBoard, names in :data:`TENSORBOARD_NAMES`), ``run.png``; with
 ``record_training``, member 0 also has ``training_paths.npz`` and ``training.png``. At the top:
 ``config.yaml`` and ``checkpoint/`` (:data:`CHECKPOINT_FILES` and :data:`MANIFEST`).
@@ -28,6 +28,8 @@ CONFIG = "config.yaml"
 RESULTS = "results.json"
 EVAL = "eval.csv"
 POLICY = "policy.pt"
+NETWORKS = "networks.pt"  # a member's final actor, critics and targets (init_from; aerorl.training.initialization)
+NETWORKS_FORMAT = "aerorl.networks"
 TEST_TRAJECTORY = "test_trajectory.csv"
 TENSORBOARD = "tb"
 RUN_FIGURE = "run.png"

@@ -18,6 +18,7 @@ progress: true       # progress bar (turn off in batch jobs: progress=false)
 tb_loss_every: 100   # gradient steps per TensorBoard point of the losses (updates/*); 0: per-episode means only
 record_training: false # true: member 0's every training step to training_paths.npz, drawn in training.png (Figs. 8-9)
 resume: null         # a run directory: continue that killed run from its last checkpoint, with its own config.yaml
+init_from: null      # a finished run's directory: each member starts from that run's final networks of its member seed (transfer)
 
 hydra:
   run:

@@ -7,14 +7,16 @@ the files the analysis and the figures read:
 
 - top of the cell: ``config.yaml`` and ``.hydra/overrides.yaml`` (what was run);
 - each trial (``member_XX/`` of an ensemble, ``seed_S/`` of single runs, or the cell itself):
-  ``results.json``, ``eval.csv``, ``test_trajectory.csv`` and ``policy.pt`` (the tested policy,
-  a few kB: re-testing a cell, or testing it on another environment, needs it).
+  ``results.json``, ``eval.csv``, ``test_trajectory.csv``, ``policy.pt`` (the tested policy,
+  a few kB: re-testing a cell, or testing it on another environment, needs it) and
+  ``networks.pt`` (the final actor, critics and targets, from which ``init_from`` starts a
+  fine-tuning run).
 
 Checkpoints, TensorBoard events and plots stay behind, and the floats of the CSV files are
-written with 7 significant digits (returns to about 1e-5; results.json and policy.pt are kept
-exactly), so that an ensemble cell of 20 trials x 1000 episodes packs to about 200 kB (xz).
-Cells archived before policies were archived have none (restored, such a trial has no
-``policy.pt``; the analysis does not read it).
+written with 7 significant digits (returns to about 1e-5; results.json, policy.pt and
+networks.pt are kept exactly), so that an ensemble cell of 20 trials x 1000 episodes packs to about 200 kB (xz).
+Cells archived before policies (or networks) were archived have none (restored, such a trial has
+no ``policy.pt`` or ``networks.pt``; the analysis reads neither).
 ``restore`` unpacks every archived cell whose trials are missing under a root, so that
 ``python -m experiments.reproduce`` skips them and the analysis finds them, exactly as if they
 had been trained there. Used by ``python -m experiments.reproduce ... --archive [DIR]``.
@@ -53,7 +55,7 @@ CARRY_LIMIT_MB = 16.0
 UNPACK_LIMIT_BYTES = 1 << 30  # what one archive may unpack to (a cell of 20 trials: a few MB)
 UNPACK_LIMIT_MEMBERS = 20000
 TOP_FILES = (rf.CONFIG, ".hydra/overrides.yaml")
-TRIAL_FILES = (rf.RESULTS, rf.EVAL, rf.TEST_TRAJECTORY, rf.POLICY)
+TRIAL_FILES = (rf.RESULTS, rf.EVAL, rf.TEST_TRAJECTORY, rf.POLICY, rf.NETWORKS)
 
 
 def cell_archive(archive, preset: str, agent: str) -> Path:

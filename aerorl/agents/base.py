@@ -340,6 +340,45 @@ class OffPolicyAgent:
             for k, v in self.actor.state_dict().items():
                 v[member].copy_(state[k])
 
+    def member_networks(self, member: int) -> dict:
+        """A copy of one member's networks: {module name: {parameter name: its rows of that member}}
+        for the actor, the critics and the targets (k rows per member: twin critics k = 2); what
+        :meth:`load_member_networks` puts into a member of an agent of the same class and sizes.
+        Optimiser states and RNG are not part of it (a run initialised from it starts them fresh)."""
+        return self._module_networks(member)
+
+    def _module_networks(self, member: int) -> dict:
+        out = {}
+        for name, m in self._modules().items():
+            out[name] = {}
+            for k, v in m.state_dict().items():
+                rows = v.shape[0] // self.members
+                out[name][k] = v[member * rows:(member + 1) * rows].detach().clone()
+        return out
+
+    def load_member_networks(self, member: int, networks: dict) -> None:
+        """Set member ``member``'s networks from :meth:`member_networks` of an agent of the same
+        class and sizes (any number of members). Raises ValueError naming the first entry that is
+        missing, of another shape, or not finite; nothing is changed then."""
+        mine = self._module_networks(member)
+        for name, params in mine.items():
+            theirs = networks.get(name) if isinstance(networks, dict) else None
+            if not isinstance(theirs, dict) or set(theirs) != set(params):
+                raise ValueError(f"network {name!r}: expected the entries {sorted(params)}, got "
+                                 f"{sorted(theirs) if isinstance(theirs, dict) else type(theirs).__name__}")
+            for k, v in params.items():
+                t = theirs[k]
+                if not isinstance(t, torch.Tensor) or t.shape != v.shape:
+                    raise ValueError(f"{name}.{k}: expected a tensor of shape {tuple(v.shape)}, got "
+                                     f"{tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__}")
+                if not bool(torch.isfinite(t).all()):
+                    raise ValueError(f"{name}.{k} holds NaN or infinite values")
+        with torch.no_grad():
+            for name, m in self._modules().items():
+                for k, v in m.state_dict().items():
+                    rows = v.shape[0] // self.members
+                    v[member * rows:(member + 1) * rows].copy_(networks[name][k].to(v.device, v.dtype))
+
     # --------------------------------------------------------------------- members
     @staticmethod
     def member_seed(seed: int, member: int) -> int:

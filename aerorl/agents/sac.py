@@ -154,6 +154,18 @@ class SAC(OffPolicyAgent):
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
 
+    def member_networks(self, member: int) -> dict:
+        """The base's, and this member's log alpha (shape (1,))."""
+        return {**super().member_networks(member), "log_alpha": {"value": self.log_alpha.detach()[member:member + 1].clone()}}
+
+    def load_member_networks(self, member: int, networks: dict) -> None:
+        la = networks.get("log_alpha", {}).get("value") if isinstance(networks, dict) and isinstance(networks.get("log_alpha"), dict) else None
+        if not isinstance(la, torch.Tensor) or la.shape != (1,) or not bool(torch.isfinite(la).all()):
+            raise ValueError(f"log_alpha.value: expected a finite tensor of shape (1,), got {la!r}")
+        super().load_member_networks(member, {k: v for k, v in networks.items() if k != "log_alpha"})
+        with torch.no_grad():
+            self.log_alpha[member:member + 1].copy_(la.to(self.log_alpha.device, self.log_alpha.dtype))
+
     def distribution(self, obs):
         mean, log_std = self.actor.forward(obs).chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)

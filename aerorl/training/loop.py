@@ -32,7 +32,7 @@ from aerorl.envs import make_physics, make_task
 from aerorl.envs.batch import GliderBatch
 from aerorl.envs.task import eval_set
 from aerorl.errors import ConfigError
-from aerorl.training import checkpoint
+from aerorl.training import checkpoint, initialization
 from aerorl.training.evaluator import DONE, TRAIN, SnapshotEvaluator
 from aerorl.training.metrics import EpisodeMetrics
 from aerorl.training.recorder import TrainingRecorder
@@ -164,6 +164,9 @@ class Trainer:
         if all(p.exists() for p in done):
             return [rf.read_results(p) for p in done]
         resumed = self.load_checkpoint()  # before anything is written: a refused checkpoint changes nothing
+        if not resumed and self.cfg.get(initialization.KEY):
+            files = initialization.initialize(self.agent, self.cfg)
+            log.info(f"{len(files)} members start from the networks of {self.cfg[initialization.KEY]}")
         OmegaConf.save(self.cfg, self.run_dir / rf.CONFIG, resolve=True)
         if not resumed:
             self.obs = self.train_env.reset(np.arange(self.E))
@@ -330,6 +333,9 @@ class Trainer:
 
     def finish(self) -> list[dict]:
         final_actor = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
+        for e in range(self.E):  # the final networks, from which init_from=<this run> starts another
+            torch.save({"format": rf.NETWORKS_FORMAT, "algo": self.cfg.agent.name, "episode": int(self.episode[e]),
+                        "networks": self.agent.member_networks(e)}, self.member_dir(e) / rf.NETWORKS)
         use_best = bool(self.cfg.env.test_best_policy)
         if use_best:
             for e in range(self.E):

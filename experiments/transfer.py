@@ -1,0 +1,230 @@
+"""Low-order to CFD transfer, zero-shot: archived low-order policies tested on the CFD (docs/results.md).
+
+    python -m experiments.transfer zero-shot CELL [CELL ...] [--solver NAME] [--archive DIR]
+    python -m experiments.transfer report
+
+CELL is an archived study cell ``PRESET/AGENT`` (``baseline/sac``, ``c2_1000/sac``, ...) whose
+trials hold ``policy.pt``. Every trial's tested policy (Task 1: the final one) flies Task 1 once,
+deterministically, on the CFD solver, all the cell's trials as the plates of one batched solver,
+with the cell's own task settings (reward weights, tolerance); the physics is ``conf/env/cfd.yaml``'s
+with the solver settings of ``--solver``:
+
+* ``default``: the solver's defaults (docs/cfd.md);
+* ``gen1``: the first-generation boundary and scheme (``markers: ends``, ``ib_retraction: 2``,
+  Crank-Nicolson, float64), whose forces sit on the paper's fit (the solver the first CFD trials
+  ran on).
+
+Each (cell, solver) writes ``docs/results/transfer/zero_shot/PRESET.AGENT.SOLVER.json`` when it
+finishes (rerunning skips it; ``--force`` recomputes): per trial the low-order verdict and return
+(the archived results.json), the CFD verdict, return, final distance to B and both trajectories;
+provenance (commit, CPU, date, wall time, the solver settings). ``report`` writes
+``docs/results/transfer/zero_shot.md`` from those files alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from aerorl import run_format as rf  # noqa: E402
+from aerorl.errors import ConfigError, FileFormatError  # noqa: E402
+from experiments import stats  # noqa: E402
+from experiments.archive import cell_archive, machine_provenance, unpack  # noqa: E402
+
+OUT = ROOT / "docs" / "results" / "transfer"
+ARCHIVE = ROOT / "docs" / "results" / "study" / "archive"
+SOLVERS = {"default": {}, "gen1": {"markers": "ends", "ib_retraction": 2.0, "diffusion": "crank_nicolson",
+                                   "precision": "float64"}}
+
+
+def _git_commit() -> str:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def result_path(cell: str, solver: str) -> Path:
+    preset, agent = cell.split("/")
+    return OUT / "zero_shot" / f"{preset}.{agent}.{solver}.json"
+
+
+def cfd_config(cell_cfg, solver: str):
+    """The cell's configuration with the CFD physics of conf/env/cfd.yaml (solver settings of
+    ``solver``) in place of its low-order physics; the cell's task (and its test on B) kept."""
+    from omegaconf import OmegaConf
+
+    from aerorl.train import CONF_DIR
+
+    env = OmegaConf.load(Path(CONF_DIR) / "env" / "cfd.yaml")
+    env.task = cell_cfg.env.task
+    env.test_sets = ["fixed"]
+    for k, v in SOLVERS[solver].items():
+        env.cfd.solver[k] = v
+    cfg = OmegaConf.merge(cell_cfg, {})
+    cfg.env = env
+    cfg.device, cfg.members = "cpu", int(cell_cfg.members)
+    return cfg
+
+
+def load_members(cfg, trials: list[Path]):
+    """An agent of len(trials) members, member e holding trial e's tested policy (policy.pt)."""
+    from aerorl.agents import AGENTS
+    from aerorl.envs import make_task
+    from aerorl.tensorfile import load_tensors, require_keys
+    from aerorl.training import agent_kwargs
+
+    cfg.members = len(trials)
+    task = make_task(cfg.env)
+    agent = AGENTS[cfg.agent.name](task.obs_dim, task.act_dim, seed=int(cfg.seed), **agent_kwargs(cfg))
+    for e, d in enumerate(trials):
+        path = d / rf.POLICY
+        policy = load_tensors(path)
+        require_keys(policy, ("actor",), path)
+        try:
+            agent.load_actor_state(e, policy["actor"])
+        except (KeyError, RuntimeError, TypeError) as err:
+            raise FileFormatError(path, f"its actor does not fit the cell's agent: {type(err).__name__}: {err}") from None
+    return task, agent
+
+
+def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dict:
+    """Test every trial of archived cell ``cell`` on CFD Task 1 (see the module's doc)."""
+    from omegaconf import OmegaConf
+
+    from aerorl.envs.task import eval_set
+    from aerorl.training import test_policy
+
+    preset, agent_name = cell.split("/")
+    src = cell_archive(archive, preset, agent_name)
+    if not src.is_file():
+        raise FileNotFoundError(f"no archived cell {cell}: {src} does not exist")
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        unpack(src, d)
+        cell_cfg = OmegaConf.load(d / rf.CONFIG)
+        members = int(cell_cfg.members)
+        trials = [rf.member_dir(d, e, members) for e in range(members)]
+        missing = [t for t in trials if not (t / rf.POLICY).is_file()]
+        if missing:
+            raise FileNotFoundError(f"{src}: {len(missing)} of {members} trials hold no {rf.POLICY} (archived before "
+                                    "policies were; retrain the cell to test it)")
+        lo = [rf.read_results(t / rf.RESULTS) for t in trials]
+        cfg = cfd_config(cell_cfg, solver)
+        task, agent = load_members(cfg, trials)
+        targets = task.check_target(eval_set("fixed", task), "fixed").reshape(-1, 2)
+        lo_paths = _low_order_paths(trials)
+        log(f"{cell}: {members} policies on the CFD ({solver} solver), one batched solver")
+        t0 = time.perf_counter()
+        test = test_policy(agent, task, cfg.env, {"fixed": targets}, np.random.default_rng(0))["fixed"]
+        wall = time.perf_counter() - t0
+    tol = float(task.cfg.won_tolerance * task.rho0(targets[:1])[0])
+    rows = []
+    for e in range(members):
+        path = np.asarray(test["paths"][e])
+        rows.append({"member_seed": lo[e]["member_seed"], "low_order_won": bool(lo[e]["won"]),
+                     "low_order_return": float(lo[e]["test_return"]), "cfd_won": bool(test["won"][e, 0]),
+                     "cfd_return": float(test["return"][e, 0]),
+                     "cfd_distance_to_B": float(np.hypot(*(path[-1, :2] - targets[0]))), "cfd_steps": int(len(path) - 1),
+                     "cfd_path": np.round(path[:, :2], 7).tolist(), "low_order_path": lo_paths[e]})
+    solver_cfg = OmegaConf.to_container(cfg.env.cfd.solver, resolve=True)
+    return {"cell": cell, "solver": solver, "solver_settings": solver_cfg, "tolerance": tol, "target": targets[0].tolist(),
+            "trials": rows, "commit": _git_commit(), "cpu": machine_provenance()["cpu"],
+            "date": time.strftime("%Y-%m-%d"), "wall_s": round(wall, 1)}
+
+
+def _low_order_paths(trials: list[Path]) -> list:
+    """Each trial's archived low-order test trajectory on B (x, y), or None."""
+    out = []
+    for t in trials:
+        f = t / rf.TEST_TRAJECTORY
+        if not f.is_file():
+            out.append(None)
+            continue
+        eps = rf.read_test_trajectories(f).get("fixed")
+        out.append(np.asarray(eps[0]["xy"]).tolist() if eps else None)
+    return out
+
+
+def save(cell: str, solver: str, data: dict) -> Path:
+    f = result_path(cell, solver)
+    f.parent.mkdir(parents=True, exist_ok=True)
+    tmp = f.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, separators=(",", ":")) + "\n")
+    os.replace(tmp, f)
+    return f
+
+
+def report() -> str:
+    files = sorted((OUT / "zero_shot").glob("*.json"))
+    lines = ["# Low-order policies on the CFD, zero-shot (generated by `python -m experiments.transfer report`)", "",
+             "Each trial's tested low-order policy flies CFD Task 1 once, deterministically. Won counts with "
+             "95% Wilson intervals; misses: final distance to B in chords.", "",
+             "| cell | CFD solver | won on the low-order model | won on the CFD | CFD won among low-order winners | "
+             "mean |return change| (low-order winners) | misses' distance to B [c] | commit | CPU | date | wall |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for f in files:
+        r = json.loads(f.read_text())
+        t = r["trials"]
+        n = len(t)
+        lo = sum(x["low_order_won"] for x in t)
+        cf = sum(x["cfd_won"] for x in t)
+        both = [x for x in t if x["low_order_won"]]
+        kept = sum(x["cfd_won"] for x in both)
+        dret = np.mean([abs(x["cfd_return"] - x["low_order_return"]) for x in both]) if both else float("nan")
+        chord = 0.01
+        miss = sorted(x["cfd_distance_to_B"] / chord for x in t if not x["cfd_won"])
+        miss_txt = ", ".join(f"{m:.3f}" for m in miss) if miss else "-"
+        lo_ci, cf_ci = stats.wilson(lo, n), stats.wilson(cf, n)
+        lines.append(f"| {r['cell']} | {r['solver']} | {lo}/{n} [{lo_ci[0]:.2f}, {lo_ci[1]:.2f}] | {cf}/{n} "
+                     f"[{cf_ci[0]:.2f}, {cf_ci[1]:.2f}] | {kept}/{len(both)} | {dret:.3f} | {miss_txt} | {r['commit']} | "
+                     f"{r['cpu']} | {r['date']} | {r['wall_s']:.0f} s |")
+    text = "\n".join(lines) + "\n"
+    (OUT / "zero_shot.md").write_text(text)
+    return text
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.transfer", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="action", required=True)
+    z = sub.add_parser("zero-shot", help="test archived low-order cells on CFD Task 1")
+    z.add_argument("cells", nargs="+", help="archived cells PRESET/AGENT, e.g. baseline/sac")
+    z.add_argument("--solver", choices=sorted(SOLVERS), action="append", help="CFD solver settings (repeatable; default: both)")
+    z.add_argument("--archive", type=Path, default=ARCHIVE)
+    z.add_argument("--force", action="store_true", help="recompute results that exist")
+    sub.add_parser("report", help="write docs/results/transfer/zero_shot.md from the result files")
+    a = ap.parse_args(argv)
+    if a.action == "zero-shot":
+        for cell in a.cells:
+            if cell.count("/") != 1:
+                ap.error(f"cell {cell!r}: PRESET/AGENT, e.g. baseline/sac")
+        try:
+            for solver in a.solver or ["gen1", "default"]:
+                for cell in a.cells:
+                    if result_path(cell, solver).exists() and not a.force:
+                        print(f"{cell} on the {solver} solver: done ({result_path(cell, solver)})")
+                        continue
+                    print(f"written: {save(cell, solver, zero_shot(cell, solver, a.archive))}")
+        except (FileNotFoundError, FileFormatError, ConfigError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+    print(report())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
