@@ -352,3 +352,26 @@ def test_float32_fields_follow_float64_over_an_episode():
     rms = np.sqrt((f64 ** 2).mean(axis=0))
     assert np.all(np.abs(f32 - f64).max(axis=0) < 0.005 * rms)
     assert np.hypot(*(x32 - x64)) < 0.05 * 2e-4
+
+
+def test_explicit_force_system_of_any_step_size_is_the_unit_response_scaled():
+    """Explicit diffusion: M(dt) = dt M1, so a second step size is a scaling of the first one's
+    (no new Poisson solves); it equals M solved afresh for that step size to round-off."""
+    from aerorl.cfd.solver import Operators
+
+    p = CfdParams(precision="float64", **C24)
+    ops = Operators(p)
+    m3 = ops.response_matrix(3).copy()
+
+    def no_solve(*a, **k):
+        raise AssertionError("a Poisson solve for a second explicit step size")
+
+    ops.grid.poisson, solve = no_solve, ops.grid.poisson
+    m7 = ops.response_matrix(7)
+    ops.grid.poisson = solve
+    fresh = Operators(p)
+    m7_solved = fresh.response_matrix(7)  # the first step size of this set: solved
+    np.testing.assert_allclose(m7, m7_solved, rtol=1e-12, atol=1e-12 * np.abs(m7_solved).max())
+    np.testing.assert_allclose(m7, m3 * 3 / 7, rtol=1e-12, atol=1e-15)
+    cn = Operators(CfdParams(precision="float64", diffusion="crank_nicolson", **C24))
+    assert not np.allclose(cn.response_matrix(7), cn.response_matrix(3) * 3 / 7, rtol=1e-6)  # CN: its own per step size

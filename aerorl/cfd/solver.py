@@ -268,8 +268,15 @@ class Operators:
 
     def _unit_responses(self, n: int) -> None:
         """M (marker velocity per unit multiplier, float64) and, with explicit diffusion, the
-        streamfunction basis Psi (all levels, per unit multiplier and unit dt, field precision)."""
+        streamfunction basis Psi (all levels, per unit multiplier and unit dt, field precision).
+
+        With explicit diffusion the forcing's vorticity is dt times a fixed linear map of f, so
+        M(dt) = dt M1: computed once (2 nb multi-level Poisson solves), every other step size is
+        a scaling of it. Crank-Nicolson's M holds (1 - dt nu L / 2)^-1 and is solved per step size."""
         ops = self._ops(n)
+        if self.p.diffusion == "explicit" and "M_unit_dt" in self.__dict__:
+            ops["M"] = self.M_unit_dt * self.dt(n)
+            return
         g, n2 = self.grid, 2 * self.body.nb
         cols, psis = [], []
         for start in range(0, n2, 32):  # unit multipliers, 32 at a time
@@ -284,6 +291,8 @@ class Operators:
         ops["M"] = np.ascontiguousarray(np.concatenate(cols).T)
         if psis:
             self.psi_basis = np.concatenate(psis).astype(self.dtype)
+        if self.p.diffusion == "explicit":
+            self.M_unit_dt = ops["M"] / self.dt(n)
 
     def response_matrix(self, n: int) -> np.ndarray:
         """M: velocity at the markers per unit multiplier (through all levels), float64."""
