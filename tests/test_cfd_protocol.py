@@ -873,3 +873,26 @@ def test_a_reset_whose_client_has_gone_stops(server):
         time.sleep(0.2)
     with raw_connect(server) as s:
         hello(s)
+
+
+def test_peer_check_during_a_long_reset_never_waits_and_sees_a_live_peer():
+    """While a reset computes an initial flow, the server checks between progress steps whether the
+    client is still there. The socket keeps the timeout of its last read (the frame deadline): the
+    check must neither wait for it nor take its expiry for a closed peer."""
+    import socket
+    import time
+
+    from aerorl.cfd.server import _peer_gone
+
+    a, b = socket.socketpair()
+    try:
+        a.settimeout(0.5)  # as left by the last frame read
+        t0 = time.monotonic()
+        assert not _peer_gone(a)
+        assert time.monotonic() - t0 < 0.1
+        b.sendall(b"x")  # a pending request is not a closed peer, and stays unread
+        assert not _peer_gone(a) and a.recv(1) == b"x"
+        b.close()
+        assert _peer_gone(a)
+    finally:
+        a.close()

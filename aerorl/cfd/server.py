@@ -27,6 +27,7 @@ import ipaddress
 import logging
 import math
 import os
+import select
 import socket
 import sys
 import threading
@@ -396,12 +397,17 @@ class Session:
 
 # ------------------------------------------------------------------------------ connections
 def _peer_gone(conn: socket.socket) -> bool:
-    """True if the peer has closed (a readable socket with nothing to read); pending requests are kept."""
+    """True if the peer has closed (a readable socket with nothing to read); pending requests are
+    kept. Never waits: the socket keeps the timeout of its last read (up to the frame deadline),
+    which a plain peek would wait for and then take for a closed peer."""
     try:
+        readable, _, _ = select.select([conn], [], [], 0)
+        if not readable:
+            return False  # nothing to read: still connected
         return conn.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
-    except (BlockingIOError, InterruptedError):
-        return False  # nothing to read: still connected
-    except OSError:
+    except (BlockingIOError, InterruptedError, socket.timeout):
+        return False
+    except (OSError, ValueError):  # reset by the peer, or closed here
         return True
 
 
