@@ -1,7 +1,13 @@
 """Low-order to CFD transfer, zero-shot: archived low-order policies tested on the CFD (docs/results.md).
 
+    python -m experiments.transfer archive-source RUN_DIR PRESET/AGENT [--commit C]
     python -m experiments.transfer zero-shot CELL [CELL ...] [--solver NAME] [--archive DIR]
     python -m experiments.transfer report
+
+``archive-source`` packs a finished low-order ensemble run (e.g. ``python -m aerorl.train -m
++experiment=baseline agent=ddpg,td3,sac members=20 seed=0 ...``) into
+``docs/results/transfer/source/PRESET/AGENT.tar.xz`` with its provenance, as the study archives
+its cells (experiments/archive.py), policies and final networks included.
 
 CELL is an archived study cell ``PRESET/AGENT`` (``baseline/sac``, ``c2_1000/sac``, ...) whose
 trials hold ``policy.pt``. Every trial's tested policy (Task 1: the final one) flies Task 1 once,
@@ -43,7 +49,9 @@ from experiments import stats  # noqa: E402
 from experiments.archive import cell_archive, machine_provenance, unpack  # noqa: E402
 
 OUT = ROOT / "docs" / "results" / "transfer"
-ARCHIVE = ROOT / "docs" / "results" / "study" / "archive"
+# the low-order cells retrained with their policies and networks (the study's archive of Tables
+# 2-4 predates policy.pt): the transfer study's sources, archived like the study's cells
+ARCHIVE = OUT / "source"
 SOLVERS = {"default": {}, "gen1": {"markers": "ends", "ib_retraction": 2.0, "diffusion": "crank_nicolson",
                                    "precision": "float64"}}
 
@@ -56,6 +64,32 @@ def _git_commit() -> str:
                               text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def archive_source(run_dir: Path, cell: str, commit: str | None = None, archive: Path = ARCHIVE) -> Path:
+    """Pack the finished ensemble run ``run_dir`` as the transfer source ``cell`` (PRESET/AGENT)."""
+    from omegaconf import OmegaConf
+
+    from experiments.archive import pack, write_provenance
+
+    preset, agent = cell.split("/")
+    cfg = OmegaConf.load(run_dir / rf.CONFIG)
+    members = int(cfg.members)
+    results = [rf.member_dir(run_dir, e, members) / rf.RESULTS for e in range(members)]
+    missing = [str(p) for p in results if not p.is_file()]
+    if missing or str(cfg.agent.name) != agent:
+        raise FileNotFoundError(f"{run_dir} is not a finished {agent} run ({len(missing)} results.json missing)")
+    no_networks = [e for e in range(members) if not (rf.member_dir(run_dir, e, members) / rf.NETWORKS).is_file()]
+    if no_networks:
+        raise FileNotFoundError(f"{run_dir}: members {no_networks} hold no {rf.NETWORKS}")
+    dest = cell_archive(archive, preset, agent)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    pack(run_dir, results, dest)
+    machine = machine_provenance()
+    if commit:
+        machine["commit"] = commit
+    write_provenance(archive, preset, agent, results, machine)
+    return dest
 
 
 def result_path(cell: str, solver: str) -> Path:
@@ -201,6 +235,10 @@ def report() -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.transfer", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="action", required=True)
+    s = sub.add_parser("archive-source", help="archive a finished low-order ensemble run as a transfer source")
+    s.add_argument("run_dir", type=Path)
+    s.add_argument("cell", help="PRESET/AGENT, e.g. baseline/ddpg")
+    s.add_argument("--commit", default=None, help="the commit the run trained with (default: the checkout's)")
     z = sub.add_parser("zero-shot", help="test archived low-order cells on CFD Task 1")
     z.add_argument("cells", nargs="+", help="archived cells PRESET/AGENT, e.g. baseline/sac")
     z.add_argument("--solver", choices=sorted(SOLVERS), action="append", help="CFD solver settings (repeatable; default: both)")
@@ -208,6 +246,13 @@ def main(argv=None) -> int:
     z.add_argument("--force", action="store_true", help="recompute results that exist")
     sub.add_parser("report", help="write docs/results/transfer/zero_shot.md from the result files")
     a = ap.parse_args(argv)
+    if a.action == "archive-source":
+        try:
+            print(f"written: {archive_source(a.run_dir, a.cell, a.commit)}")
+        except FileNotFoundError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        return 0
     if a.action == "zero-shot":
         for cell in a.cells:
             if cell.count("/") != 1:

@@ -116,3 +116,24 @@ def test_zero_shot_configuration_keeps_the_cells_task_and_sets_the_solver(compos
             assert cfg.env.cfd.solver[k] == v
     assert cfd_config(cell, "default").env.cfd.solver.ib_retraction == 0.0
     assert cell.env.physics_model == "low_order"  # the cell's configuration is not changed
+
+
+def test_a_finished_run_is_archived_as_a_transfer_source_with_its_networks(tmp_path, compose_cfg):
+    import json
+    import tarfile
+
+    from experiments.transfer import archive_source
+
+    src = run(tmp_path, compose_cfg, "src", "agent=ddpg", "members=2", "seed=0")
+    dest = archive_source(src, "baseline/ddpg", commit="abc1234", archive=tmp_path / "archive")
+    with tarfile.open(dest) as tar:
+        names = set(tar.getnames())
+    for e in range(2):
+        assert {f"member_{e:02d}/{rf.POLICY}", f"member_{e:02d}/{rf.NETWORKS}", f"member_{e:02d}/{rf.RESULTS}"} <= names
+    prov = json.loads((tmp_path / "archive" / "baseline" / "ddpg.provenance.json").read_text())
+    assert prov["commit"] == "abc1234" and prov["cpu"]
+    with pytest.raises(FileNotFoundError, match="not a finished td3 run"):
+        archive_source(src, "baseline/td3", archive=tmp_path / "archive")
+    (rf.member_dir(src, 1, 2) / rf.NETWORKS).unlink()
+    with pytest.raises(FileNotFoundError, match=r"members \[1\] hold no networks.pt"):
+        archive_source(src, "baseline/ddpg", archive=tmp_path / "archive")
