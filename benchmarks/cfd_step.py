@@ -41,6 +41,7 @@ from experiments.archive import machine_provenance  # noqa: E402
 from experiments.cfd_validation import archived_episodes  # noqa: E402
 
 GRID_KEYS = ("cells_per_chord", "nx", "ny", "levels")
+BENCH_LEVELS = 4  # the benchmark's grid: c/50, 200 x 128 x 4 levels (the first generation's default); --solver levels=6: today's
 
 
 def parse_kv(items):
@@ -125,7 +126,7 @@ def main():
     ap.add_argument("--solver", nargs="*", help="CfdParams overrides of the current solver, key=value")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
-    kw = parse_kv(a.solver)
+    kw = {"levels": BENCH_LEVELS, **parse_kv(a.solver)}
     new_p = CfdParams(**kw)
     old = baseline_solver_module(a.baseline_commit)
     old_p = old.CfdParams(**{k: getattr(new_p, k) for k in GRID_KEYS})

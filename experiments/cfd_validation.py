@@ -63,15 +63,25 @@ T_FORCES, T_START = 35.0, 15.0  # run length and start of the averaging window, 
 TARGET = (-0.02, 0.002)
 
 
-def finest(cpc: int, width: float = 4.0, height: float = 2.56) -> dict:
-    """Grid keys of a finest level of about width x height chords at h = c/cpc."""
-    return {"cells_per_chord": cpc, "nx": int(round(width * cpc / 4)) * 4, "ny": int(round(height * cpc / 4)) * 4}
+def finest(cpc: int, width: float = 4.0, height: float = 2.56, levels: int = 4) -> dict:
+    """Grid keys of a finest level of about width x height chords at h = c/cpc, ``levels`` levels."""
+    return {"cells_per_chord": cpc, "nx": int(round(width * cpc / 4)) * 4, "ny": int(round(height * cpc / 4)) * 4,
+            "levels": levels}
 
 
-GRIDS = {"c32": finest(32), "c50": {}, "c80": finest(80)}
-VARIANTS = {
+# The first series, on the 4-level box (the default until the box study below showed it too small;
+# the variants are this c/50 grid with one setting changed).
+GRIDS = {"c32": finest(32), "c50": finest(50), "c80": finest(80)}
+# The same grids, and c/128, on the 6-level box (32x the finest level: ~128c x 82c). c/128 with
+# Crank-Nicolson diffusion: explicit diffusion would need 18 time steps per control step there
+# (nu dt / h^2 <= 1/16) against ~10 for the Courant limit, and the diffusion scheme moves every mean
+# by less than 0.01% at c/50 (case c50_cn).
+GRIDS_L6 = {"c32_L6": finest(32, levels=6), "c50_L6": finest(50, levels=6), "c80_L6": finest(80, levels=6),
+            "c128_L6": {**finest(128, levels=6), "diffusion": "crank_nicolson"}}
+VARIANTS = {name: {**GRIDS["c50"], **kw} for name, kw in {
     "c50_L5": {"levels": 5},                               # the box doubled
     "c50_L6": {"levels": 6},                               # and doubled again
+    "c50_L7": {"levels": 7},                               # and again
     "c50_dt2": {"substeps": 6},                            # half the time step
     "c50_f64": {"precision": "float64"},
     "c50_cn": {"diffusion": "crank_nicolson"},
@@ -79,7 +89,7 @@ VARIANTS = {
     "c50_ends_r2": {"markers": "ends", "ib_retraction": 2.0},  # the first-generation boundary
     "gen1": {"markers": "ends", "ib_retraction": 2.0, "diffusion": "crank_nicolson", "precision": "float64"},
     "c50_aligned": {"aligned": True},                      # the grid aligned with the free stream
-}
+}.items()}
 IMPULSIVE_GRIDS = [16, 24, 32, 48, 50, 64, 80, 96, 128]
 
 
@@ -144,7 +154,25 @@ def save(study: str, case: str, data: dict) -> None:
 
 def load(study: str, case: str):
     f = path(study, case)
-    return json.loads(f.read_text()) if f.exists() else None
+    if f.exists():
+        return json.loads(f.read_text())
+    return load_parts(case) if study == "forces" else None
+
+
+def part_name(case: str, alphas: list[int]) -> str:
+    return case if list(alphas) == ALPHAS else f"{case}.a" + "-".join(str(a) for a in alphas)
+
+
+def load_parts(case: str):
+    """A forces case computed in parts (``run --alphas``): joined once its parts cover every angle."""
+    parts = [json.loads(f.read_text()) for f in sorted((OUT / "forces").glob(f"{case}.a*.json"))]
+    per_alpha = {a: p["per_alpha"][a] for p in parts for a in p["per_alpha"]}
+    if sorted(int(a) for a in per_alpha) != ALPHAS:
+        return None
+    steps = sum(p["wall_s"] / p["ms_per_plate_control_step"] for p in parts)  # plate control steps / 1000
+    return {**parts[0], "alphas": ALPHAS, "per_alpha": {str(a): per_alpha[str(a)] for a in ALPHAS},
+            "parts": [p["alphas"] for p in parts], "wall_s": sum(p["wall_s"] for p in parts),
+            "ms_per_plate_control_step": sum(p["wall_s"] for p in parts) / steps}
 
 
 # ------------------------------------------------------------------------------ statistics
@@ -200,20 +228,21 @@ def celik(h: list[float], phi: list[float]) -> dict:
 
 
 # ------------------------------------------------------------------------------ cases
-def forces_case(params: dict) -> dict:
+def forces_case(params: dict, alphas: list[int] = ALPHAS) -> dict:
     """All angles in one batched solver (grid fixed to the plate, as in flight), or with
-    ``aligned`` one solver per angle whose grid is aligned with the free stream."""
+    ``aligned`` one solver per angle whose grid is aligned with the free stream. ``alphas``: a
+    part of the angles (a case split over processes; ``load_forces`` joins the parts)."""
     params = dict(params)
     aligned = params.pop("aligned", False)
     p = CfdParams(**params)
     n = int(round(T_FORCES * p.chord / p.speed0 / p.control_dt))
     t = np.empty(n)
-    cl, cd = np.empty((n, len(ALPHAS))), np.empty((n, len(ALPHAS)))
-    subs = np.zeros(len(ALPHAS))
-    groups = [[j] for j in range(len(ALPHAS))] if aligned else [list(range(len(ALPHAS)))]
+    cl, cd = np.empty((n, len(alphas))), np.empty((n, len(alphas)))
+    subs = np.zeros(len(alphas))
+    groups = [[j] for j in range(len(alphas))] if aligned else [list(range(len(alphas)))]
     t0 = time.perf_counter()
     for cols in groups:
-        angles = np.array([ALPHAS[j] for j in cols], dtype=float)
+        angles = np.array([alphas[j] for j in cols], dtype=float)
         q = CfdParams(**{**params, "plate_angle_deg": -float(angles[0])}) if aligned else p
         s = PlateSolver(q, plates=len(cols))
         s.set_body([0, 0], [-p.speed0, 0], -np.radians(angles))
@@ -225,12 +254,12 @@ def forces_case(params: dict) -> dict:
             if (i + 1) % 250 == 0:
                 log(f"  forces {angles}: step {i + 1}/{n}, cL {np.round(cl[i, cols], 3)}")
     wall = time.perf_counter() - t0
-    out = {"params": p.__dict__, "aligned": aligned, "alphas": ALPHAS, "per_alpha": {}, **provenance(wall)}
-    for j, a in enumerate(ALPHAS):
+    out = {"params": p.__dict__, "aligned": aligned, "alphas": list(alphas), "per_alpha": {}, **provenance(wall)}
+    for j, a in enumerate(alphas):
         out["per_alpha"][str(a)] = {"cL": period_mean(t, cl[:, j], cl[:, j], T_START), "cD": period_mean(t, cd[:, j], cl[:, j], T_START),
                                     "cL_rms": float(cl[t >= T_START, j].std()), "mean_substeps": float(subs[j] / n),
                                     "t": t[4::5].tolist(), "cl": cl[4::5, j].tolist(), "cd": cd[4::5, j].tolist()}
-    out["ms_per_plate_control_step"] = 1e3 * wall / (n * len(ALPHAS))
+    out["ms_per_plate_control_step"] = 1e3 * wall / (n * len(alphas))
     return out
 
 
@@ -345,8 +374,10 @@ def impulsive_case(markers="midpoint", retraction=0.0) -> dict:
 
 def cases() -> list[tuple[str, str, callable]]:
     out = []
-    for name, kw in {**GRIDS, **VARIANTS}.items():
-        out.append(("forces", name, lambda kw=kw: forces_case(kw)))
+    for name, kw in {**GRIDS, **VARIANTS, **GRIDS_L6}.items():
+        if any(c[1] == name for c in out):
+            continue
+        out.append(("forces", name, lambda alphas, kw=kw: forces_case(kw, alphas)))
         if "aligned" not in kw:  # flight is always in the plate-fixed grid
             out.append(("flight", name, lambda kw=kw: flight_case(kw)))
     out.append(("impulsive", "midpoint", lambda: impulsive_case()))
@@ -355,16 +386,17 @@ def cases() -> list[tuple[str, str, callable]]:
     return out
 
 
-def run(only: set, names: set, force: bool) -> None:
+def run(only: set, names: set, force: bool, alphas: list[int] = ALPHAS) -> None:
     todo = [c for c in cases() if (not only or c[0] in only) and (not names or c[1] in names)]
     # the targets first: every study on the three grids, then the variants
     todo.sort(key=lambda c: (c[1] not in GRIDS and c[0] != "impulsive", c[0] != "impulsive"))
     for study, name, fn in todo:
-        if path(study, name).exists() and not force:
+        part = part_name(name, alphas) if study == "forces" else name
+        if (path(study, part).exists() or load(study, name)) and not force:
             continue
-        log(f"{study}/{name}")
-        save(study, name, fn())
-        log(f"{study}/{name} written")
+        log(f"{study}/{part}")
+        save(study, part, fn(alphas) if study == "forces" else fn())
+        log(f"{study}/{part} written")
 
 
 # ------------------------------------------------------------------------------ report
@@ -373,8 +405,9 @@ def forces_table() -> list[str]:
     if not all(res[g] for g in GRIDS):
         return ["(forces: the three grids are not all computed yet)", ""]
     hs = [1 / res[g]["params"]["cells_per_chord"] for g in GRIDS]
-    out = ["| alpha | quantity | c/32 | c/50 (default) | c/80 | order p | h->0 | GCI(c/80) | default vs h->0 | "
-           "batch-means SE (default) | periods | paper's fit |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["Forces on the 4-level box (the first series; the variants below are its c/50 grid with one setting changed):", "",
+           "| alpha | quantity | c/32 | c/50 | c/80 | order p | h->0 | GCI(c/80) | c/50 vs h->0 | "
+           "batch-means SE (c/50) | periods | paper's fit |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for a in ALPHAS:
         for qn, fi in (("cL", 0), ("cD", 1)):
             vals = [res[g]["per_alpha"][str(a)][qn]["mean"] for g in GRIDS]
@@ -390,7 +423,7 @@ def forces_table() -> list[str]:
     out.append("")
     variants = [n for n in VARIANTS if res[n]]
     if variants:
-        out += ["| alpha | quantity | default | " + " | ".join(variants) + " |", "|---|---|---|" + "---|" * len(variants)]
+        out += ["| alpha | quantity | c/50, 4 levels | " + " | ".join(variants) + " |", "|---|---|---|" + "---|" * len(variants)]
         for a in ALPHAS:
             for qn in ("cL", "cD"):
                 if qn == "cL" and a == 0:
@@ -399,7 +432,59 @@ def forces_table() -> list[str]:
                 cells = [f"{100 * (res[n]['per_alpha'][str(a)][qn]['mean'] / base - 1):+.2f}%" for n in variants]
                 out.append(f"| {a} | {qn} | {base:.4f} | " + " | ".join(cells) + " |")
         out.append("")
-    return out
+    return out + series_l6_table() + box_table()
+
+
+def series_l6_table() -> list[str]:
+    """The grid series on the 6-level box: h -> 0 from c/50, c/80, c/128 (and from c/32, c/50,
+    c/80 as a check), each grid's distance from it."""
+    res = {n: load("forces", n) for n in GRIDS_L6}
+    done = [n for n in GRIDS_L6 if res[n]]
+    if len(done) < 3:
+        return [f"(forces on the 6-level box: {', '.join(done) or 'none'} computed so far)", ""]
+    cpc = {n: res[n]["params"]["cells_per_chord"] for n in done}
+    fine = done[-3:]
+    head = " | ".join(f"c/{cpc[n]}" for n in done)
+    out = [f"Forces on the 6-level box; h -> 0 from {', '.join(f'c/{cpc[n]}' for n in fine)}:", "",
+           f"| alpha | quantity | {head} | order p | h->0 | GCI(c/{cpc[fine[-1]]}) | "
+           + " | ".join(f"c/{cpc[n]} vs h->0" for n in done) + (" | h->0 from the three coarser" if len(done) == 4 else "")
+           + " | SE (c/50) |", "|---|---|" + "---|" * (2 * len(done) + 4 + (len(done) == 4))]
+    for a in ALPHAS:
+        for qn in ("cL", "cD"):
+            if qn == "cL" and a == 0:
+                continue
+            vals = [res[n]["per_alpha"][str(a)][qn]["mean"] for n in done]
+            c = celik([1 / cpc[n] for n in fine], vals[-3:])
+            ext = c["extrapolated"]
+            order = f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)") if c["order"] is not None else "-"
+            coarse = f" | {celik([1 / cpc[n] for n in done[:3]], vals[:3])['extrapolated']:.4f}" if len(done) == 4 else ""
+            se = res["c50_L6"]["per_alpha"][str(a)][qn]["se"] if res["c50_L6"] else float("nan")
+            out.append(f"| {a} | {qn} | " + " | ".join(f"{v:.4f}" for v in vals) + f" | {order} | {ext:.4f} | {100 * c['gci']:.1f}% | "
+                       + " | ".join(f"{100 * (v / ext - 1):+.1f}%" for v in vals) + f"{coarse} | {se:.4f} |")
+    return out + [""]
+
+
+def box_table() -> list[str]:
+    """Each doubling of the box at c/50 (4 -> 5 -> 6 -> 7 levels): change of every mean."""
+    names = ["c50", "c50_L5", "c50_L6", "c50_L7"]
+    res = {n: load("forces", n) for n in names}
+    names = [n for n in names if res[n]]
+    if len(names) < 2:
+        return []
+    lv = {n: res[n]["params"]["levels"] for n in names}
+    out = ["Box doubled at c/50 (change of each mean; its batch-means SE at the larger box in brackets):", "",
+           "| alpha | quantity | " + " | ".join(f"{lv[a]} -> {lv[b]} levels" for a, b in zip(names, names[1:])) + " |",
+           "|---|---|" + "---|" * (len(names) - 1)]
+    for a in ALPHAS:
+        for qn in ("cL", "cD"):
+            if qn == "cL" and a == 0:
+                continue
+            cells = []
+            for x, y in zip(names, names[1:]):
+                vx, vy = res[x]["per_alpha"][str(a)][qn], res[y]["per_alpha"][str(a)][qn]
+                cells.append(f"{100 * (vy['mean'] / vx['mean'] - 1):+.2f}% ({100 * vy['se'] / vy['mean']:.2f}%)")
+            out.append(f"| {a} | {qn} | " + " | ".join(cells) + " |")
+    return out + [""]
 
 
 def impulsive_table() -> list[str]:
@@ -425,7 +510,7 @@ def impulsive_table() -> list[str]:
 
 def flight_table() -> list[str]:
     out = []
-    names = [n for n in [*GRIDS, *VARIANTS] if load("flight", n)]
+    names = [n for n in dict.fromkeys([*GRIDS, *VARIANTS, *GRIDS_L6]) if load("flight", n)]
     if not names:
         return out
     res = {n: load("flight", n) for n in names}
@@ -541,9 +626,13 @@ def main():
     ap.add_argument("--only", default="", help="comma-separated studies: forces, flight, impulsive")
     ap.add_argument("--cases", default="", help="comma-separated case names (c32, c50, c80, c50_L5, ...)")
     ap.add_argument("--force", action="store_true", help="recompute cases whose file exists")
+    ap.add_argument("--alphas", default="", help="forces: only these angles (a part of each case, joined by report)")
     a = ap.parse_args()
     if a.action == "run":
-        run({x for x in a.only.split(",") if x}, {x for x in a.cases.split(",") if x}, a.force)
+        alphas = sorted(int(x) for x in a.alphas.split(",") if x) or ALPHAS
+        if not set(alphas) <= set(ALPHAS):
+            ap.error(f"--alphas: each angle one of {ALPHAS}, got {a.alphas}")
+        run({x for x in a.only.split(",") if x}, {x for x in a.cases.split(",") if x}, a.force, alphas)
     print(report())
 
 

@@ -13,8 +13,8 @@ from aerorl.errors import ConfigError
 from aerorl.quasi_steady import PlateParams, QuasiSteadyPhysics
 
 # coarse grids for CI: c/32 and c/24, finest level about 4c x 2.6c, 4 levels
-C32 = {"cells_per_chord": 32, "nx": 128, "ny": 84}
-C24 = {"cells_per_chord": 24, "nx": 96, "ny": 64, "substeps": 2}
+C32 = {"cells_per_chord": 32, "nx": 128, "ny": 84, "levels": 4}
+C24 = {"cells_per_chord": 24, "nx": 96, "ny": 64, "substeps": 2, "levels": 4}
 
 
 def fit(alpha_deg):
@@ -59,7 +59,7 @@ def impulsive_response(cpc: int, **kw) -> tuple[float, float]:
     the force of a normal acceleration over (pi/4) rho c^2 a, and the moment of an angular
     acceleration over (pi/128) rho c^4 dOmega/dt. With explicit diffusion the first step's
     vorticity comes from the no-slip solve alone, so both are the inviscid impulsive response."""
-    p = CfdParams(cells_per_chord=cpc, nx=4 * cpc, ny=int(round(2.6 * cpc / 4)) * 4, precision="float64", **kw)
+    p = CfdParams(cells_per_chord=cpc, nx=4 * cpc, ny=int(round(2.6 * cpc / 4)) * 4, precision="float64", levels=4, **kw)
     s = PlateSolver(p, plates=2)
     s.set_body([0, 0], [0, 0], 0.0)
     acc, ang = 1e4, 1e6
@@ -106,7 +106,7 @@ def test_no_slip_is_enforced_in_the_moving_rotating_frame():
 
 def zero_incidence_drag(cpc: int) -> tuple[float, float]:
     """(mean cD over 2..4 c/U0, largest |cL|) of a plate started impulsively at U0 along its chord."""
-    p = CfdParams(cells_per_chord=cpc, nx=4 * cpc, ny=int(round(2.6 * cpc / 4)) * 4, precision="float64")
+    p = CfdParams(cells_per_chord=cpc, nx=4 * cpc, ny=int(round(2.6 * cpc / 4)) * 4, precision="float64", levels=4)
     s = PlateSolver(p)
     s.set_body([0, 0], [-10.0, 0.0], 0.0)
     n = int(4 * p.chord / p.speed0 / p.dt)
@@ -272,7 +272,7 @@ def test_time_step_adapts_to_the_courant_number():
 
 
 # ------------------------------------------------------------------------------ many plates
-C16 = {"cells_per_chord": 16, "nx": 64, "ny": 44, "precision": "float64", "substeps": 1, "max_cfl": 0.36}
+C16 = {"cells_per_chord": 16, "nx": 64, "ny": 44, "precision": "float64", "substeps": 1, "max_cfl": 0.36, "levels": 4}
 
 
 def test_a_batch_advances_each_plate_exactly_as_alone(tmp_path):

@@ -82,7 +82,8 @@ class CfdParams:
         [m/s^2, towards -y].
         control_dt [s]: one control step; substeps: the fewest time steps per control step.
         cells_per_chord: c / h on the finest level. nx, ny: cells per level.
-        levels: nested grids (each doubles the spacing). center_x, center_y: centre of the grids
+        levels: nested grids (each doubles the spacing; 6 by default: doubling the box from there moves
+            every validated mean by less than 0.4%, docs/cfd.md). center_x, center_y: centre of the grids
         relative to mid-chord, in chords (x points downstream at beta = 0).
         plate_angle_deg: angle of the plate in the grid frame (0 for flight; -alpha aligns the
         grid with the free stream for fixed-plate studies).
@@ -111,7 +112,7 @@ class CfdParams:
     cells_per_chord: int = 50
     nx: int = 200
     ny: int = 128
-    levels: int = 4
+    levels: int = 6
     center_x: float = 0.75
     center_y: float = 0.0
     plate_angle_deg: float = 0.0

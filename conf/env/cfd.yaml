@@ -30,7 +30,7 @@ cfd:
     cells_per_chord: 50  # finest grid spacing h = c/50 (default grid; docs/cfd.md)
     nx: 200              # cells per grid level (finest level 4c x 2.56c)
     ny: 128
-    levels: 4            # nested grids, each doubling the spacing (coarsest 32c x 20c)
+    levels: 6            # nested grids, each doubling the spacing (coarsest 128c x 82c; docs/cfd.md: box)
     center_x: 0.75       # grid centre behind mid-chord [chords]
     center_y: 0.0
     markers: midpoint    # one immersed-boundary marker at the centre of each of c/h segments (or: ends)
