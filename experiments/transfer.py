@@ -245,7 +245,7 @@ def report() -> str:
              "Each trial's tested low-order policy flies CFD Task 1 once, deterministically. Won counts with "
              "95% Wilson intervals; misses: final distance to B in chords.", "",
              "| cell | CFD solver | won on the low-order model | won on the CFD | CFD won among low-order winners | "
-             "mean |return change| (low-order winners) | misses' distance to B [c] | largest low-order/CFD path gap, "
+             "mean absolute return change (low-order winners) | misses' distance to B [c] | largest low-order/CFD path gap, "
              "median [c] | commit | CPU | date | wall |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for f in files:
