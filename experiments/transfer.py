@@ -16,9 +16,10 @@ with the cell's own task settings (reward weights, tolerance); the physics is ``
 with the solver settings of ``--solver``:
 
 * ``default``: the solver's defaults (docs/cfd.md);
-* ``gen1``: the first-generation boundary and scheme (``markers: ends``, ``ib_retraction: 2``,
-  Crank-Nicolson, float64), whose forces sit on the paper's fit (the solver the first CFD trials
-  ran on).
+* ``gen1``: the first-generation solver's settings (``markers: ends``, ``ib_retraction: 2``,
+  Crank-Nicolson, float64, 4 levels), whose forces sit on the paper's fit (the solver the first
+  CFD trials ran on);
+* ``gen1_box6``: the same boundary and scheme on the default 6-level box.
 
 Each (cell, solver) writes ``docs/results/transfer/zero_shot/PRESET.AGENT.SOLVER.json`` when it
 finishes (rerunning skips it; ``--force`` recomputes): per trial the low-order verdict and return
@@ -52,8 +53,8 @@ OUT = ROOT / "docs" / "results" / "transfer"
 # the low-order cells retrained with their policies and networks (the study's archive of Tables
 # 2-4 predates policy.pt): the transfer study's sources, archived like the study's cells
 ARCHIVE = OUT / "source"
-SOLVERS = {"default": {}, "gen1": {"markers": "ends", "ib_retraction": 2.0, "diffusion": "crank_nicolson",
-                                   "precision": "float64"}}
+GEN1 = {"markers": "ends", "ib_retraction": 2.0, "diffusion": "crank_nicolson", "precision": "float64"}
+SOLVERS = {"default": {}, "gen1": {**GEN1, "levels": 4}, "gen1_box6": GEN1}
 
 
 def _git_commit() -> str:
@@ -302,7 +303,7 @@ def main(argv=None) -> int:
             if cell.count("/") != 1:
                 ap.error(f"cell {cell!r}: PRESET/AGENT, e.g. baseline/sac")
         try:
-            for solver in a.solver or ["gen1", "default"]:
+            for solver in a.solver or ["gen1", "default", "gen1_box6"]:
                 for cell in a.cells:
                     if result_path(cell, solver).exists() and not a.force:
                         print(f"{cell} on the {solver} solver: done ({result_path(cell, solver)})")
