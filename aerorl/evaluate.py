@@ -39,7 +39,13 @@ def load_run(run_dir: Path):
     cfg.device = "cpu"
     task = make_task(cfg.env)
     agent = AGENTS[cfg.agent.name](task.obs_dim, task.act_dim, seed=int(cfg.seed), **agent_kwargs(cfg))
-    path = run_dir / rf.POLICY
+    policy = load_policy(run_dir / rf.POLICY, agent, 0)
+    return cfg, task, agent, policy
+
+
+def load_policy(path: Path, agent, member: int) -> dict:
+    """Read the policy file ``path`` into member ``member`` of ``agent``; the file's contents.
+    FileFormatError naming the file if its actor does not fit the agent or is not finite."""
     policy = load_tensors(path)
     require_keys(policy, ("actor",), path)
     actor = policy["actor"]
@@ -50,8 +56,8 @@ def load_run(run_dir: Path):
         raise FileFormatError(path, f"its actor does not match the run's configuration: {got} instead of {want}")
     if not all(bool(torch.isfinite(v).all()) for v in actor.values()):
         raise FileFormatError(path, "its actor holds NaN or infinite values")
-    agent.load_actor_state(0, actor)
-    return cfg, task, agent, policy
+    agent.load_actor_state(member, actor)
+    return policy
 
 
 def member_dirs(run_dir: Path) -> list[Path]:

@@ -72,10 +72,9 @@ def finest(cpc: int, width: float = 4.0, height: float = 2.56, levels: int = 4) 
 # The first series, on the 4-level box (the default until the box study below showed it too small;
 # the variants are this c/50 grid with one setting changed).
 GRIDS = {"c32": finest(32), "c50": finest(50), "c80": finest(80)}
-# The same grids, and c/128, on the 6-level box (32x the finest level: ~128c x 82c). c/128 with
-# Crank-Nicolson diffusion: explicit diffusion would need 18 time steps per control step there
-# (nu dt / h^2 <= 1/16) against ~10 for the Courant limit, and the diffusion scheme moves every mean
-# by less than 0.01% at c/50 (case c50_cn).
+# The same grids, and c/128, on the 6-level box (32x the finest level: ~128c x 82c; the default box).
+# c/128 is defined but not computed: 5-7 core-hours here (docs/cfd.md, study 1); with
+# Crank-Nicolson diffusion, which moves every mean by less than 0.01% at c/50 (case c50_cn).
 GRIDS_L6 = {"c32_L6": finest(32, levels=6), "c50_L6": finest(50, levels=6), "c80_L6": finest(80, levels=6),
             "c128_L6": {**finest(128, levels=6), "diffusion": "crank_nicolson"}}
 VARIANTS = {name: {**GRIDS["c50"], **kw} for name, kw in {
@@ -91,6 +90,10 @@ VARIANTS = {name: {**GRIDS["c50"], **kw} for name, kw in {
     "c50_aligned": {"aligned": True},                      # the grid aligned with the free stream
 }.items()}
 IMPULSIVE_GRIDS = [16, 24, 32, 48, 50, 64, 80, 96, 128]
+
+
+# the tabulated means: (alpha, coefficient, index in fit()), every one but the lift at 0 deg
+QUANTITIES = [(a, qn, i) for a in ALPHAS for i, qn in enumerate(("cL", "cD")) if not (qn == "cL" and a == 0)]
 
 
 def fit(alpha_deg):
@@ -231,7 +234,7 @@ def celik(h: list[float], phi: list[float]) -> dict:
 def forces_case(params: dict, alphas: list[int] = ALPHAS) -> dict:
     """All angles in one batched solver (grid fixed to the plate, as in flight), or with
     ``aligned`` one solver per angle whose grid is aligned with the free stream. ``alphas``: a
-    part of the angles (a case split over processes; ``load_forces`` joins the parts)."""
+    part of the angles (a case split over processes; ``load`` joins the parts)."""
     params = dict(params)
     aligned = params.pop("aligned", False)
     p = CfdParams(**params)
@@ -408,36 +411,30 @@ def forces_table() -> list[str]:
     out = ["Forces on the 4-level box (the first series; the variants below are its c/50 grid with one setting changed):", "",
            "| alpha | quantity | c/32 | c/50 | c/80 | order p | h->0 | GCI(c/80) | c/50 vs h->0 | "
            "batch-means SE (c/50) | periods | paper's fit |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for a in ALPHAS:
-        for qn, fi in (("cL", 0), ("cD", 1)):
-            vals = [res[g]["per_alpha"][str(a)][qn]["mean"] for g in GRIDS]
-            if qn == "cL" and a == 0:
-                continue
-            c = celik(hs, vals)
-            d = res["c50"]["per_alpha"][str(a)][qn]
-            ext = c["extrapolated"]
-            rel = f"{100 * (vals[1] / ext - 1):+.1f}%" if ext else "-"
-            order = f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)") if c["order"] is not None else "-"
-            out.append(f"| {a} | {qn} | {vals[0]:.4f} | {vals[1]:.4f} | {vals[2]:.4f} | {order} | {ext:.4f} | "
-                       f"{100 * c['gci']:.1f}% | {rel} | {d['se']:.4f} | {d['batches']} | {fit(a)[fi]:.4f} |")
+    for a, qn, fi in QUANTITIES:
+        vals = [res[g]["per_alpha"][str(a)][qn]["mean"] for g in GRIDS]
+        c = celik(hs, vals)
+        d = res["c50"]["per_alpha"][str(a)][qn]
+        ext = c["extrapolated"]
+        rel = f"{100 * (vals[1] / ext - 1):+.1f}%" if ext else "-"
+        order = f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)") if c["order"] is not None else "-"
+        out.append(f"| {a} | {qn} | {vals[0]:.4f} | {vals[1]:.4f} | {vals[2]:.4f} | {order} | {ext:.4f} | "
+                   f"{100 * c['gci']:.1f}% | {rel} | {d['se']:.4f} | {d['batches']} | {fit(a)[fi]:.4f} |")
     out.append("")
     variants = [n for n in VARIANTS if res[n]]
     if variants:
         out += ["| alpha | quantity | c/50, 4 levels | " + " | ".join(variants) + " |", "|---|---|---|" + "---|" * len(variants)]
-        for a in ALPHAS:
-            for qn in ("cL", "cD"):
-                if qn == "cL" and a == 0:
-                    continue
-                base = res["c50"]["per_alpha"][str(a)][qn]["mean"]
-                cells = [f"{100 * (res[n]['per_alpha'][str(a)][qn]['mean'] / base - 1):+.2f}%" for n in variants]
-                out.append(f"| {a} | {qn} | {base:.4f} | " + " | ".join(cells) + " |")
+        for a, qn, _ in QUANTITIES:
+            base = res["c50"]["per_alpha"][str(a)][qn]["mean"]
+            cells = [f"{100 * (res[n]['per_alpha'][str(a)][qn]['mean'] / base - 1):+.2f}%" for n in variants]
+            out.append(f"| {a} | {qn} | {base:.4f} | " + " | ".join(cells) + " |")
         out.append("")
     return out + series_l6_table() + box_table()
 
 
 def series_l6_table() -> list[str]:
-    """The grid series on the 6-level box: h -> 0 from c/50, c/80, c/128 (and from c/32, c/50,
-    c/80 as a check), each grid's distance from it."""
+    """The grid series on the 6-level box: h -> 0 from its three finest computed grids (with
+    c/128: also from c/32, c/50, c/80 as a check), each grid's distance from it."""
     res = {n: load("forces", n) for n in GRIDS_L6}
     done = [n for n in GRIDS_L6 if res[n]]
     if len(done) < 3:
@@ -449,18 +446,15 @@ def series_l6_table() -> list[str]:
            f"| alpha | quantity | {head} | order p | h->0 | GCI(c/{cpc[fine[-1]]}) | "
            + " | ".join(f"c/{cpc[n]} vs h->0" for n in done) + (" | h->0 from the three coarser" if len(done) == 4 else "")
            + " | SE (c/50) |", "|---|---|" + "---|" * (2 * len(done) + 4 + (len(done) == 4))]
-    for a in ALPHAS:
-        for qn in ("cL", "cD"):
-            if qn == "cL" and a == 0:
-                continue
-            vals = [res[n]["per_alpha"][str(a)][qn]["mean"] for n in done]
-            c = celik([1 / cpc[n] for n in fine], vals[-3:])
-            ext = c["extrapolated"]
-            order = f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)") if c["order"] is not None else "-"
-            coarse = f" | {celik([1 / cpc[n] for n in done[:3]], vals[:3])['extrapolated']:.4f}" if len(done) == 4 else ""
-            se = res["c50_L6"]["per_alpha"][str(a)][qn]["se"] if res["c50_L6"] else float("nan")
-            out.append(f"| {a} | {qn} | " + " | ".join(f"{v:.4f}" for v in vals) + f" | {order} | {ext:.4f} | {100 * c['gci']:.1f}% | "
-                       + " | ".join(f"{100 * (v / ext - 1):+.1f}%" for v in vals) + f"{coarse} | {se:.4f} |")
+    for a, qn, _ in QUANTITIES:
+        vals = [res[n]["per_alpha"][str(a)][qn]["mean"] for n in done]
+        c = celik([1 / cpc[n] for n in fine], vals[-3:])
+        ext = c["extrapolated"]
+        order = f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)") if c["order"] is not None else "-"
+        coarse = f" | {celik([1 / cpc[n] for n in done[:3]], vals[:3])['extrapolated']:.4f}" if len(done) == 4 else ""
+        se = res["c50_L6"]["per_alpha"][str(a)][qn]["se"] if res["c50_L6"] else float("nan")
+        out.append(f"| {a} | {qn} | " + " | ".join(f"{v:.4f}" for v in vals) + f" | {order} | {ext:.4f} | {100 * c['gci']:.1f}% | "
+                   + " | ".join(f"{100 * (v / ext - 1):+.1f}%" for v in vals) + f"{coarse} | {se:.4f} |")
     return out + [""]
 
 
@@ -475,15 +469,12 @@ def box_table() -> list[str]:
     out = ["Box doubled at c/50 (change of each mean; its batch-means SE at the larger box in brackets):", "",
            "| alpha | quantity | " + " | ".join(f"{lv[a]} -> {lv[b]} levels" for a, b in zip(names, names[1:])) + " |",
            "|---|---|" + "---|" * (len(names) - 1)]
-    for a in ALPHAS:
-        for qn in ("cL", "cD"):
-            if qn == "cL" and a == 0:
-                continue
-            cells = []
-            for x, y in zip(names, names[1:]):
-                vx, vy = res[x]["per_alpha"][str(a)][qn], res[y]["per_alpha"][str(a)][qn]
-                cells.append(f"{100 * (vy['mean'] / vx['mean'] - 1):+.2f}% ({100 * vy['se'] / vy['mean']:.2f}%)")
-            out.append(f"| {a} | {qn} | " + " | ".join(cells) + " |")
+    for a, qn, _ in QUANTITIES:
+        cells = []
+        for x, y in zip(names, names[1:]):
+            vx, vy = res[x]["per_alpha"][str(a)][qn], res[y]["per_alpha"][str(a)][qn]
+            cells.append(f"{100 * (vy['mean'] / vx['mean'] - 1):+.2f}% ({100 * vy['se'] / vy['mean']:.2f}%)")
+        out.append(f"| {a} | {qn} | " + " | ".join(cells) + " |")
     return out + [""]
 
 

@@ -57,16 +57,6 @@ GEN1 = {"markers": "ends", "ib_retraction": 2.0, "diffusion": "crank_nicolson", 
 SOLVERS = {"default": {}, "gen1": {**GEN1, "levels": 4}, "gen1_box6": GEN1}
 
 
-def _git_commit() -> str:
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def archive_source(run_dir: Path, cell: str, commit: str | None = None, archive: Path = ARCHIVE) -> Path:
     """Pack the finished ensemble run ``run_dir`` as the transfer source ``cell`` (PRESET/AGENT)."""
     from omegaconf import OmegaConf
@@ -112,7 +102,7 @@ def cfd_config(cell_cfg, solver: str):
         env.cfd.solver[k] = v
     cfg = OmegaConf.merge(cell_cfg, {})
     cfg.env = env
-    cfg.device, cfg.members = "cpu", int(cell_cfg.members)
+    cfg.device = "cpu"
     return cfg
 
 
@@ -120,20 +110,14 @@ def load_members(cfg, trials: list[Path]):
     """An agent of len(trials) members, member e holding trial e's tested policy (policy.pt)."""
     from aerorl.agents import AGENTS
     from aerorl.envs import make_task
-    from aerorl.tensorfile import load_tensors, require_keys
+    from aerorl.evaluate import load_policy
     from aerorl.training import agent_kwargs
 
     cfg.members = len(trials)
     task = make_task(cfg.env)
     agent = AGENTS[cfg.agent.name](task.obs_dim, task.act_dim, seed=int(cfg.seed), **agent_kwargs(cfg))
     for e, d in enumerate(trials):
-        path = d / rf.POLICY
-        policy = load_tensors(path)
-        require_keys(policy, ("actor",), path)
-        try:
-            agent.load_actor_state(e, policy["actor"])
-        except (KeyError, RuntimeError, TypeError) as err:
-            raise FileFormatError(path, f"its actor does not fit the cell's agent: {type(err).__name__}: {err}") from None
+        load_policy(d / rf.POLICY, agent, e)
     return task, agent
 
 
@@ -177,8 +161,9 @@ def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dic
                      "cfd_distance_to_B": float(np.hypot(*(path[-1, :2] - targets[0]))), "cfd_steps": int(len(path) - 1),
                      "cfd_path": np.round(path[:, :2], 7).tolist(), "low_order_path": lo_paths[e]})
     solver_cfg = OmegaConf.to_container(cfg.env.cfd.solver, resolve=True)
+    machine = machine_provenance()
     return {"cell": cell, "solver": solver, "solver_settings": solver_cfg, "tolerance": tol, "target": targets[0].tolist(),
-            "trials": rows, "commit": _git_commit(), "cpu": machine_provenance()["cpu"],
+            "trials": rows, "commit": machine["commit"], "cpu": machine["cpu"],
             "date": time.strftime("%Y-%m-%d"), "wall_s": round(wall, 1)}
 
 
@@ -249,8 +234,8 @@ def report() -> str:
              "mean absolute return change (low-order winners) | misses' distance to B [c] | largest low-order/CFD path gap, "
              "median [c] | commit | CPU | date | wall |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for f in files:
-        r = json.loads(f.read_text())
+    results = [json.loads(f.read_text()) for f in files]
+    for r in results:
         t = r["trials"]
         n = len(t)
         lo = sum(x["low_order_won"] for x in t)
@@ -266,9 +251,8 @@ def report() -> str:
                      f"[{cf_ci[0]:.2f}, {cf_ci[1]:.2f}] | {kept}/{len(both)} | {dret:.3f} | {miss_txt} | "
                      f"{np.nanmedian([path_gap(x) for x in t]) / chord:.3f} | {r['commit']} | "
                      f"{r['cpu']} | {r['date']} | {r['wall_s']:.0f} s |")
-    cells = sorted({json.loads(f.read_text())["cell"] for f in files})
-    for cell in cells:
-        res = [json.loads(f.read_text()) for f in files if json.loads(f.read_text())["cell"] == cell]
+    for cell in sorted({r["cell"] for r in results}):
+        res = [r for r in results if r["cell"] == cell]
         dest = OUT / "img" / f"zero_shot_{cell.replace('/', '_')}.png"
         figure(res, dest)
         lines.append(f"\n![{cell}: low-order and CFD test trajectories](img/{dest.name})")
