@@ -524,6 +524,11 @@ def _rename_cfd(err: ConfigError) -> ConfigError:
     return err
 
 
+# what a preset (conf/experiment/transfer.yaml) puts in init_from to make it mandatory: Hydra's own
+# mandatory value (???) does not survive the merge onto config.yaml's null
+INIT_FROM_REQUIRED = "required"
+
+
 def validate(cfg, memory: int | None = -1) -> dict:
     """Check a composed training configuration against :data:`SCHEMA` and the rules across keys.
 
@@ -538,6 +543,9 @@ def validate(cfg, memory: int | None = -1) -> dict:
     out = SCHEMA(plain, "")
     _write_back(cfg, plain, out, "")
     # across keys
+    if out["init_from"] == INIT_FROM_REQUIRED:
+        raise ConfigError("init_from is missing: this preset trains from a finished run's networks; give it as "
+                          "init_from=<run dir> (a finished low-order run, e.g. an archived cell unpacked)")
     if out["warmup_episodes"] > out["episodes"]:
         fail("warmup_episodes", out["warmup_episodes"], f"an integer in [0, episodes={out['episodes']}] "
              "(lower warmup_episodes, or raise episodes)")

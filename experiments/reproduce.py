@@ -7,6 +7,7 @@
     python -m experiments.reproduce table2 --analyse-only --root runs/baseline_e20
     python -m experiments.reproduce all --dry-run         # print the commands
     python -m experiments.reproduce all --status          # what is finished, how far the rest got
+    python -m experiments.reproduce transfer [--stages ...] # low-order to CFD transfer (--help: its stages)
 
 Every run goes to a deterministic directory: ROOT/PRESET/AGENT (an ensemble: members=SEEDS, one
 process, member_XX/ inside) or ROOT/PRESET/AGENT/seed_S (--single, and the CFD rows: one process
@@ -301,9 +302,15 @@ def _archive(archive, study_cells, carry_limit: float) -> None:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["transfer"]:  # the transfer study has its own stages (experiments/transfer.py)
+        from experiments.transfer import reproduce
+
+        return reproduce(argv[1:])
     ap = argparse.ArgumentParser(prog="python -m experiments.reproduce", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("table", choices=list(ALL_TABLES) + ["all"])
+    ap.add_argument("table", choices=list(ALL_TABLES) + ["all", "transfer"],
+                    help="a table, all of them, or transfer (the transfer study: 'transfer --help')")
     ap.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help="trials per preset and agent (default 20)")
     ap.add_argument("--episodes", type=int, default=None, help="override the episodes of every run (tiny runs)")
     ap.add_argument("--root", type=Path, default=None, help="study directory (default runs/study[_sN_eE])")

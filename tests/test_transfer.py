@@ -137,3 +137,97 @@ def test_a_finished_run_is_archived_as_a_transfer_source_with_its_networks(tmp_p
     (rf.member_dir(src, 1, 2) / rf.NETWORKS).unlink()
     with pytest.raises(FileNotFoundError, match=r"members \[1\] hold no networks.pt"):
         archive_source(src, "baseline/ddpg", archive=tmp_path / "archive")
+
+
+# ------------------------------------------------------------------ the study: experiments.reproduce transfer
+def test_the_transfer_preset_trains_on_the_cfd_and_needs_init_from(compose_cfg):
+    from aerorl.config_schema import validate
+
+    cfg = compose_cfg("+experiment=transfer", "agent=td3")
+    assert cfg.env.physics_model == "cfd" and cfg.warmup_episodes == 0 and cfg.episodes == 50
+    with pytest.raises(ConfigError, match="init_from is missing"):
+        validate(cfg, memory=None)
+    ok = compose_cfg("+experiment=transfer", "agent=td3", "init_from=/runs/source/${agent.name}")
+    assert validate(ok, memory=None)["init_from"] == "/runs/source/td3"
+
+
+def _finish(cells: dict, key) -> None:
+    """Fake a finished cell: the results.json of each of its members."""
+    for p in cells[key][1]:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text("{}")
+
+
+def test_the_transfer_plan_trains_each_source_once_and_fine_tunes_from_finished_ones(tmp_path):
+    import experiments.transfer as X
+
+    cmds = X.source_commands(tmp_path, python="py")
+    by = {c.presets[0]: c.argv for c in cmds}
+    assert set(by) == {"baseline", "tune", "bvar_lo"}
+    assert {"+experiment=baseline", "members=5", "seed=100", "agent=ddpg,td3,sac"} <= set(by["tune"])
+    assert {"+experiment=bvar_lo", "members=20", "seed=0"} <= set(by["bvar_lo"])
+    assert f"hydra.sweep.dir={tmp_path.resolve() / 'source' / 'tune'}" in by["tune"]
+    # an archived source is restored, not retrained; a finished one is skipped
+    (tmp_path / "out" / "source" / "baseline").mkdir(parents=True)
+    (tmp_path / "out" / "source" / "baseline" / "sac.tar.xz").write_bytes(b"")
+    _finish(X.source_cells(tmp_path), ("tune", "sac"))
+    cmds = X.source_commands(tmp_path, archive=tmp_path / "out" / "source", python="py")
+    assert {c.presets[0]: c.agents for c in cmds} == {"baseline": ["ddpg", "td3"], "tune": ["ddpg", "td3"],
+                                                      "bvar_lo": ["ddpg", "td3", "sac"]}
+    # fine-tuning waits for its source; then starts each member from the source member of its seed
+    assert X.fine_tune_commands(tmp_path, "tune", ["ddpg"], python="py") == []
+    (ft,) = X.fine_tune_commands(tmp_path, "tune", episodes=3, variant="lr", extra=["agent.actor_lr=1e-4"], python="py")
+    assert ft.agents == ["sac"] and ft.presets == ["tune-lr"]
+    assert {"+experiment=transfer", "members=5", "seed=100", "episodes=3", "agent.actor_lr=1e-4",
+            f"init_from={tmp_path.resolve() / 'source' / 'tune'}/${{agent.name}}"} <= set(ft.argv)
+    assert "warmup_episodes=2" not in ft.argv  # the preset's warm-up is 0: nothing to lower
+    _finish(X.fine_tune_cells(tmp_path, "tune", variant="lr"), ("tune-lr", "sac"))
+    assert X.fine_tune_commands(tmp_path, "tune", variant="lr", python="py") == []
+    assert len(X.fine_tune_commands(tmp_path, "tune", python="py")) == 1  # another variant: its own runs
+
+
+def test_budget_statistics_read_each_members_evaluations(tmp_path):
+    from experiments.transfer import budget_record
+
+    won = {0: [0, 0, 1, 1, 0, 1], 1: [1, 1, 1, 1, 1, 1], 2: [0, 0, 0, 0, 0, 0]}
+    dirs = []
+    for e, w in won.items():
+        d = tmp_path / f"member_{e:02d}"
+        d.mkdir()
+        rf.write_eval(d / rf.EVAL, [(k, 100 * (k + 1), 1.0, 100, 2.0, w[k]) for k in range(6)])
+        dirs.append(d)
+    rec = budget_record(dirs, budgets=(1, 3, 5, 10))
+    # after exactly b episodes: the evaluation of episode b (row b - 1); 10 is past the runs
+    assert rec["won_after"] == {"1": 1, "3": 2, "5": 1}
+    assert rec["steps_to_first_win"] == [300, 100, None]
+    assert rec["won_fraction"] == pytest.approx([1 / 3, 1 / 3, 2 / 3, 2 / 3, 1 / 3, 2 / 3], abs=1e-4)
+
+
+def test_reproduce_transfer_tiny_end_to_end_and_restart(tmp_path, capsys):
+    """The real entry point: the tuning seeds' source (2 episodes, one agent) and its tuning run on a
+    tiny CFD grid, archived and reported; a rerun trains nothing."""
+    from experiments import reproduce as R
+
+    tiny = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5}
+    over = [f"--override=env.cfd.solver.{k}={v}" for k, v in tiny.items()]
+    over += [f"--override=env.cfd.cache_dir={tmp_path / 'cache'}", "--override=env.task.max_steps=5"]
+    root, out = tmp_path / "runs", tmp_path / "out"
+    args = ["transfer", "--stages", "sources,tune,report", "--sources", "tune", "--agents", "sac", "--episodes", "2",
+            "--root", str(root), "--out", str(out), *over]
+    assert R.main(args) == 0
+    assert (out / "source" / "tune" / "sac.tar.xz").is_file() and (out / "source" / "tune" / "sac.provenance.json").is_file()
+    assert not (out / "source" / "baseline").exists()  # --sources tune
+    assert (out / "fine_tune" / "tune" / "sac.tar.xz").is_file()
+    res = [rf.read_results(p) for p in sorted((root / "fine_tune" / "tune" / "sac").glob("member_*/results.json"))]
+    assert [r["member_seed"] for r in res] == [100, 101, 102, 103, 104] and all(r["env"] == "cfd" for r in res)
+    table = (out / "fine_tune.md").read_text()
+    assert "| tune | sac | 5 |" in table and (out / "img" / "fine_tune_won_fraction.png").is_file()
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "source").rglob("*.tar.xz")}
+    capsys.readouterr()
+    assert R.main(args) == 0
+    assert "aerorl.train" not in capsys.readouterr().out  # nothing retrained
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert R.main(["transfer", "--status", "--root", str(root), "--out", str(out), "--agents", "sac"]) == 0
+    assert "fine-tune tune/sac: archived" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        R.main(["transfer", "--stages", "everything"])
