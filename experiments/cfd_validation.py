@@ -73,8 +73,9 @@ def finest(cpc: int, width: float = 4.0, height: float = 2.56, levels: int = 4) 
 # the variants are this c/50 grid with one setting changed).
 GRIDS = {"c32": finest(32), "c50": finest(50), "c80": finest(80)}
 # The same grids, and c/128, on the 6-level box (32x the finest level: ~128c x 82c; the default box).
-# c/128 is defined but not computed: 5-7 core-hours here (docs/cfd.md, study 1); with
-# Crank-Nicolson diffusion, which moves every mean by less than 0.01% at c/50 (case c50_cn).
+# c/128 is computed in parts (run --alphas; 10, 40, 50 and 60 deg so far, 23-71 min of a core per
+# part: docs/cfd.md, study 1), with Crank-Nicolson diffusion, which moves every mean by less than
+# 0.01% at c/50 (case c50_cn).
 GRIDS_L6 = {"c32_L6": finest(32, levels=6), "c50_L6": finest(50, levels=6), "c80_L6": finest(80, levels=6),
             "c128_L6": {**finest(128, levels=6), "diffusion": "crank_nicolson"}}
 VARIANTS = {name: {**GRIDS["c50"], **kw} for name, kw in {
@@ -176,6 +177,18 @@ def load_parts(case: str):
     return {**parts[0], "alphas": ALPHAS, "per_alpha": {str(a): per_alpha[str(a)] for a in ALPHAS},
             "parts": [p["alphas"] for p in parts], "wall_s": sum(p["wall_s"] for p in parts),
             "ms_per_plate_control_step": sum(p["wall_s"] for p in parts) / steps}
+
+
+def part_angles(case: str) -> dict:
+    """{angle: its per-angle record} of every computed part of a forces case (joined or not)."""
+    whole = path("forces", case)
+    parts = [whole] if whole.exists() else sorted((OUT / "forces").glob(f"{case}.a*.json"))
+    out = {}
+    for f in parts:
+        d = json.loads(f.read_text())
+        out.update({int(a): {**v, "_file": f.name, "_ms": d["ms_per_plate_control_step"], "_date": d["date"],
+                             "_commit": d["commit"]} for a, v in d["per_alpha"].items()})
+    return out
 
 
 # ------------------------------------------------------------------------------ statistics
@@ -429,7 +442,7 @@ def forces_table() -> list[str]:
             cells = [f"{100 * (res[n]['per_alpha'][str(a)][qn]['mean'] / base - 1):+.2f}%" for n in variants]
             out.append(f"| {a} | {qn} | {base:.4f} | " + " | ".join(cells) + " |")
         out.append("")
-    return out + series_l6_table() + box_table()
+    return out + series_l6_table() + finest_grid_table() + box_table()
 
 
 def series_l6_table() -> list[str]:
@@ -455,6 +468,35 @@ def series_l6_table() -> list[str]:
         se = res["c50_L6"]["per_alpha"][str(a)][qn]["se"] if res["c50_L6"] else float("nan")
         out.append(f"| {a} | {qn} | " + " | ".join(f"{v:.4f}" for v in vals) + f" | {order} | {ext:.4f} | {100 * c['gci']:.1f}% | "
                    + " | ".join(f"{100 * (v / ext - 1):+.1f}%" for v in vals) + f"{coarse} | {se:.4f} |")
+    return out + [""]
+
+
+def finest_grid_table() -> list[str]:
+    """The angles computed so far on c/128 (6-level box), while it is not computed at every angle:
+    h -> 0 from c/50, c/80, c/128 beside the one from c/32, c/50, c/80."""
+    if load("forces", "c128_L6"):
+        return []  # whole: in the series table
+    fine = part_angles("c128_L6")
+    res = {n: load("forces", n) for n in ("c32_L6", "c50_L6", "c80_L6")}
+    if not fine or not all(res.values()):
+        return []
+    angles = sorted(fine)
+    out = [f"c/128 on the 6-level box at {', '.join(f'{a} deg' for a in angles)} (the other angles not computed); "
+           "h -> 0 from c/50, c/80, c/128, and from c/32, c/50, c/80 as above:", "",
+           "| alpha | quantity | c/32 | c/50 | c/80 | c/128 | order p | h->0 | GCI(c/128) | c/50 vs h->0 | c/80 vs h->0 | "
+           "h->0 from c/32-c/80 | SE (c/128) | ms per plate control step (c/128) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for a, qn, _ in QUANTITIES:
+        if a not in fine:
+            continue
+        vals = [res[n]["per_alpha"][str(a)][qn]["mean"] for n in res] + [fine[a][qn]["mean"]]
+        c = celik([1 / 50, 1 / 80, 1 / 128], vals[1:])
+        old = celik([1 / 32, 1 / 50, 1 / 80], vals[:3])["extrapolated"]
+        ext = c["extrapolated"]
+        order = f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)") if c["order"] is not None else "-"
+        out.append(f"| {a} | {qn} | " + " | ".join(f"{v:.4f}" for v in vals) + f" | {order} | {ext:.4f} | "
+                   f"{100 * c['gci']:.1f}% | {100 * (vals[1] / ext - 1):+.1f}% | {100 * (vals[2] / ext - 1):+.1f}% | "
+                   f"{old:.4f} | {fine[a][qn]['se']:.4f} | {fine[a]['_ms']:.0f} |")
     return out + [""]
 
 
