@@ -499,8 +499,9 @@ def reproduce(argv=None) -> int:
         return 0
     failed = 0
     srcs = source_cells(root, agents, labels)
-    if not a.dry_run:
-        restore(out / "source", srcs)  # archived sources need no training and serve init_from
+    needed = [*labels, *(FINE_TUNE[lb] for lb, st in (("tune", "tune"), ("baseline", "fine-tune")) if st in stages)]
+    if not a.dry_run:  # archived sources need no training and serve init_from
+        restore(out / "source", source_cells(root, agents, tuple(dict.fromkeys(needed))))
     if "sources" in stages:
         failed += execute(source_commands(root, agents, labels, a.episodes, archive=out / "source"), a.dry_run)
         if not a.dry_run:
