@@ -375,3 +375,36 @@ def test_explicit_force_system_of_any_step_size_is_the_unit_response_scaled():
     np.testing.assert_allclose(m7, m3 * 3 / 7, rtol=1e-12, atol=1e-15)
     cn = Operators(CfdParams(precision="float64", diffusion="crank_nicolson", **C24))
     assert not np.allclose(cn.response_matrix(7), cn.response_matrix(3) * 3 / 7, rtol=1e-6)  # CN: its own per step size
+
+
+def test_validation_report_joins_parts_and_extrapolates_a_first_order_series(tmp_path, monkeypatch):
+    """experiments/cfd_validation.py: a forces case computed in parts is joined by angle only when
+    whole; the four-grid table extrapolates c/50, c/80, c/128 (here phi = 1 + 2h exactly: order 1,
+    h -> 0 = 1) beside the coarser three's reference."""
+    import json
+
+    import experiments.cfd_validation as V
+
+    monkeypatch.setattr(V, "OUT", tmp_path)
+    (tmp_path / "forces").mkdir()
+
+    def case(cpc, alphas):
+        per = {str(a): {q: {"mean": 1 + 2 / cpc, "se": 0.001} for q in ("cL", "cD")} for a in alphas}
+        return {"params": {"cells_per_chord": cpc}, "alphas": alphas, "per_alpha": per, "date": "d", "commit": "c",
+                "wall_s": 10.0, "ms_per_plate_control_step": 5.0}
+
+    for n, cpc in (("c32_L6", 32), ("c50_L6", 50), ("c80_L6", 80)):
+        (tmp_path / "forces" / f"{n}.json").write_text(json.dumps(case(cpc, V.ALPHAS)))
+    (tmp_path / "forces" / "c128_L6.a50-60.json").write_text(json.dumps(case(128, [50, 60])))
+    assert V.load("forces", "c128_L6") is None  # two angles of seven: not a whole case
+    assert sorted(V.part_angles("c128_L6")) == [50, 60]
+    rows = [r for r in V.finest_grid_table() if r.startswith("| 50 ") or r.startswith("| 60 ")]
+    assert len(rows) == 4
+    cells = rows[0].split(" | ")
+    assert cells[6] == "1.00" and cells[7] == "1.0000"  # order, h -> 0
+    assert cells[9] == f"{100 * 2 / 50:+.1f}%"  # c/50 vs h -> 0
+    rest = [a for a in V.ALPHAS if a not in (50, 60)]
+    (tmp_path / "forces" / f"c128_L6.a{'-'.join(map(str, rest))}.json").write_text(json.dumps(case(128, rest)))
+    whole = V.load("forces", "c128_L6")
+    assert whole["alphas"] == V.ALPHAS and whole["wall_s"] == 20.0
+    assert V.finest_grid_table() == []  # whole: in the series table instead
