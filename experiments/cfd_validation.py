@@ -73,7 +73,7 @@ def finest(cpc: int, width: float = 4.0, height: float = 2.56, levels: int = 4) 
 # the variants are this c/50 grid with one setting changed).
 GRIDS = {"c32": finest(32), "c50": finest(50), "c80": finest(80)}
 # The same grids, and c/128, on the 6-level box (32x the finest level: ~128c x 82c; the default box).
-# c/128 is computed in parts (run --alphas; 10, 40, 50 and 60 deg so far, 23-71 min of a core per
+# c/128 is computed in parts (run --alphas; 10, 20, 40, 50 and 60 deg so far, 23-71 min of a core per
 # part: docs/cfd.md, study 1), with Crank-Nicolson diffusion, which moves every mean by less than
 # 0.01% at c/50 (case c50_cn).
 GRIDS_L6 = {"c32_L6": finest(32, levels=6), "c50_L6": finest(50, levels=6), "c80_L6": finest(80, levels=6),
