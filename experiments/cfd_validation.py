@@ -180,14 +180,14 @@ def load_parts(case: str):
 
 
 def part_angles(case: str) -> dict:
-    """{angle: its per-angle record} of every computed part of a forces case (joined or not)."""
+    """{angle: its per-angle record, with its part's ms per plate control step} of every computed part
+    of a forces case (joined or not)."""
     whole = path("forces", case)
     parts = [whole] if whole.exists() else sorted((OUT / "forces").glob(f"{case}.a*.json"))
     out = {}
     for f in parts:
         d = json.loads(f.read_text())
-        out.update({int(a): {**v, "_file": f.name, "_ms": d["ms_per_plate_control_step"], "_date": d["date"],
-                             "_commit": d["commit"]} for a, v in d["per_alpha"].items()})
+        out.update({int(a): {**v, "_ms": d["ms_per_plate_control_step"]} for a, v in d["per_alpha"].items()})
     return out
 
 

@@ -112,6 +112,12 @@ def preset_warmup(preset: str) -> int:
     return preset_value(preset, "warmup_episodes")
 
 
+def short_warmup(warmup: int, episodes: int) -> int | None:
+    """The warm-up of a run shortened to ``episodes`` when the preset's ``warmup`` leaves no episode past
+    it (lowered to episodes - 1), else None (the preset's stands)."""
+    return min(warmup, max(episodes - 1, 0)) if warmup >= episodes else None
+
+
 def episodes_done(results: Path) -> int:
     """Evaluated episodes of the run whose results.json would be ``results`` (lines of its eval.csv)."""
     f = results.with_name(rf.EVAL)
@@ -192,8 +198,7 @@ def plan(tables, root, seeds: int = DEFAULT_SEEDS, single: bool = False, episode
         sgl = single or is_cfd(p)
         warm = None
         if episodes is not None:
-            w = preset_warmup(p)
-            warm = min(w, max(episodes - 1, 0)) if w >= episodes else None
+            warm = short_warmup(preset_warmup(p), episodes)
         for a in agents:
             todo = pending(root, p, a, seeds, sgl)
             if not todo:

@@ -51,6 +51,7 @@ from aerorl import run_format as rf  # noqa: E402
 from aerorl.errors import ConfigError, FileFormatError  # noqa: E402
 from experiments import stats  # noqa: E402
 from experiments.archive import cell_archive, machine_provenance, unpack  # noqa: E402
+from experiments.paper import AGENTS as AGENT_NAMES  # noqa: E402
 
 OUT = ROOT / "docs" / "results" / "transfer"
 # the low-order cells retrained with their policies and networks (the study's archive of Tables
@@ -275,17 +276,20 @@ BUDGETS = (10, 25, 50)  # CFD training episodes; one run of the largest gives th
 ZERO_SHOT_CELLS = ("baseline",)  # Task 1 zero-shot; bvar_lo's CFD Task 2 waits for the CFD row's cost
 ZERO_SHOT_SOLVERS = ("default", "gen1")
 STAGES = ("sources", "zero-shot", "tune", "fine-tune", "report")
-AGENT_NAMES = ("ddpg", "td3", "sac")
+STAGE_LABEL = {"tune": "tune", "fine-tune": "baseline"}  # fine-tuning stage -> its FINE_TUNE label
 
 
-def _ensemble_results(d: Path, members: int) -> list[Path]:
-    return [rf.member_dir(d, e, members) / rf.RESULTS for e in range(members)]
+def _cells(base: Path, labels, agents, members_of) -> dict:
+    """{(label, agent): (base/label/agent, [results.json of each member])}: the study's ensemble layout."""
+    from experiments.reproduce import expected_results, run_dir
+
+    return {(lb, a): (run_dir(base, lb, a), list(expected_results(base, lb, a, members_of(lb), False).values()))
+            for lb in labels for a in agents}
 
 
 def source_cells(root: Path, agents=AGENT_NAMES, labels=tuple(SOURCES)) -> dict:
     """{(label, agent): (run directory, [results.json of each member])} of the low-order sources."""
-    return {(lb, a): (Path(root) / "source" / lb / a, _ensemble_results(Path(root) / "source" / lb / a, SOURCES[lb][2]))
-            for lb in labels for a in agents}
+    return _cells(Path(root) / "source", labels, agents, lambda lb: SOURCES[lb][2])
 
 
 def fine_tune_label(label: str, variant: str | None) -> str:
@@ -294,17 +298,18 @@ def fine_tune_label(label: str, variant: str | None) -> str:
 
 def fine_tune_cells(root: Path, label: str, agents=AGENT_NAMES, variant: str | None = None) -> dict:
     """{(label[-variant], agent): (run directory, [results.json of each member])} of a fine-tuning setting."""
-    name = fine_tune_label(label, variant)
-    _, _, members = SOURCES[FINE_TUNE[label]]
-    return {(name, a): (Path(root) / "fine_tune" / name / a, _ensemble_results(Path(root) / "fine_tune" / name / a, members))
-            for a in agents}
+    return _cells(Path(root) / "fine_tune", [fine_tune_label(label, variant)], agents,
+                  lambda _: SOURCES[FINE_TUNE[label]][2])
 
 
 def _short_run(episodes: int | None, warmup: int) -> list[str]:
     """Overrides of a run shortened to ``episodes`` (the warm-up lowered to fit, as the study does)."""
+    from experiments.reproduce import short_warmup
+
     if episodes is None:
         return []
-    return [f"episodes={episodes}"] + ([f"warmup_episodes={max(episodes - 1, 0)}"] if warmup >= episodes else [])
+    warm = short_warmup(warmup, episodes)
+    return [f"episodes={episodes}"] + ([f"warmup_episodes={warm}"] if warm is not None else [])
 
 
 def _done(cells: dict, key, archive: Path | None) -> bool:
@@ -356,7 +361,7 @@ def fine_tune_commands(root: Path, label: str, agents=AGENT_NAMES, episodes: int
     return [Command([name], todo, None, argv)]
 
 
-def budget_record(run_dirs: dict, budgets=BUDGETS) -> dict:
+def budget_record(run_dirs: list, budgets=BUDGETS) -> dict:
     """The fine-tuning statistics of one cell from its members' eval.csv: won after each budget (the
     deterministic evaluation on B after exactly that many CFD training episodes, the final test's
     episode), CFD training steps to the first winning evaluation, and the per-episode won fraction."""
@@ -436,13 +441,12 @@ def _won_fraction_figure(records, dest: Path) -> None:
 
 def study_status(root: Path, out: Path, agents=AGENT_NAMES, variant: str | None = None) -> str:
     """What of the transfer study is finished under ``root`` and archived in ``out``."""
-    from experiments.archive import cell_archive as archived
     from experiments.reproduce import episodes_done
 
     lines = [f"transfer study under {root} (results in {out}):"]
     for (lb, a), (_, res) in source_cells(root, agents).items():
         done = sum(p.exists() for p in res)
-        state = "archived" if archived(out / "source", lb, a).exists() else f"{done}/{len(res)} members finished"
+        state = "archived" if cell_archive(out / "source", lb, a).exists() else f"{done}/{len(res)} members finished"
         lines.append(f"  source {lb}/{a}: {state}")
     for lb in ZERO_SHOT_CELLS:
         for a in agents:
@@ -451,7 +455,7 @@ def study_status(root: Path, out: Path, agents=AGENT_NAMES, variant: str | None 
                          + (f" ({', '.join(got)})" if got else ""))
     for lb in FINE_TUNE:
         for (name, a), (_, res) in fine_tune_cells(root, lb, agents, variant).items():
-            if archived(out / "fine_tune", name, a).exists():
+            if cell_archive(out / "fine_tune", name, a).exists():
                 state = "archived"
             else:
                 state = f"{sum(p.exists() for p in res)}/{len(res)} members finished, " \
@@ -499,7 +503,7 @@ def reproduce(argv=None) -> int:
         return 0
     failed = 0
     srcs = source_cells(root, agents, labels)
-    needed = [*labels, *(FINE_TUNE[lb] for lb, st in (("tune", "tune"), ("baseline", "fine-tune")) if st in stages)]
+    needed = [*labels, *(FINE_TUNE[STAGE_LABEL[st]] for st in STAGE_LABEL if st in stages)]
     if not a.dry_run:  # archived sources need no training and serve init_from
         restore(out / "source", source_cells(root, agents, tuple(dict.fromkeys(needed))))
     if "sources" in stages:
@@ -511,16 +515,15 @@ def reproduce(argv=None) -> int:
         for lb in ZERO_SHOT_CELLS:
             for ag in agents:
                 cell = f"{lb}/{ag}"
-                if not (out / "source" / lb / f"{ag}.tar.xz").exists():
+                if not cell_archive(out / "source", lb, ag).exists():
                     print(f"zero-shot {cell}: its source is not archived yet (stage sources)")
                     continue
                 for sv in ZERO_SHOT_SOLVERS:
                     if not result_path(cell, sv, out).exists():
                         print(f"written: {save(cell, sv, zero_shot(cell, sv, out / 'source'), out)}")
-    for lb in ("tune", "fine-tune"):
+    for lb, label in STAGE_LABEL.items():
         if lb not in stages:
             continue
-        label = "tune" if lb == "tune" else "baseline"
         cells = fine_tune_cells(root, label, agents, a.variant)
         if not a.dry_run:
             restore(out / "fine_tune", cells)
