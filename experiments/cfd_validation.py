@@ -78,6 +78,17 @@ GRIDS = {"c32": finest(32), "c50": finest(50), "c80": finest(80)}
 # 0.01% at c/50 (case c50_cn).
 GRIDS_L6 = {"c32_L6": finest(32, levels=6), "c50_L6": finest(50, levels=6), "c80_L6": finest(80, levels=6),
             "c128_L6": {**finest(128, levels=6), "diffusion": "crank_nicolson"}}
+# Local refinement (the multi-domain idea of Colonius & Taira 2008): the 6-level c/50 box with
+# finer levels over the plate only, the same outermost level (spacing 0.64c). c50_in100: one level
+# of c/100 (2.4c x 1.28c from 0.6c behind mid-chord; its c/50 level covers the default's finest
+# level and more), 7 levels; c50_in200: c/200 (1.4c x 0.64c) and c/100 (2.8c x 1.28c), centred
+# 0.18c behind mid-chord, 8 levels. Does refining near the plate alone remove the first-order error
+# the uniform series shows? Crank-Nicolson, as c/128 (explicit diffusion would need 12 and 48 steps
+# per control step).
+GRIDS_LOCAL = {"c50_in100": {"cells_per_chord": 100, "nx": 240, "ny": 128, "levels": 7, "center_x": 0.6,
+                             "diffusion": "crank_nicolson"},
+               "c50_in200": {"cells_per_chord": 200, "nx": 280, "ny": 128, "levels": 8, "center_x": 0.18, "max_substeps": 96,
+                             "diffusion": "crank_nicolson"}}
 VARIANTS = {name: {**GRIDS["c50"], **kw} for name, kw in {
     "c50_L5": {"levels": 5},                               # the box doubled
     "c50_L6": {"levels": 6},                               # and doubled again
@@ -371,18 +382,21 @@ def flight_case(params: dict) -> dict:
     return out
 
 
-def impulsive_case(markers="midpoint", retraction=0.0) -> dict:
+def impulsive_case(markers="midpoint", retraction=0.0, grids: dict | None = None) -> dict:
+    """The inviscid impulsive response on each grid of IMPULSIVE_GRIDS (or of ``grids``, name ->
+    grid keys: a row per grid, with its name)."""
     t0 = time.perf_counter()
     rows = []
-    for cpc in IMPULSIVE_GRIDS:
-        p = CfdParams(precision="float64", markers=markers, ib_retraction=retraction, **finest(cpc))
+    for name, kw in (grids.items() if grids else [(None, finest(cpc)) for cpc in IMPULSIVE_GRIDS]):
+        p = CfdParams(**{**kw, "precision": "float64", "markers": markers, "ib_retraction": retraction})
+        cpc = p.cells_per_chord
         s = PlateSolver(p, plates=2)
         s.set_body([0, 0], [0, 0], 0.0)
         acc, ang = 1e4, 1e6
         s.substep(np.array([0.0, ang * p.dt]), [[0.0, acc * p.dt], [0.0, 0.0]])
         mass = -s.force[0, 1] / (math.pi / 4 * p.fluid_density * p.chord ** 2 * acc)
         inertia = -s.moment[1] / (math.pi / 128 * p.fluid_density * p.chord ** 4 * ang)
-        rows.append({"cells_per_chord": cpc, "added_mass_ratio": float(mass), "inertia_ratio": float(inertia),
+        rows.append({**({"grid": name} if name else {}), "cells_per_chord": cpc, "added_mass_ratio": float(mass), "inertia_ratio": float(inertia),
                      "length_from_mass": math.sqrt(mass), "length_from_inertia": inertia ** 0.25})
         log(f"  impulsive c/{cpc}: added-mass ratio {mass:.4f}, inertia ratio {inertia:.4f}")
     return {"markers": markers, "ib_retraction": retraction, "grids": rows, **provenance(time.perf_counter() - t0)}
@@ -390,7 +404,7 @@ def impulsive_case(markers="midpoint", retraction=0.0) -> dict:
 
 def cases() -> list[tuple[str, str, callable]]:
     out = []
-    for name, kw in {**GRIDS, **VARIANTS, **GRIDS_L6}.items():
+    for name, kw in {**GRIDS, **VARIANTS, **GRIDS_L6, **GRIDS_LOCAL}.items():
         if any(c[1] == name for c in out):
             continue
         out.append(("forces", name, lambda alphas, kw=kw: forces_case(kw, alphas)))
@@ -399,6 +413,7 @@ def cases() -> list[tuple[str, str, callable]]:
     out.append(("impulsive", "midpoint", lambda: impulsive_case()))
     out.append(("impulsive", "ends", lambda: impulsive_case("ends")))
     out.append(("impulsive", "ends_r2", lambda: impulsive_case("ends", 2.0)))
+    out.append(("impulsive", "local", lambda: impulsive_case(grids={"c50_L6": GRIDS_L6["c50_L6"], **GRIDS_LOCAL})))
     return out
 
 
@@ -442,7 +457,7 @@ def forces_table() -> list[str]:
             cells = [f"{100 * (res[n]['per_alpha'][str(a)][qn]['mean'] / base - 1):+.2f}%" for n in variants]
             out.append(f"| {a} | {qn} | {base:.4f} | " + " | ".join(cells) + " |")
         out.append("")
-    return out + series_l6_table() + finest_grid_table() + box_table()
+    return out + series_l6_table() + finest_grid_table() + local_table() + box_table()
 
 
 def series_l6_table() -> list[str]:
@@ -500,6 +515,51 @@ def finest_grid_table() -> list[str]:
     return out + [""]
 
 
+def reference(a: int, qn: str, fine: dict) -> tuple[dict, str]:
+    """The h -> 0 reference of one mean on the 6-level box: from c/50, c/80, c/128 where c/128 is
+    computed at that angle (``fine``: part_angles("c128_L6")), else from c/32, c/50, c/80."""
+    names = ["c50_L6", "c80_L6"] if a in fine else ["c32_L6", "c50_L6", "c80_L6"]
+    vals = [load("forces", n)["per_alpha"][str(a)][qn]["mean"] for n in names] + ([fine[a][qn]["mean"]] if a in fine else [])
+    hs = [1 / 50, 1 / 80, 1 / 128] if a in fine else [1 / 32, 1 / 50, 1 / 80]
+    return celik(hs, vals), "c/50-c/128" if a in fine else "c/32-c/80"
+
+
+def local_table() -> list[str]:
+    """Each locally refined grid (GRIDS_LOCAL) beside the uniform series: every mean's distance
+    from the reference of its angle, and the cost per plate control step."""
+    uniform = {n: load("forces", n) for n in ("c50_L6", "c80_L6")}
+    local = {n: load("forces", n) for n in GRIDS_LOCAL}
+    local = {n: r for n, r in local.items() if r}
+    if not local or not all(uniform.values()) or not load("forces", "c32_L6"):
+        return []
+    fine = part_angles("c128_L6")
+    cols = ["c/50", "c/80", "c/128", *local]
+    family = len(local) == len(GRIDS_LOCAL) == 2  # c/50, c50_in100, c50_in200: the finest spacing halved twice
+    out = ["Locally refined grids against the uniform 6-level series (distance from the h -> 0 reference of each angle; "
+           "a reference of order outside [0.5, 3] or from a series not monotone in brackets)"
+           + ("; last columns: h -> 0 of the local family c/50, c50_in100, c50_in200 (the outer levels fixed)" if family else "")
+           + ":", "",
+           "| alpha | quantity | reference | h->0 | " + " | ".join(f"{c} vs h->0" for c in cols) + " |"
+           + (" local order | local h->0 | vs h->0 |" if family else ""),
+           "|---|---|---|---|" + "---|" * (len(cols) + 3 * family)]
+    for a, qn, _ in QUANTITIES:
+        ref, label = reference(a, qn, fine)
+        ext, p = ref["extrapolated"], ref["order"]
+        sound = ref["monotone"] and p is not None and 0.5 <= p <= 3
+        vals = [uniform["c50_L6"]["per_alpha"][str(a)][qn]["mean"], uniform["c80_L6"]["per_alpha"][str(a)][qn]["mean"],
+                fine[a][qn]["mean"] if a in fine else None] + [r["per_alpha"][str(a)][qn]["mean"] for r in local.values()]
+        cells = ["-" if v is None else (f"{100 * (v / ext - 1):+.1f}%" if sound else f"({100 * (v / ext - 1):+.1f}%)") for v in vals]
+        if family:
+            lc = celik([1 / 50, 1 / 100, 1 / 200], [vals[0], *vals[3:]])
+            lorder = "-" if lc["order"] is None else f"{lc['order']:.2f}" + ("" if lc["monotone"] else " (not monotone)")
+            cells += [lorder, f"{lc['extrapolated']:.4f}", f"{100 * (lc['extrapolated'] / ext - 1):+.1f}%"]
+        out.append(f"| {a} | {qn} | {label} | {ext:.4f} | " + " | ".join(cells) + " |")
+    ms = [uniform["c50_L6"]["ms_per_plate_control_step"], uniform["c80_L6"]["ms_per_plate_control_step"],
+          (np.median([v["_ms"] for v in fine.values()]) if fine else float("nan"))] + [r["ms_per_plate_control_step"] for r in local.values()]
+    out.append("| | ms per plate control step | | | " + " | ".join(f"{m:.0f}" for m in ms) + " |" + " |" * (3 * family))
+    return out + [""]
+
+
 def box_table() -> list[str]:
     """Each doubling of the box at c/50 (4 -> 5 -> 6 -> 7 levels): change of every mean."""
     names = ["c50", "c50_L5", "c50_L6", "c50_L7"]
@@ -522,15 +582,18 @@ def box_table() -> list[str]:
 
 def impulsive_table() -> list[str]:
     out = []
-    for name in ("midpoint", "ends", "ends_r2"):
+    for name in ("midpoint", "ends", "ends_r2", "local"):
         r = load("impulsive", name)
         if not r:
             continue
         g = r["grids"]
-        out += [f"Impulsive response, markers {r['markers']}, retraction {r['ib_retraction']} cells:", "",
+        what = "the 6-level default and the locally refined grids (h: the finest level's)" if name == "local" else \
+            f"markers {r['markers']}, retraction {r['ib_retraction']} cells"
+        out += [f"Impulsive response, {what}:", "",
                 "| grid | added-mass ratio | inertia ratio | L/c from mass | L/c from inertia |", "|---|---|---|---|---|"]
         for row in g:
-            out.append(f"| c/{row['cells_per_chord']} | {row['added_mass_ratio']:.4f} | {row['inertia_ratio']:.4f} | "
+            label = f"{row['grid']} (c/{row['cells_per_chord']})" if "grid" in row else f"c/{row['cells_per_chord']}"
+            out.append(f"| {label} | {row['added_mass_ratio']:.4f} | {row['inertia_ratio']:.4f} | "
                        f"{row['length_from_mass']:.4f} | {row['length_from_inertia']:.4f} |")
         fine = g[-3:]
         for key in ("added_mass_ratio", "length_from_mass", "length_from_inertia"):
@@ -543,7 +606,7 @@ def impulsive_table() -> list[str]:
 
 def flight_table() -> list[str]:
     out = []
-    names = [n for n in dict.fromkeys([*GRIDS, *VARIANTS, *GRIDS_L6]) if load("flight", n)]
+    names = [n for n in dict.fromkeys([*GRIDS, *VARIANTS, *GRIDS_L6, *GRIDS_LOCAL]) if load("flight", n)]
     if not names:
         return out
     res = {n: load("flight", n) for n in names}

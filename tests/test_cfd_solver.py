@@ -408,3 +408,35 @@ def test_validation_report_joins_parts_and_extrapolates_a_first_order_series(tmp
     whole = V.load("forces", "c128_L6")
     assert whole["alphas"] == V.ALPHAS and whole["wall_s"] == 20.0
     assert V.finest_grid_table() == []  # whole: in the series table instead
+
+
+def test_validation_local_table_uses_each_angles_reference_and_extrapolates_the_local_family(tmp_path, monkeypatch):
+    """experiments/cfd_validation.py: the locally refined grids are measured against c/50-c/128
+    where c/128 has the angle and c/32-c/80 elsewhere; the local family (c/50, c50_in100,
+    c50_in200: the finest spacing halved twice) is extrapolated on its own (phi = 1 + 2h exactly:
+    order 1, h -> 0 = 1)."""
+    import json
+
+    import experiments.cfd_validation as V
+
+    monkeypatch.setattr(V, "OUT", tmp_path)
+    (tmp_path / "forces").mkdir()
+
+    def case(cpc, alphas, ms=5.0):
+        per = {str(a): {q: {"mean": 1 + 2 / cpc, "se": 0.001} for q in ("cL", "cD")} for a in alphas}
+        return {"params": {"cells_per_chord": cpc}, "alphas": alphas, "per_alpha": per, "wall_s": 10.0,
+                "ms_per_plate_control_step": ms}
+
+    for n, cpc in (("c32_L6", 32), ("c50_L6", 50), ("c80_L6", 80), ("c50_in100", 100), ("c50_in200", 200)):
+        (tmp_path / "forces" / f"{n}.json").write_text(json.dumps(case(cpc, V.ALPHAS)))
+    (tmp_path / "forces" / "c128_L6.a40.json").write_text(json.dumps(case(128, [40], ms=900.0)))
+    table = V.local_table()
+    rows = {r.split(" | ")[0][2:] + r.split(" | ")[1]: r.split(" | ") for r in table if r[:3] in ("| 1", "| 4")}
+    assert rows["10cL"][2] == "c/32-c/80" and rows["40cL"][2] == "c/50-c/128"
+    assert rows["10cL"][3] == "1.0000" and rows["40cL"][3] == "1.0000"  # exact first order: h -> 0 = 1
+    assert rows["40cL"][4] == f"{100 * 2 / 50:+.1f}%" and rows["40cL"][6] == f"{100 * 2 / 128:+.1f}%"
+    assert rows["10cL"][6] == "-"  # no c/128 at 10 deg
+    assert rows["40cL"][8] == f"{100 * 2 / 200:+.1f}%"  # c50_in200
+    assert rows["40cL"][9:11] == ["1.00", "1.0000"]  # the local family: order 1, h -> 0 = 1
+    assert abs(float(rows["40cL"][11].rstrip(" |%"))) < 0.05
+    assert table[-2].split(" | ")[3:8] == ["5", "5", "900", "5", "5"]  # ms per plate control step
