@@ -188,6 +188,30 @@ def test_free_flight_is_stable_below_the_added_mass(ratio, tmp_path):
     assert s.slip()[0] < 1e-5  # float32 fields
 
 
+def test_the_initial_flow_keeps_the_courant_limit(tmp_path):
+    """The initial flow takes the solver's own time steps per control step: where the fewest steps
+    would break the Courant limit (here 1 step of 1e-4 s at c/24, Crank-Nicolson: Courant number
+    about 2.4) a fixed step diverges and the initial flow does not; where the limit is not reached
+    it is the fixed-step flow exactly."""
+    kw = {**C24, "substeps": 1, "diffusion": "crank_nicolson", "control_dt": 1e-4, "warmup_convective": 3.0,
+          "precision": "float64"}
+    s = PlateSolver(CfdParams(**kw))
+    fixed = PlateSolver(s.p, 1, s.ops)
+    fixed.set_body([0, 0], [-10.0, 0], 0.0)
+    with np.errstate(all="ignore"):
+        for _ in range(30):
+            fixed.substep(0.0, np.array([[-10.0, 0.0]]), 1)
+    assert not np.isfinite(fixed.omega[0]).all()
+    flow = initial_flow(s, cache=tmp_path)
+    assert np.isfinite(flow["omega"]).all() and flow["t"] == pytest.approx(3e-3)
+    calm = PlateSolver(CfdParams(**{**C24, "warmup_convective": 0.5, "precision": "float64"}))
+    ref = PlateSolver(calm.p, 1, calm.ops)
+    ref.set_body([0, 0], [-10.0, 0], 0.0)
+    for _ in range(25 * calm.p.substeps):
+        ref.substep(0.0, np.array([[-10.0, 0.0]]), calm.p.substeps)
+    np.testing.assert_allclose(initial_flow(calm, cache=tmp_path)["omega"], ref.get_flow(0)["omega"], rtol=0, atol=1e-12)
+
+
 def test_initial_flow_is_cached_on_disk(tmp_path):
     p = CfdParams(warmup_convective=0.2, **C24)
     s = PlateSolver(p)

@@ -91,13 +91,12 @@ def initial_flow(solver, vel=None, beta: float = 0.0, cache: str | os.PathLike |
             log.warning("initial-flow cache file %s refused (%s: %s); recomputing it", path, type(err).__name__, err)
     one = PlateSolver(p, 1, solver.ops)
     one.set_body([0.0, 0.0], vel, beta)
-    n_sub = max(p.substeps, solver.ops.substeps_for_diffusion())
-    n = int(round(p.warmup_convective * p.chord / p.speed0 / (p.control_dt / n_sub)))
-    for i in range(n):
-        one.substep(0.0, np.array([vel]), n_sub)
-        if log_fn is not None and (i + 1) % 500 == 0:
+    n = int(round(p.warmup_convective * p.chord / p.speed0 / p.control_dt))
+    for i in range(n):  # control steps, each with the solver's own choice of time steps (Courant limit)
+        one.advance(0.0, free=False, vel=np.array([vel]))
+        if log_fn is not None and (i + 1) % 250 == 0:
             cl, cd = one.coefficients()
-            log_fn(f"initial flow: step {i + 1}/{n}, cL={cl[0]:.4f} cD={cd[0]:.4f}")
+            log_fn(f"initial flow: control step {i + 1}/{n}, cL={cl[0]:.4f} cD={cd[0]:.4f}")
     flow = one.get_flow(0)
     if use_cache:
         folder.mkdir(parents=True, exist_ok=True)
