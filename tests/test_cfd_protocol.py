@@ -574,6 +574,16 @@ def test_huge_pitch_rates_answer_diverged_then_a_reset_goes_on(server, rate):
         assert call(s, {"type": "step", "pitch_rate": 0.0})["step"] == 1
 
 
+def test_an_initial_flow_that_diverges_answers_diverged_and_the_connection_goes_on(server):
+    """Settings whose initial flow cannot keep the Courant limit (one step of 1e-4 s at c/24)."""
+    with raw_connect(server) as s:
+        hello(s, {**TINY, "cells_per_chord": 24, "nx": 96, "ny": 64, "levels": 4, "warmup_convective": 3.0,
+                  "control_dt": 1e-4, "diffusion": "crank_nicolson", "max_substeps": 1, "precision": "float64"})
+        r = call(s, {"type": "reset", "state": STATE0})
+        assert r["type"] == "error" and r["code"] == "diverged" and "initial flow diverged" in r["message"], r
+        assert call(s, {"type": "ping"})["type"] == "pong"
+
+
 def test_pitch_rate_of_1e4_never_answers_internal(server):
     with raw_connect(server) as s:
         hello(s)

@@ -204,6 +204,10 @@ def test_the_initial_flow_keeps_the_courant_limit(tmp_path):
     assert not np.isfinite(fixed.omega[0]).all()
     flow = initial_flow(s, cache=tmp_path)
     assert np.isfinite(flow["omega"]).all() and flow["t"] == pytest.approx(3e-3)
+    capped = PlateSolver(CfdParams(**{**kw, "max_substeps": 1}))  # the limit cannot be kept: refused, not cached
+    with np.errstate(all="ignore"), pytest.raises(FloatingPointError, match="initial flow diverged.*cells_per_chord 24"):
+        initial_flow(capped, cache=tmp_path / "capped")
+    assert not list((tmp_path / "capped").glob("*.npz"))
     calm = PlateSolver(CfdParams(**{**C24, "warmup_convective": 0.5, "precision": "float64"}))
     ref = PlateSolver(calm.p, 1, calm.ops)
     ref.set_body([0, 0], [-10.0, 0], 0.0)

@@ -98,6 +98,10 @@ def initial_flow(solver, vel=None, beta: float = 0.0, cache: str | os.PathLike |
             cl, cd = one.coefficients()
             log_fn(f"initial flow: control step {i + 1}/{n}, cL={cl[0]:.4f} cD={cd[0]:.4f}")
     flow = one.get_flow(0)
+    if not np.isfinite(flow["omega"]).all():
+        raise FloatingPointError(f"the initial flow diverged on this grid (cells_per_chord {p.cells_per_chord}, nx {p.nx}, "
+                                 f"ny {p.ny}, levels {p.levels}, max_substeps {p.max_substeps}, control_dt {p.control_dt:g}); "
+                                 "nothing cached")
     if use_cache:
         folder.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.stem}.tmp{os.getpid()}_{threading.get_ident()}.npz")

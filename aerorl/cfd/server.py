@@ -313,7 +313,10 @@ class Session:
         for i, (x, y, u, v, beta), m in zip(plates, states, masses):
             key = (u, v, beta)
             if key not in flows:
-                flows[key] = initial_flow(s, vel=[u, v], beta=beta, cache=self.cache_dir, log_fn=self._progress)
+                try:
+                    flows[key] = initial_flow(s, vel=[u, v], beta=beta, cache=self.cache_dir, log_fn=self._progress)
+                except FloatingPointError as e:
+                    raise P.ProtocolError("diverged", str(e)) from None
             s.reset_flow([i])
             s.set_flow(flows[key], [i])  # with the force of the converged initial flow
             s.set_body([x, y], [u, v], beta, [i])
