@@ -80,15 +80,27 @@ GRIDS_L6 = {"c32_L6": finest(32, levels=6), "c50_L6": finest(50, levels=6), "c80
             "c128_L6": {**finest(128, levels=6), "diffusion": "crank_nicolson"}}
 # Local refinement (the multi-domain idea of Colonius & Taira 2008): the 6-level c/50 box with
 # finer levels over the plate only, the same outermost level (spacing 0.64c). c50_in100: one level
-# of c/100 (2.4c x 1.28c from 0.6c behind mid-chord; its c/50 level covers the default's finest
-# level and more), 7 levels; c50_in200: c/200 (1.4c x 0.64c) and c/100 (2.8c x 1.28c), centred
-# 0.18c behind mid-chord, 8 levels. Does refining near the plate alone remove the first-order error
-# the uniform series shows? Crank-Nicolson, as c/128 (explicit diffusion would need 12 and 48 steps
-# per control step).
+# of c/100 (2.4c x 1.28c from 0.6c behind mid-chord: 0.1c ahead of the leading edge; its c/50 level
+# covers the default's finest level and more), 7 levels; c50_in200: c/200 (1.44c x 0.72c, centred on
+# the plate: 0.22c beyond each edge) and c/100, 8 levels. c50_in200_edge is c/200 over 1.4c x 0.64c
+# from 0.18c behind mid-chord, its finest level ending 0.02c ahead of the leading edge (a placement
+# that spoils the forces: kept to show it). Does refining near the plate alone remove the
+# first-order error the uniform series shows? Crank-Nicolson, as c/128 (explicit diffusion would
+# need 12 and 48 steps per control step); up to 96 substeps (the Courant limit of an impulsive
+# start at c/200 exceeds the default cap of 24).
 GRIDS_LOCAL = {"c50_in100": {"cells_per_chord": 100, "nx": 240, "ny": 128, "levels": 7, "center_x": 0.6,
                              "diffusion": "crank_nicolson"},
-               "c50_in200": {"cells_per_chord": 200, "nx": 280, "ny": 128, "levels": 8, "center_x": 0.18, "max_substeps": 96,
-                             "diffusion": "crank_nicolson"}}
+               "c50_in200": {"cells_per_chord": 200, "nx": 288, "ny": 144, "levels": 8, "center_x": 0.0, "max_substeps": 96,
+                             "diffusion": "crank_nicolson"},
+               "c50_in200_edge": {"cells_per_chord": 200, "nx": 280, "ny": 128, "levels": 8, "center_x": 0.18, "max_substeps": 96,
+                                  "diffusion": "crank_nicolson"}}
+LOCAL_FAMILY = ["c50_in100", "c50_in200"]  # with c/50: the finest spacing halved twice
+# Is the mean stationary by 15 c/U0? At 40 and 50 deg the means over 15-25 and 25-35 c/U0 differ by
+# more than the grid increments; these runs go on to 80 c/U0 and average from 40 (angles 40, 50).
+GRIDS_LONG = {f"{n}_long": {**kw, "t_end": 80.0, "t_start": 40.0}
+              for n, kw in (("c50_L6", GRIDS_L6["c50_L6"]), *((m, GRIDS_LOCAL[m]) for m in LOCAL_FAMILY))}
+
+
 VARIANTS = {name: {**GRIDS["c50"], **kw} for name, kw in {
     "c50_L5": {"levels": 5},                               # the box doubled
     "c50_L6": {"levels": 6},                               # and doubled again
@@ -261,8 +273,9 @@ def forces_case(params: dict, alphas: list[int] = ALPHAS) -> dict:
     part of the angles (a case split over processes; ``load`` joins the parts)."""
     params = dict(params)
     aligned = params.pop("aligned", False)
+    t_end, t_start = params.pop("t_end", T_FORCES), params.pop("t_start", T_START)
     p = CfdParams(**params)
-    n = int(round(T_FORCES * p.chord / p.speed0 / p.control_dt))
+    n = int(round(t_end * p.chord / p.speed0 / p.control_dt))
     t = np.empty(n)
     cl, cd = np.empty((n, len(alphas))), np.empty((n, len(alphas)))
     subs = np.zeros(len(alphas))
@@ -281,10 +294,11 @@ def forces_case(params: dict, alphas: list[int] = ALPHAS) -> dict:
             if (i + 1) % 250 == 0:
                 log(f"  forces {angles}: step {i + 1}/{n}, cL {np.round(cl[i, cols], 3)}")
     wall = time.perf_counter() - t0
-    out = {"params": p.__dict__, "aligned": aligned, "alphas": list(alphas), "per_alpha": {}, **provenance(wall)}
+    out = {"params": p.__dict__, "aligned": aligned, "alphas": list(alphas), "t_end": t_end, "t_start": t_start,
+           "per_alpha": {}, **provenance(wall)}
     for j, a in enumerate(alphas):
-        out["per_alpha"][str(a)] = {"cL": period_mean(t, cl[:, j], cl[:, j], T_START), "cD": period_mean(t, cd[:, j], cl[:, j], T_START),
-                                    "cL_rms": float(cl[t >= T_START, j].std()), "mean_substeps": float(subs[j] / n),
+        out["per_alpha"][str(a)] = {"cL": period_mean(t, cl[:, j], cl[:, j], t_start), "cD": period_mean(t, cd[:, j], cl[:, j], t_start),
+                                    "cL_rms": float(cl[t >= t_start, j].std()), "mean_substeps": float(subs[j] / n),
                                     "t": t[4::5].tolist(), "cl": cl[4::5, j].tolist(), "cd": cd[4::5, j].tolist()}
     out["ms_per_plate_control_step"] = 1e3 * wall / (n * len(alphas))
     return out
@@ -404,11 +418,12 @@ def impulsive_case(markers="midpoint", retraction=0.0, grids: dict | None = None
 
 def cases() -> list[tuple[str, str, callable]]:
     out = []
-    for name, kw in {**GRIDS, **VARIANTS, **GRIDS_L6, **GRIDS_LOCAL}.items():
+    for name, kw in {**GRIDS, **VARIANTS, **GRIDS_L6, **GRIDS_LOCAL, **GRIDS_LONG}.items():
         if any(c[1] == name for c in out):
             continue
         out.append(("forces", name, lambda alphas, kw=kw: forces_case(kw, alphas)))
-        if "aligned" not in kw:  # flight is always in the plate-fixed grid
+        # flight is always in the plate-fixed grid; none for the long runs and the misplaced level
+        if "aligned" not in kw and "t_end" not in kw and name != "c50_in200_edge":
             out.append(("flight", name, lambda kw=kw: flight_case(kw)))
     out.append(("impulsive", "midpoint", lambda: impulsive_case()))
     out.append(("impulsive", "ends", lambda: impulsive_case("ends")))
@@ -457,7 +472,7 @@ def forces_table() -> list[str]:
             cells = [f"{100 * (res[n]['per_alpha'][str(a)][qn]['mean'] / base - 1):+.2f}%" for n in variants]
             out.append(f"| {a} | {qn} | {base:.4f} | " + " | ".join(cells) + " |")
         out.append("")
-    return out + series_l6_table() + finest_grid_table() + local_table() + box_table()
+    return out + series_l6_table() + finest_grid_table() + local_table() + long_table() + box_table()
 
 
 def series_l6_table() -> list[str]:
@@ -534,7 +549,7 @@ def local_table() -> list[str]:
         return []
     fine = part_angles("c128_L6")
     cols = ["c/50", "c/80", "c/128", *local]
-    family = len(local) == len(GRIDS_LOCAL) == 2  # c/50, c50_in100, c50_in200: the finest spacing halved twice
+    family = all(n in local for n in LOCAL_FAMILY)
     out = ["Locally refined grids against the uniform 6-level series (distance from the h -> 0 reference of each angle; "
            "a reference of order outside [0.5, 3] or from a series not monotone in brackets)"
            + ("; last columns: h -> 0 of the local family c/50, c50_in100, c50_in200 (the outer levels fixed)" if family else "")
@@ -550,13 +565,43 @@ def local_table() -> list[str]:
                 fine[a][qn]["mean"] if a in fine else None] + [r["per_alpha"][str(a)][qn]["mean"] for r in local.values()]
         cells = ["-" if v is None else (f"{100 * (v / ext - 1):+.1f}%" if sound else f"({100 * (v / ext - 1):+.1f}%)") for v in vals]
         if family:
-            lc = celik([1 / 50, 1 / 100, 1 / 200], [vals[0], *vals[3:]])
+            lc = celik([1 / 50, 1 / 100, 1 / 200], [vals[0], *(local[n]["per_alpha"][str(a)][qn]["mean"] for n in LOCAL_FAMILY)])
             lorder = "-" if lc["order"] is None else f"{lc['order']:.2f}" + ("" if lc["monotone"] else " (not monotone)")
             cells += [lorder, f"{lc['extrapolated']:.4f}", f"{100 * (lc['extrapolated'] / ext - 1):+.1f}%"]
         out.append(f"| {a} | {qn} | {label} | {ext:.4f} | " + " | ".join(cells) + " |")
     ms = [uniform["c50_L6"]["ms_per_plate_control_step"], uniform["c80_L6"]["ms_per_plate_control_step"],
           (np.median([v["_ms"] for v in fine.values()]) if fine else float("nan"))] + [r["ms_per_plate_control_step"] for r in local.values()]
     out.append("| | ms per plate control step | | | " + " | ".join(f"{m:.0f}" for m in ms) + " |" + " |" * (3 * family))
+    return out + [""]
+
+
+def long_table() -> list[str]:
+    """The long runs (GRIDS_LONG, to 80 c/U0, means from 40): each grid's mean beside its 15-35 c/U0
+    one, and the local family's h -> 0 of the long means."""
+    runs = {n: part_angles(n) for n in GRIDS_LONG}
+    runs = {n: r for n, r in runs.items() if r}
+    if not runs:
+        return []
+    out = ["Long runs (80 c/U0; means over the whole periods after 40 c/U0, batch-means SE in brackets) beside "
+           "the same grid's 15-35 c/U0 mean:", "",
+           "| alpha | quantity | " + " | ".join(f"{n[:-5]}: 40-80 | 15-35" for n in runs) + " | local order | local h->0 |",
+           "|---|---|" + "---|---|" * len(runs) + "---|---|"]
+    angles = sorted(set.intersection(*(set(r) for r in runs.values())))
+    for a in angles:
+        for qn in ("cL", "cD"):
+            cells, long_means = [], {}
+            for n, r in runs.items():
+                short = part_angles(n[:-5])[a][qn]["mean"]
+                long_means[n[:-5]] = r[a][qn]["mean"]
+                cells.append(f"{r[a][qn]['mean']:.4f} ({r[a][qn]['se']:.4f}) | {short:.4f}")
+            fam = ["c50_L6", *LOCAL_FAMILY]
+            if all(m in long_means for m in fam):
+                c = celik([1 / 50, 1 / 100, 1 / 200], [long_means[m] for m in fam])
+                order = "-" if c["order"] is None else f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)")
+                cells.append(f"{order} | {c['extrapolated']:.4f}")
+            else:
+                cells.append("- | -")
+            out.append(f"| {a} | {qn} | " + " | ".join(cells) + " |")
     return out + [""]
 
 
@@ -595,7 +640,7 @@ def impulsive_table() -> list[str]:
             label = f"{row['grid']} (c/{row['cells_per_chord']})" if "grid" in row else f"c/{row['cells_per_chord']}"
             out.append(f"| {label} | {row['added_mass_ratio']:.4f} | {row['inertia_ratio']:.4f} | "
                        f"{row['length_from_mass']:.4f} | {row['length_from_inertia']:.4f} |")
-        fine = g[-3:]
+        fine = [x for x in g if x["grid"] in ("c50_L6", *LOCAL_FAMILY)] if name == "local" else g[-3:]
         for key in ("added_mass_ratio", "length_from_mass", "length_from_inertia"):
             c = celik([1 / x["cells_per_chord"] for x in fine], [x[key] for x in fine])
             out.append(f"\n{key}: h -> 0 from c/{fine[0]['cells_per_chord']}, c/{fine[1]['cells_per_chord']}, "
