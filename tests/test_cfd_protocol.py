@@ -575,13 +575,28 @@ def test_huge_pitch_rates_answer_diverged_then_a_reset_goes_on(server, rate):
 
 
 def test_an_initial_flow_that_diverges_answers_diverged_and_the_connection_goes_on(server):
-    """Settings whose initial flow cannot keep the Courant limit (one step of 1e-4 s at c/24)."""
+    """Settings whose initial flow cannot keep the Courant limit (one step of 1e-4 s at c/24). In a
+    version-2 reset of two plates, the one whose flow would be fine (at rest) is left as it was."""
+    bad = {**TINY, "cells_per_chord": 24, "nx": 96, "ny": 64, "levels": 4, "warmup_convective": 3.0,
+           "control_dt": 1e-4, "diffusion": "crank_nicolson", "max_substeps": 1, "precision": "float64"}
     with raw_connect(server) as s:
-        hello(s, {**TINY, "cells_per_chord": 24, "nx": 96, "ny": 64, "levels": 4, "warmup_convective": 3.0,
-                  "control_dt": 1e-4, "diffusion": "crank_nicolson", "max_substeps": 1, "precision": "float64"})
+        hello(s, bad)
         r = call(s, {"type": "reset", "state": STATE0})
         assert r["type"] == "error" and r["code"] == "diverged" and "initial flow diverged" in r["message"], r
         assert call(s, {"type": "ping"})["type"] == "pong"
+    rest = [0.0, 0.0, 0.0, 0.0, 0.0]
+    replies = []
+    for failed_reset in (True, False):
+        with raw_connect(server) as s:
+            call(s, {"type": "hello", "version": 2, "plates": 2, "params": bad})
+            call(s, {"type": "reset", "plates": [0], "states": [rest]})
+            assert call(s, {"type": "step", "pitch_rates": [100.0, 0.0]})["step"] == [1, 0]
+            if failed_reset:
+                r = call(s, {"type": "reset", "plates": [0, 1], "states": [rest, STATE0]})
+                assert r["type"] == "error" and r["code"] == "diverged", r
+            replies.append(call(s, {"type": "step", "pitch_rates": [100.0, 0.0]}))
+    assert replies[0]["status"] == ["ok", "not_reset"] and replies[0]["step"] == [2, 0]
+    assert replies[0]["states"] == replies[1]["states"] and replies[0]["forces"] == replies[1]["forces"]  # plate 0 untouched
 
 
 def test_pitch_rate_of_1e4_never_answers_internal(server):

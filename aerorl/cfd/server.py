@@ -310,15 +310,15 @@ class Session:
         s = self.solver
         t0 = time.perf_counter()
         flows = {}
-        for i, (x, y, u, v, beta), m in zip(plates, states, masses):
-            key = (u, v, beta)
-            if key not in flows:
+        for _x, _y, u, v, beta in states:  # every initial flow first: one that fails changes no plate
+            if (u, v, beta) not in flows:
                 try:
-                    flows[key] = initial_flow(s, vel=[u, v], beta=beta, cache=self.cache_dir, log_fn=self._progress)
+                    flows[u, v, beta] = initial_flow(s, vel=[u, v], beta=beta, cache=self.cache_dir, log_fn=self._progress)
                 except FloatingPointError as e:
                     raise P.ProtocolError("diverged", str(e)) from None
+        for i, (x, y, u, v, beta), m in zip(plates, states, masses):
             s.reset_flow([i])
-            s.set_flow(flows[key], [i])  # with the force of the converged initial flow
+            s.set_flow(flows[u, v, beta], [i])  # with the force of the converged initial flow
             s.set_body([x, y], [u, v], beta, [i])
             s.set_mass(m, [i])
             s.t[i] = 0.0
