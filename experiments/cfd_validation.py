@@ -95,6 +95,7 @@ GRIDS_LOCAL = {"c50_in100": {"cells_per_chord": 100, "nx": 240, "ny": 128, "leve
                "c50_in200_edge": {"cells_per_chord": 200, "nx": 280, "ny": 128, "levels": 8, "center_x": 0.18, "max_substeps": 96,
                                   "diffusion": "crank_nicolson"}}
 LOCAL_FAMILY = ["c50_in100", "c50_in200"]  # with c/50: the finest spacing halved twice
+LOCAL_H = [1 / 50, 1 / 100, 1 / 200]  # the finest spacing of c50_L6 and LOCAL_FAMILY
 # Is the mean stationary by 15 c/U0? At 40 and 50 deg the means over 15-25 and 25-35 c/U0 differ by
 # more than the grid increments; these runs go on to 80 c/U0 and average from 40 (angles 40, 50).
 GRIDS_LONG = {f"{n}_long": {**kw, "t_end": 80.0, "t_start": 40.0}
@@ -264,6 +265,11 @@ def celik(h: list[float], phi: list[float]) -> dict:
     ext = (r21 ** p * p1 - p2) / (r21 ** p - 1)
     gci = 1.25 * abs(e21 / p1) / (r21 ** p - 1) if p1 else float("nan")
     return {**out, "order": p, "extrapolated": ext, "gci": gci}
+
+
+def order_text(c: dict) -> str:
+    """A table cell for celik()'s observed order."""
+    return "-" if c["order"] is None else f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)")
 
 
 # ------------------------------------------------------------------------------ cases
@@ -460,7 +466,7 @@ def forces_table() -> list[str]:
         d = res["c50"]["per_alpha"][str(a)][qn]
         ext = c["extrapolated"]
         rel = f"{100 * (vals[1] / ext - 1):+.1f}%" if ext else "-"
-        order = f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)") if c["order"] is not None else "-"
+        order = order_text(c)
         out.append(f"| {a} | {qn} | {vals[0]:.4f} | {vals[1]:.4f} | {vals[2]:.4f} | {order} | {ext:.4f} | "
                    f"{100 * c['gci']:.1f}% | {rel} | {d['se']:.4f} | {d['batches']} | {fit(a)[fi]:.4f} |")
     out.append("")
@@ -493,7 +499,7 @@ def series_l6_table() -> list[str]:
         vals = [res[n]["per_alpha"][str(a)][qn]["mean"] for n in done]
         c = celik([1 / cpc[n] for n in fine], vals[-3:])
         ext = c["extrapolated"]
-        order = f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)") if c["order"] is not None else "-"
+        order = order_text(c)
         coarse = f" | {celik([1 / cpc[n] for n in done[:3]], vals[:3])['extrapolated']:.4f}" if len(done) == 4 else ""
         se = res["c50_L6"]["per_alpha"][str(a)][qn]["se"] if res["c50_L6"] else float("nan")
         out.append(f"| {a} | {qn} | " + " | ".join(f"{v:.4f}" for v in vals) + f" | {order} | {ext:.4f} | {100 * c['gci']:.1f}% | "
@@ -523,18 +529,19 @@ def finest_grid_table() -> list[str]:
         c = celik([1 / 50, 1 / 80, 1 / 128], vals[1:])
         old = celik([1 / 32, 1 / 50, 1 / 80], vals[:3])["extrapolated"]
         ext = c["extrapolated"]
-        order = f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)") if c["order"] is not None else "-"
+        order = order_text(c)
         out.append(f"| {a} | {qn} | " + " | ".join(f"{v:.4f}" for v in vals) + f" | {order} | {ext:.4f} | "
                    f"{100 * c['gci']:.1f}% | {100 * (vals[1] / ext - 1):+.1f}% | {100 * (vals[2] / ext - 1):+.1f}% | "
                    f"{old:.4f} | {fine[a][qn]['se']:.4f} | {fine[a]['_ms']:.0f} |")
     return out + [""]
 
 
-def reference(a: int, qn: str, fine: dict) -> tuple[dict, str]:
+def reference(a: int, qn: str, uniform: dict, fine: dict) -> tuple[dict, str]:
     """The h -> 0 reference of one mean on the 6-level box: from c/50, c/80, c/128 where c/128 is
-    computed at that angle (``fine``: part_angles("c128_L6")), else from c/32, c/50, c/80."""
+    computed at that angle (``fine``: part_angles("c128_L6")), else from c/32, c/50, c/80
+    (``uniform``: their loaded cases by name)."""
     names = ["c50_L6", "c80_L6"] if a in fine else ["c32_L6", "c50_L6", "c80_L6"]
-    vals = [load("forces", n)["per_alpha"][str(a)][qn]["mean"] for n in names] + ([fine[a][qn]["mean"]] if a in fine else [])
+    vals = [uniform[n]["per_alpha"][str(a)][qn]["mean"] for n in names] + ([fine[a][qn]["mean"]] if a in fine else [])
     hs = [1 / 50, 1 / 80, 1 / 128] if a in fine else [1 / 32, 1 / 50, 1 / 80]
     return celik(hs, vals), "c/50-c/128" if a in fine else "c/32-c/80"
 
@@ -542,10 +549,10 @@ def reference(a: int, qn: str, fine: dict) -> tuple[dict, str]:
 def local_table() -> list[str]:
     """Each locally refined grid (GRIDS_LOCAL) beside the uniform series: every mean's distance
     from the reference of its angle, and the cost per plate control step."""
-    uniform = {n: load("forces", n) for n in ("c50_L6", "c80_L6")}
+    uniform = {n: load("forces", n) for n in ("c32_L6", "c50_L6", "c80_L6")}
     local = {n: load("forces", n) for n in GRIDS_LOCAL}
     local = {n: r for n, r in local.items() if r}
-    if not local or not all(uniform.values()) or not load("forces", "c32_L6"):
+    if not local or not all(uniform.values()):
         return []
     fine = part_angles("c128_L6")
     cols = ["c/50", "c/80", "c/128", *local]
@@ -558,16 +565,15 @@ def local_table() -> list[str]:
            + (" local order | local h->0 | vs h->0 |" if family else ""),
            "|---|---|---|---|" + "---|" * (len(cols) + 3 * family)]
     for a, qn, _ in QUANTITIES:
-        ref, label = reference(a, qn, fine)
+        ref, label = reference(a, qn, uniform, fine)
         ext, p = ref["extrapolated"], ref["order"]
         sound = ref["monotone"] and p is not None and 0.5 <= p <= 3
         vals = [uniform["c50_L6"]["per_alpha"][str(a)][qn]["mean"], uniform["c80_L6"]["per_alpha"][str(a)][qn]["mean"],
                 fine[a][qn]["mean"] if a in fine else None] + [r["per_alpha"][str(a)][qn]["mean"] for r in local.values()]
         cells = ["-" if v is None else (f"{100 * (v / ext - 1):+.1f}%" if sound else f"({100 * (v / ext - 1):+.1f}%)") for v in vals]
         if family:
-            lc = celik([1 / 50, 1 / 100, 1 / 200], [vals[0], *(local[n]["per_alpha"][str(a)][qn]["mean"] for n in LOCAL_FAMILY)])
-            lorder = "-" if lc["order"] is None else f"{lc['order']:.2f}" + ("" if lc["monotone"] else " (not monotone)")
-            cells += [lorder, f"{lc['extrapolated']:.4f}", f"{100 * (lc['extrapolated'] / ext - 1):+.1f}%"]
+            lc = celik(LOCAL_H, [vals[0], *(local[n]["per_alpha"][str(a)][qn]["mean"] for n in LOCAL_FAMILY)])
+            cells += [order_text(lc), f"{lc['extrapolated']:.4f}", f"{100 * (lc['extrapolated'] / ext - 1):+.1f}%"]
         out.append(f"| {a} | {qn} | {label} | {ext:.4f} | " + " | ".join(cells) + " |")
     ms = [uniform["c50_L6"]["ms_per_plate_control_step"], uniform["c80_L6"]["ms_per_plate_control_step"],
           (np.median([v["_ms"] for v in fine.values()]) if fine else float("nan"))] + [r["ms_per_plate_control_step"] for r in local.values()]
@@ -578,27 +584,23 @@ def local_table() -> list[str]:
 def long_table() -> list[str]:
     """The long runs (GRIDS_LONG, to 80 c/U0, means from 40): each grid's mean beside its 15-35 c/U0
     one, and the local family's h -> 0 of the long means."""
-    runs = {n: part_angles(n) for n in GRIDS_LONG}
+    runs = {n.removesuffix("_long"): part_angles(n) for n in GRIDS_LONG}
     runs = {n: r for n, r in runs.items() if r}
     if not runs:
         return []
+    shorts = {n: part_angles(n) for n in runs}
     out = ["Long runs (80 c/U0; means over the whole periods after 40 c/U0, batch-means SE in brackets) beside "
            "the same grid's 15-35 c/U0 mean:", "",
-           "| alpha | quantity | " + " | ".join(f"{n[:-5]}: 40-80 | 15-35" for n in runs) + " | local order | local h->0 |",
+           "| alpha | quantity | " + " | ".join(f"{n}: 40-80 | 15-35" for n in runs) + " | local order | local h->0 |",
            "|---|---|" + "---|---|" * len(runs) + "---|---|"]
     angles = sorted(set.intersection(*(set(r) for r in runs.values())))
     for a in angles:
         for qn in ("cL", "cD"):
-            cells, long_means = [], {}
-            for n, r in runs.items():
-                short = part_angles(n[:-5])[a][qn]["mean"]
-                long_means[n[:-5]] = r[a][qn]["mean"]
-                cells.append(f"{r[a][qn]['mean']:.4f} ({r[a][qn]['se']:.4f}) | {short:.4f}")
+            cells = [f"{r[a][qn]['mean']:.4f} ({r[a][qn]['se']:.4f}) | {shorts[n][a][qn]['mean']:.4f}" for n, r in runs.items()]
             fam = ["c50_L6", *LOCAL_FAMILY]
-            if all(m in long_means for m in fam):
-                c = celik([1 / 50, 1 / 100, 1 / 200], [long_means[m] for m in fam])
-                order = "-" if c["order"] is None else f"{c['order']:.2f}" + ("" if c["monotone"] else " (not monotone)")
-                cells.append(f"{order} | {c['extrapolated']:.4f}")
+            if all(m in runs for m in fam):
+                c = celik(LOCAL_H, [runs[m][a][qn]["mean"] for m in fam])
+                cells.append(f"{order_text(c)} | {c['extrapolated']:.4f}")
             else:
                 cells.append("- | -")
             out.append(f"| {a} | {qn} | " + " | ".join(cells) + " |")
