@@ -64,9 +64,11 @@ TARGET = (-0.02, 0.002)
 
 
 def finest(cpc: int, width: float = 4.0, height: float = 2.56, levels: int = 4) -> dict:
-    """Grid keys of a finest level of about width x height chords at h = c/cpc, ``levels`` levels."""
+    """Grid keys of a finest level of about width x height chords at h = c/cpc, ``levels`` levels,
+    0.75c behind mid-chord, explicit diffusion (the uniform series' settings, written out: the
+    solver's defaults are the locally refined c50_in200)."""
     return {"cells_per_chord": cpc, "nx": int(round(width * cpc / 4)) * 4, "ny": int(round(height * cpc / 4)) * 4,
-            "levels": levels}
+            "levels": levels, "center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}
 
 
 # The first series, on the 4-level box (the default until the box study below showed it too small;
@@ -89,7 +91,7 @@ GRIDS_L6 = {"c32_L6": finest(32, levels=6), "c50_L6": finest(50, levels=6), "c80
 # first-order error the uniform series shows? Crank-Nicolson, as c/128 (explicit diffusion would
 # need 12 and 48 steps per control step); up to 96 substeps (the Courant limit of an impulsive
 # start at c/200 exceeds the default cap of 24).
-GRIDS_LOCAL = {"c50_in100": {"cells_per_chord": 100, "nx": 240, "ny": 128, "levels": 7, "center_x": 0.6,
+GRIDS_LOCAL = {"c50_in100": {"cells_per_chord": 100, "nx": 240, "ny": 128, "levels": 7, "center_x": 0.6, "max_substeps": 24,
                              "diffusion": "crank_nicolson"},
                "c50_in200": {"cells_per_chord": 200, "nx": 288, "ny": 144, "levels": 8, "center_x": 0.0, "max_substeps": 96,
                              "diffusion": "crank_nicolson"},
@@ -109,10 +111,11 @@ GRIDS_HAT = {f"{n}_hat": {**GRIDS_L6[n], "kernel": "hat"} for n in UNIFORM}
 # jump condition and E's sample points alone, before any of its results; its own series.
 GRIDS_SHEAR = {f"{n}_sj": {**GRIDS_L6[n], "jump_correction": "shear"} for n in UNIFORM}
 # Is the mean stationary by 15 c/U0? At 40 and 50 deg the means over 15-25 and 25-35 c/U0 differ by
-# more than the grid increments; these runs go on to 80 c/U0 and average from 40 (angles 40, 50).
-# c80_L6_long and c128_L6_long (about 90 min of a core per angle) are defined, not yet computed.
+# more than the grid increments; these runs go on to 80 c/U0 and average from 40. The uniform series
+# c32_L6_long, c50_L6_long, c80_L6_long (30-60 deg) gives a stationary h -> 0 of its own;
+# c128_L6_long (about 90 min of a core per angle) is defined, not computed.
 GRIDS_LONG = {f"{n}_long": {**kw, "t_end": 80.0, "t_start": 40.0}
-              for n, kw in {**{m: GRIDS_L6[m] for m in ("c50_L6", "c80_L6", "c128_L6")}, **{m: GRIDS_LOCAL[m] for m in LOCAL_FAMILY},
+              for n, kw in {**{m: GRIDS_L6[m] for m in (*UNIFORM, "c128_L6")}, **{m: GRIDS_LOCAL[m] for m in LOCAL_FAMILY},
                             **{m: GRIDS_SHEAR[m] for m in ("c50_L6_sj", "c80_L6_sj")}}.items()}
 # and on c/128 (Crank-Nicolson, as c128_L6) at some angles: does it converge to the same limit where it overshoots?
 GRIDS_SHEAR_FINE = {"c128_L6_sj": {**GRIDS_L6["c128_L6"], "jump_correction": "shear"}}
@@ -422,12 +425,13 @@ def flight_case(params: dict) -> dict:
 def impulsive_case(markers="midpoint", retraction=0.0, grids: dict | None = None, kernel: str = "roma3",
                    jump_correction: str = "none") -> dict:
     """The inviscid impulsive response on each grid of IMPULSIVE_GRIDS (or of ``grids``, name ->
-    grid keys: a row per grid, with its name)."""
+    grid keys: a row per grid, with its name). Explicit diffusion on every grid: the first step's
+    vorticity is then the no-slip solve's alone (Crank-Nicolson would diffuse it within the step)."""
     t0 = time.perf_counter()
     rows = []
     for name, kw in (grids.items() if grids else [(None, finest(cpc)) for cpc in IMPULSIVE_GRIDS]):
         p = CfdParams(**{**kw, "precision": "float64", "markers": markers, "ib_retraction": retraction, "kernel": kernel,
-                         "jump_correction": jump_correction})
+                         "jump_correction": jump_correction, "diffusion": "explicit"})
         cpc = p.cells_per_chord
         s = PlateSolver(p, plates=2)
         s.set_body([0, 0], [0, 0], 0.0)
@@ -438,7 +442,8 @@ def impulsive_case(markers="midpoint", retraction=0.0, grids: dict | None = None
         rows.append({**({"grid": name} if name else {}), "cells_per_chord": cpc, "added_mass_ratio": float(mass), "inertia_ratio": float(inertia),
                      "length_from_mass": math.sqrt(mass), "length_from_inertia": inertia ** 0.25})
         log(f"  impulsive c/{cpc}: added-mass ratio {mass:.4f}, inertia ratio {inertia:.4f}")
-    return {"markers": markers, "ib_retraction": retraction, "kernel": kernel, "jump_correction": jump_correction, "grids": rows, **provenance(time.perf_counter() - t0)}
+    return {"markers": markers, "ib_retraction": retraction, "kernel": kernel, "jump_correction": jump_correction,
+            "diffusion": "explicit", "grids": rows, **provenance(time.perf_counter() - t0)}
 
 
 def cases() -> list[tuple[str, str, callable]]:
@@ -501,7 +506,7 @@ def forces_table() -> list[str]:
             cells = [f"{100 * (res[n]['per_alpha'][str(a)][qn]['mean'] / base - 1):+.2f}%" for n in variants]
             out.append(f"| {a} | {qn} | {base:.4f} | " + " | ".join(cells) + " |")
         out.append("")
-    return out + series_l6_table() + finest_grid_table() + local_table() + treatment_table("hat") + treatment_table("sj") + shear_fine_table() + long_table() + box_table()
+    return out + series_l6_table() + finest_grid_table() + local_table() + accuracy_table() + treatment_table("hat") + treatment_table("sj") + shear_fine_table() + long_table() + box_table()
 
 
 def series_l6_table() -> list[str]:
@@ -559,14 +564,28 @@ def finest_grid_table() -> list[str]:
     return out + [""]
 
 
-def reference(a: int, qn: str, uniform: dict, fine: dict) -> tuple[dict, str]:
+def clean(c: dict) -> bool:
+    """Whether celik()'s extrapolation is a reference: a monotone series of observed order in [0.5, 3]."""
+    return c["monotone"] and c["order"] is not None and 0.5 <= c["order"] <= 3
+
+
+def reference(a: int, qn: str, uniform: dict, fine: dict, corrected: bool = True) -> tuple[dict, str]:
     """The h -> 0 reference of one mean on the 6-level box: from c/50, c/80, c/128 where c/128 is
     computed at that angle (``fine``: part_angles("c128_L6")), else from c/32, c/50, c/80
-    (``uniform``: their loaded cases by name)."""
+    (``uniform``: their loaded cases by name). Where the c/50-c/128 series is not clean and the
+    jump-corrected c/50, c/80, c/128 at that angle is (``corrected``), the corrected series' h -> 0:
+    the two boundaries converge to one limit wherever both are clean (docs/cfd.md, study 2)."""
     names = ["c50_L6", "c80_L6"] if a in fine else ["c32_L6", "c50_L6", "c80_L6"]
     vals = [uniform[n]["per_alpha"][str(a)][qn]["mean"] for n in names] + ([fine[a][qn]["mean"]] if a in fine else [])
     hs = [1 / 50, 1 / 80, 1 / 128] if a in fine else [1 / 32, 1 / 50, 1 / 80]
-    return celik(hs, vals), "c/50-c/128" if a in fine else "c/32-c/80"
+    c = celik(hs, vals)
+    if corrected and a in fine and not clean(c):
+        sj, fine_sj = [load("forces", n) for n in ("c50_L6_sj", "c80_L6_sj")], part_angles("c128_L6_sj")
+        if all(sj) and a in fine_sj:
+            alt = celik(hs, [r["per_alpha"][str(a)][qn]["mean"] for r in sj] + [fine_sj[a][qn]["mean"]])
+            if clean(alt):
+                return alt, "c/50-c/128 sj"
+    return c, "c/50-c/128" if a in fine else "c/32-c/80"
 
 
 def computed(names) -> dict:
@@ -580,8 +599,7 @@ def distance_cell(v: float | None, ref: dict) -> str:
     if v is None:
         return "-"
     text = f"{100 * (v / ref['extrapolated'] - 1):+.1f}%"
-    p = ref["order"]
-    return text if ref["monotone"] and p is not None and 0.5 <= p <= 3 else f"({text})"
+    return text if clean(ref) else f"({text})"
 
 
 def local_table() -> list[str]:
@@ -614,6 +632,34 @@ def local_table() -> list[str]:
     ms = [uniform["c50_L6"]["ms_per_plate_control_step"], uniform["c80_L6"]["ms_per_plate_control_step"],
           (np.median([v["_ms"] for v in fine.values()]) if fine else float("nan"))] + [r["ms_per_plate_control_step"] for r in local.values()]
     out.append("| | ms per plate control step | | | " + " | ".join(f"{m:.0f}" for m in ms) + " |" + " |" * (3 * family))
+    return out + [""]
+
+
+def accuracy_table() -> list[str]:
+    """Every grid and boundary treatment against the reference of each mean at 10-60 deg (the force
+    target's angles): how many of the means with a clean reference lie within 3% of it, the largest
+    distance, and the cost per plate control step."""
+    uniform = {n: load("forces", n) for n in UNIFORM}
+    fine = part_angles("c128_L6")
+    if not all(uniform.values()) or not fine:
+        return []
+    rows = {**uniform, "c128_L6": {"per_alpha": {str(a): v for a, v in fine.items()},
+                                   "ms_per_plate_control_step": float(np.median([v["_ms"] for v in fine.values()]))},
+            **computed([*GRIDS_LOCAL, *GRIDS_HAT, *GRIDS_SHEAR])}
+    fine_sj = part_angles("c128_L6_sj")
+    if fine_sj:
+        rows["c128_L6_sj"] = {"per_alpha": {str(a): v for a, v in fine_sj.items()},
+                              "ms_per_plate_control_step": float(np.median([v["_ms"] for v in fine_sj.values()]))}
+    refs = {(a, qn): reference(a, qn, uniform, fine)[0] for a, qn, _ in QUANTITIES if a >= 10}
+    out = ["Every grid against the reference of each mean at 10-60 deg (the means whose reference is clean: order in "
+           "[0.5, 3], monotone; c128_L6_sj: its computed angles only):", "",
+           "| grid | means with a reference | within 3% | largest distance | ms per plate control step |", "|---|---|---|---|---|"]
+    for n, r in rows.items():
+        d = {(a, qn): 100 * (r["per_alpha"][str(a)][qn]["mean"] / ref["extrapolated"] - 1)
+             for (a, qn), ref in refs.items() if clean(ref) and str(a) in r["per_alpha"]}
+        worst = max(d, key=lambda k: abs(d[k]))
+        out.append(f"| {n} | {len(d)} | {sum(abs(v) <= 3 for v in d.values())} | {d[worst]:+.1f}% ({worst[0]} deg {worst[1]}) | "
+                   f"{r['ms_per_plate_control_step']:.0f} |")
     return out + [""]
 
 
@@ -663,7 +709,7 @@ def shear_fine_table() -> list[str]:
     for a, qn, _ in QUANTITIES:
         if a not in fine_sj:
             continue
-        ref, _ = reference(a, qn, uniform, fine)
+        ref, _ = reference(a, qn, uniform, fine, corrected=False)
         ext = ref["extrapolated"]
         vals = [res["c50_L6_sj"]["per_alpha"][str(a)][qn]["mean"], res["c80_L6_sj"]["per_alpha"][str(a)][qn]["mean"], fine_sj[a][qn]["mean"]]
         c = celik([1 / 50, 1 / 80, 1 / 128], vals)
@@ -677,26 +723,36 @@ def shear_fine_table() -> list[str]:
 
 def long_table() -> list[str]:
     """The long runs (GRIDS_LONG, to 80 c/U0, means from 40): each grid's mean beside its 15-35 c/U0
-    one, and the local family's h -> 0 of the long means."""
+    one; the h -> 0 of the long means of the local family (c/50, c50_in100, c50_in200) and of the
+    uniform series (c/32, c/50, c/80), in brackets where not clean, and the default grid's
+    (c50_in200) distance from the latter."""
     runs = {n.removesuffix("_long"): part_angles(n) for n in GRIDS_LONG}
     runs = {n: r for n, r in runs.items() if r}
     if not runs:
         return []
     shorts = {n: part_angles(n) for n in runs}
+    families = {"local": (["c50_L6", *LOCAL_FAMILY], LOCAL_H), "uniform": (list(UNIFORM), [1 / 32, 1 / 50, 1 / 80])}
     out = ["Long runs (80 c/U0; means over the whole periods after 40 c/U0, batch-means SE in brackets) beside "
-           "the same grid's 15-35 c/U0 mean:", "",
-           "| alpha | quantity | " + " | ".join(f"{n}: 40-80 | 15-35" for n in runs) + " | local order | local h->0 |",
-           "|---|---|" + "---|---|" * len(runs) + "---|---|"]
-    angles = sorted(set.intersection(*(set(r) for r in runs.values())))
+           "the same grid's 15-35 c/U0 mean; h -> 0 of the long means of the local family (c/50, c50_in100, c50_in200) "
+           "and of the uniform series (c/32, c/50, c/80); the default grid's (c50_in200) distance from the uniform one:", "",
+           "| alpha | quantity | " + " | ".join(f"{n}: 40-80 | 15-35" for n in runs)
+           + " | local order | local h->0 | uniform order | uniform h->0 | c50_in200 vs uniform h->0 |",
+           "|---|---|" + "---|---|" * len(runs) + "---|---|---|---|---|"]
+    angles = sorted(set().union(*(set(r) for r in runs.values())))
     for a in angles:
         for qn in ("cL", "cD"):
-            cells = [f"{r[a][qn]['mean']:.4f} ({r[a][qn]['se']:.4f}) | {shorts[n][a][qn]['mean']:.4f}" for n, r in runs.items()]
-            fam = ["c50_L6", *LOCAL_FAMILY]
-            if all(m in runs for m in fam):
-                c = celik(LOCAL_H, [runs[m][a][qn]["mean"] for m in fam])
-                cells.append(f"{order_text(c)} | {c['extrapolated']:.4f}")
-            else:
-                cells.append("- | -")
+            cells = [f"{r[a][qn]['mean']:.4f} ({r[a][qn]['se']:.4f}) | {shorts[n][a][qn]['mean']:.4f}" if a in r else "- | -"
+                     for n, r in runs.items()]
+            lims = {}
+            for fam, (names, hs) in families.items():
+                if all(m in runs and a in runs[m] for m in names):
+                    lims[fam] = celik(hs, [runs[m][a][qn]["mean"] for m in names])
+                    ext = f"{lims[fam]['extrapolated']:.4f}"
+                    cells.append(f"{order_text(lims[fam])} | " + (ext if clean(lims[fam]) else f"({ext})"))
+                else:
+                    cells.append("- | -")
+            default = runs.get("c50_in200", {}).get(a)
+            cells.append(distance_cell(default[qn]["mean"], lims["uniform"]) if default and "uniform" in lims else "-")
             out.append(f"| {a} | {qn} | " + " | ".join(cells) + " |")
     return out + [""]
 
@@ -729,7 +785,8 @@ def impulsive_table() -> list[str]:
             continue
         g = r["grids"]
         kernel = r.get("kernel", "roma3")
-        what = (f"the 6-level default and the locally refined grids (h: the finest level's), kernel {kernel}"
+        what = (f"the uniform c/50 grid (6 levels) and the locally refined grids (c50_in200: the default; h: the finest level's), "
+                f"kernel {kernel}, explicit diffusion"
                 if name.startswith("local") else f"markers {r['markers']}, retraction {r['ib_retraction']} cells, kernel {kernel}"
                    f", jump correction {r.get('jump_correction', 'none')}")
         out += [f"Impulsive response, {what}:", "",
