@@ -403,8 +403,7 @@ def _env_node(model: str) -> Node:
         "name": Text("a label"),
         "physics_model": Choice("low_order", "cfd"),
         "task": _task_node(),
-        "physics": _physics_node(),
-        "cfd": _cfd_node(),
+        **({"physics": _physics_node()} if model == "low_order" else {"cfd": _cfd_node()}),
         "action_noise": Number(0.0, what="a standard deviation, fraction of pitch_rate_max"),
         "eval_set": Choice(*sets.options, what="the eval set of the evaluation after each episode"),
         "test_sets": ListOf(sets, what=f"a non-empty list of target sets among {', '.join(sets.options)} "

@@ -6,7 +6,7 @@ second-generation solver, all plates batched; and the fast path's accuracy (docs
 
 (a) the solver of ``--baseline-commit`` (extracted from git into a temporary package, run with its
     own defaults) steps ``--plates`` plates one after another;
-(b) the current solver (its defaults, or ``--solver`` overrides) steps the same plates batched;
+(b) the current solver (the benchmark's grid, or ``--solver`` overrides) steps the same plates batched;
 on the same grid (c/50, 200 x 128 x 4 unless overridden), from the same initial flow (computed
 once by (a)'s code and loaded into both), each plate replaying a different 150-step pitch-rate
 sequence: the actions of the archived CFD test episodes (docs/results/study/archive/cfd), each
@@ -38,10 +38,12 @@ import numpy as np  # noqa: E402
 
 from aerorl.cfd.solver import CfdParams, PlateSolver  # noqa: E402
 from experiments.archive import machine_provenance  # noqa: E402
-from experiments.cfd_validation import archived_episodes  # noqa: E402
+from experiments.cfd_validation import GRIDS, archived_episodes  # noqa: E402
 
 GRID_KEYS = ("cells_per_chord", "nx", "ny", "levels")
-BENCH_LEVELS = 4  # the benchmark's grid: c/50, 200 x 128 x 4 levels (the first generation's default); --solver levels=6: today's
+# the benchmark's grid: c/50, 200 x 128 x 4 levels (the first generation's default; --solver levels=6: its
+# 6-level box), explicit diffusion, as the validation's case c50
+BENCH_GRID = GRIDS["c50"]
 
 
 def parse_kv(items):
@@ -126,7 +128,7 @@ def main():
     ap.add_argument("--solver", nargs="*", help="CfdParams overrides of the current solver, key=value")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
-    kw = {"levels": BENCH_LEVELS, **parse_kv(a.solver)}
+    kw = {**BENCH_GRID, **parse_kv(a.solver)}
     new_p = CfdParams(**kw)
     old = baseline_solver_module(a.baseline_commit)
     old_p = old.CfdParams(**{k: getattr(new_p, k) for k in GRID_KEYS})

@@ -3,6 +3,7 @@
 defaults:
   - agent: sac
   - env: low_order
+  - cfd_grid: null     # a named CFD grid over env.cfd.solver (conf/cfd_grid/; cfd_grid=c50)
   - _self_
 
 seed: 0              # drives torch, numpy and the environment

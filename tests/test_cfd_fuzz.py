@@ -24,7 +24,8 @@ import pytest
 from aerorl.cfd import protocol as P
 from aerorl.cfd.client import CfdBatchPhysics, ServerProcess
 
-TINY = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5}
+TINY = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5,
+        "center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}  # the uniform grids' numerics
 STATE0 = [0.0, 0.0, -10.0, 0.0, 0.0]
 SEED = 20240621
 BUDGET_S = 25.0

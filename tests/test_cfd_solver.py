@@ -14,8 +14,9 @@ from aerorl.errors import ConfigError
 from aerorl.quasi_steady import PlateParams, QuasiSteadyPhysics
 
 # coarse grids for CI: c/32 and c/24, finest level about 4c x 2.6c, 4 levels
-C32 = {"cells_per_chord": 32, "nx": 128, "ny": 84, "levels": 4}
-C24 = {"cells_per_chord": 24, "nx": 96, "ny": 64, "substeps": 2, "levels": 4}
+UNIFORM = {"center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}  # the uniform grids' numerics (the default grid is refined over the plate)
+C32 = {"cells_per_chord": 32, "nx": 128, "ny": 84, "levels": 4, **UNIFORM}
+C24 = {"cells_per_chord": 24, "nx": 96, "ny": 64, "substeps": 2, "levels": 4, **UNIFORM}
 
 
 def fit(alpha_deg):
@@ -60,7 +61,8 @@ def impulsive_response(cpc: int, **kw) -> tuple[float, float]:
     the force of a normal acceleration over (pi/4) rho c^2 a, and the moment of an angular
     acceleration over (pi/128) rho c^4 dOmega/dt. With explicit diffusion the first step's
     vorticity comes from the no-slip solve alone, so both are the inviscid impulsive response."""
-    p = CfdParams(cells_per_chord=cpc, nx=4 * cpc, ny=int(round(2.6 * cpc / 4)) * 4, precision="float64", levels=4, **kw)
+    p = CfdParams(**{"cells_per_chord": cpc, "nx": 4 * cpc, "ny": int(round(2.6 * cpc / 4)) * 4, "precision": "float64", "levels": 4,
+                     **UNIFORM, **kw})
     s = PlateSolver(p, plates=2)
     s.set_body([0, 0], [0, 0], 0.0)
     acc, ang = 1e4, 1e6
@@ -214,7 +216,8 @@ def test_no_slip_is_enforced_in_the_moving_rotating_frame():
 
 def zero_incidence_drag(cpc: int, **kw) -> tuple[float, float]:
     """(mean cD over 2..4 c/U0, largest |cL|) of a plate started impulsively at U0 along its chord."""
-    p = CfdParams(cells_per_chord=cpc, nx=4 * cpc, ny=int(round(2.6 * cpc / 4)) * 4, precision="float64", levels=4, **kw)
+    p = CfdParams(**{"cells_per_chord": cpc, "nx": 4 * cpc, "ny": int(round(2.6 * cpc / 4)) * 4, "precision": "float64", "levels": 4,
+                     **UNIFORM, **kw})
     s = PlateSolver(p)
     s.set_body([0, 0], [-10.0, 0.0], 0.0)
     n = int(4 * p.chord / p.speed0 / p.dt)
@@ -422,7 +425,7 @@ def test_time_step_adapts_to_the_courant_number():
 
 
 # ------------------------------------------------------------------------------ many plates
-C16 = {"cells_per_chord": 16, "nx": 64, "ny": 44, "precision": "float64", "substeps": 1, "max_cfl": 0.36, "levels": 4}
+C16 = {"cells_per_chord": 16, "nx": 64, "ny": 44, "precision": "float64", "substeps": 1, "max_cfl": 0.36, "levels": 4, **UNIFORM}
 
 
 def test_a_batch_advances_each_plate_exactly_as_alone(tmp_path):
@@ -523,7 +526,7 @@ def test_explicit_force_system_of_any_step_size_is_the_unit_response_scaled():
     m7_solved = fresh.response_matrix(7)  # the first step size of this set: solved
     np.testing.assert_allclose(m7, m7_solved, rtol=1e-12, atol=1e-12 * np.abs(m7_solved).max())
     np.testing.assert_allclose(m7, m3 * 3 / 7, rtol=1e-12, atol=1e-15)
-    cn = Operators(CfdParams(precision="float64", diffusion="crank_nicolson", **C24))
+    cn = Operators(CfdParams(**{**C24, "precision": "float64", "diffusion": "crank_nicolson"}))
     assert not np.allclose(cn.response_matrix(7), cn.response_matrix(3) * 3 / 7, rtol=1e-6)  # CN: its own per step size
 
 
@@ -627,3 +630,60 @@ def test_validation_treatment_table_sets_each_grid_beside_the_default_boundary_a
     (tmp_path / "forces" / "c50_L6.json").write_text(json.dumps(case(50, 2.0, odd=30)))  # 30 deg: not monotone
     rows = {r.split(" | ")[0][2:] + r.split(" | ")[1]: r.split(" | ") for r in V.treatment_table("sj") if r[:3] == "| 3"}
     assert rows["30cL"][4].startswith("(") and rows["30cL"][7].startswith("(")
+
+
+def _forces_case(cpc, k, alphas=None, odd=None, ms=5.0):
+    """A synthetic forces case of experiments/cfd_validation.py: every mean 1 + k h (+0.05 at angle ``odd``)."""
+    alphas = alphas or [0, 10, 20, 30, 40, 50, 60]
+    per = {str(a): {q: {"mean": 1 + k / cpc + (0.05 if a == odd else 0.0), "se": 0.001} for q in ("cL", "cD")} for a in alphas}
+    return {"params": {"cells_per_chord": cpc}, "alphas": alphas, "per_alpha": per, "wall_s": 10.0, "ms_per_plate_control_step": ms}
+
+
+def test_validation_reference_falls_back_to_the_corrected_series_where_the_default_one_is_not_clean(tmp_path, monkeypatch):
+    """experiments/cfd_validation.py: a mean whose c/50-c/128 series is not monotone takes the jump-
+    corrected c/50-c/128's h -> 0 when that one is clean (phi = 1 - 3h: exactly 1), and the accuracy
+    table counts each grid's means within 3% of the references and names the farthest."""
+    import json
+
+    import experiments.cfd_validation as V
+
+    monkeypatch.setattr(V, "OUT", tmp_path)
+    (tmp_path / "forces").mkdir()
+    write = lambda name, d: (tmp_path / "forces" / f"{name}.json").write_text(json.dumps(d))  # noqa: E731
+    for n, cpc in (("c32_L6", 32), ("c80_L6", 80), ("c128_L6", 128)):
+        write(n, _forces_case(cpc, 2.0))
+    write("c50_L6", _forces_case(50, 2.0, odd=40))  # 40 deg: c/50-c/128 not monotone
+    uniform, fine = {n: V.load("forces", n) for n in V.UNIFORM}, V.part_angles("c128_L6")
+    ref, label = V.reference(40, "cL", uniform, fine)
+    assert label == "c/50-c/128" and not V.clean(ref)  # no corrected series yet: the unclean one, bracketed
+    for n, cpc in (("c50_L6_sj", 50), ("c80_L6_sj", 80)):
+        write(n, _forces_case(cpc, -3.0))
+    write("c128_L6_sj.a40", {**_forces_case(128, -3.0, alphas=[40])})
+    ref, label = V.reference(40, "cL", uniform, fine)
+    assert label == "c/50-c/128 sj" and V.clean(ref) and abs(ref["extrapolated"] - 1) < 1e-9
+    assert V.reference(40, "cL", uniform, fine, corrected=False)[1] == "c/50-c/128"
+    assert V.reference(30, "cL", uniform, fine)[1] == "c/50-c/128"  # clean: its own
+    write("c50_in200", _forces_case(200, 2.0))
+    rows = {r.split(" | ")[0][2:]: r.split(" | ") for r in V.accuracy_table() if r.startswith("| c")}
+    assert rows["c50_in200"][1:3] == ["12", "12"] and rows["c50_in200"][3].startswith("+1.0% (")  # 1.01 everywhere
+    assert rows["c50_L6"][1:3] == ["12", "0"] and rows["c50_L6"][3] == "+9.0% (40 deg cL)"  # 1.04, and 1.09 at 40 deg
+    assert rows["c128_L6"][1:3] == ["12", "12"] and rows["c128_L6_sj"][1:3] == ["2", "2"]  # c/128 sj: its computed angle only
+
+
+def test_validation_long_table_extrapolates_the_uniform_long_series_and_places_the_default_against_it(tmp_path, monkeypatch):
+    """experiments/cfd_validation.py: the long runs (phi = 1 + 2h) of c/32, c/50, c/80 extrapolate to
+    1 at order 1; the default grid c50_in200 is +1.0% from it; an angle a grid lacks is '-'."""
+    import json
+
+    import experiments.cfd_validation as V
+
+    monkeypatch.setattr(V, "OUT", tmp_path)
+    (tmp_path / "forces").mkdir()
+    for n, cpc in (("c32_L6", 32), ("c50_L6", 50), ("c80_L6", 80), ("c50_in200", 200)):
+        (tmp_path / "forces" / f"{n}.json").write_text(json.dumps(_forces_case(cpc, 2.0)))
+        (tmp_path / "forces" / f"{n}_long.a40-50.json").write_text(json.dumps(_forces_case(cpc, 2.0, alphas=[40, 50])))
+    (tmp_path / "forces" / "c32_L6_long.a30.json").write_text(json.dumps(_forces_case(32, 2.0, alphas=[30])))
+    rows = {r.split(" | ")[0][2:] + r.split(" | ")[1]: r.split(" | ") for r in V.long_table() if r[:3] in ("| 3", "| 4")}
+    assert rows["40cD"][-3:-1] == ["1.00", "1.0000"] and rows["40cD"][-1].rstrip(" |") == "+1.0%"
+    assert rows["40cD"][-5:-3] == ["-", "-"]  # no c50_in100: no local family
+    assert rows["30cL"][4:6] == ["-", "-"] and rows["30cL"][-1].rstrip(" |") == "-"  # c/50 lacks 30 deg

@@ -244,3 +244,31 @@ def test_resume_of_a_directory_that_is_not_a_run(tmp_path):
     assert p.returncode == 2
     assert p.stderr.startswith(f"configuration error: resume='{tmp_path}/nowhere,seed=1' is not allowed: a run directory"), p.stderr
     assert not (tmp_path / "nowhere,seed=1").exists() and not (tmp_path / "outputs").exists()
+
+
+@pytest.mark.parametrize("env", ["cfd", "cfd_variable"])
+def test_the_cfd_grids_of_conf_are_the_validated_ones(compose_cfg, env):
+    """env=cfd's solver grid is CfdParams' default and the validation's c50_in200 (docs/cfd.md: the
+    cheapest grid within the force target); cfd_grid=c50 puts the validation's uniform c50_L6 in its
+    place, every other solver key as it was."""
+    import dataclasses
+
+    from aerorl.cfd.solver import CfdParams
+    from experiments.cfd_validation import GRIDS_L6, GRIDS_LOCAL
+
+    default = OmegaConf.to_container(compose_cfg(f"env={env}").env.cfd.solver)
+    fields = {f.name: f.default for f in dataclasses.fields(CfdParams)}
+    assert {k: fields[k] for k in default} == default  # the config repeats the dataclass's defaults
+    assert {k: default[k] for k in GRIDS_LOCAL["c50_in200"]} == GRIDS_LOCAL["c50_in200"]
+    cfg = compose_cfg(f"env={env}", "cfd_grid=c50")
+    validate(cfg)
+    c50 = OmegaConf.to_container(cfg.env.cfd.solver)
+    assert {k: c50[k] for k in GRIDS_L6["c50_L6"]} == GRIDS_L6["c50_L6"]
+    changed = sorted(k for k in c50 if c50[k] != default[k])
+    assert changed == sorted(k for k in GRIDS_L6["c50_L6"] if GRIDS_L6["c50_L6"][k] != fields[k])
+    assert len(changed) == 7
+
+
+def test_a_cfd_grid_with_a_low_order_env_is_refused_naming_the_key(compose_cfg):
+    msg = error_of(compose_cfg("cfd_grid=c50"))
+    assert msg.startswith("env.cfd is not a configuration key"), msg

@@ -224,7 +224,8 @@ def test_path_records_the_trajectory():
 
 # ---------------------------------------------------------------------------------------- registered ids
 CFD_FIXED, CFD_VARIABLE = "aerorl/GliderFixedTargetCFD-v0", "aerorl/GliderVariableTargetCFD-v0"
-TINY_CFD = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5}
+TINY_CFD = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5,
+            "center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}
 
 
 def test_every_id_is_registered_with_the_time_limit():

@@ -208,7 +208,8 @@ def test_reproduce_transfer_tiny_end_to_end_and_restart(tmp_path, capsys):
     tiny CFD grid, archived and reported; a rerun trains nothing."""
     from experiments import reproduce as R
 
-    tiny = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5}
+    tiny = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5,
+            "center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}
     over = [f"--override=env.cfd.solver.{k}={v}" for k, v in tiny.items()]
     over += [f"--override=env.cfd.cache_dir={tmp_path / 'cache'}", "--override=env.task.max_steps=5"]
     root, out = tmp_path / "runs", tmp_path / "out"

@@ -184,7 +184,7 @@ class CfdBatchPhysics:
 
     def __init__(self, plates: int = 1, params: dict | None = None, host: str | None = None, port: int | None = None,
                  server: ServerProcess | None = None, start_timeout: float = 60.0, connect_timeout: float = 120.0,
-                 step_timeout: float = 60.0, reset_timeout: float = 1800.0, cache_dir: str | None = None,
+                 step_timeout: float = 300.0, reset_timeout: float = 1800.0, cache_dir: str | None = None,
                  server_cmd=None, threads: int = 1, token: str | None = None, plate=None):
         self.sock = None
         self.server = None

@@ -73,7 +73,9 @@ LIMITS = {"nx": 4096, "ny": 4096, "levels": 12, "cells": 1 << 24, "cells_per_cho
 
 @dataclass
 class CfdParams:
-    """Physical and numerical parameters of the CFD plate. Defaults: the validated default grid.
+    """Physical and numerical parameters of the CFD plate. Defaults: the validated default grid,
+    c/200 over the plate within c/100 and c/50 levels (8 levels of 288 x 144, Crank-Nicolson; the
+    cheapest grid of docs/cfd.md's validation within 3% of h -> 0 at 10-60 deg).
 
     Attributes:
         chord [m], speed0 [m/s] (reference speed U0), reynolds (U0 c / nu), fluid_density
@@ -82,8 +84,9 @@ class CfdParams:
         [m/s^2, towards -y].
         control_dt [s]: one control step; substeps: the fewest time steps per control step.
         cells_per_chord: c / h on the finest level. nx, ny: cells per level.
-        levels: nested grids (each doubles the spacing; 6 by default: doubling the box from there moves
-            every validated mean by less than 0.4%, docs/cfd.md). center_x, center_y: centre of the grids
+        levels: nested grids (each doubles the spacing; 8 by default, the coarsest of spacing 0.64c as
+            on the 6-level c/50 box, doubling which moves every validated mean by less than 0.4%,
+            docs/cfd.md). center_x, center_y: centre of the grids
         relative to mid-chord, in chords (x points downstream at beta = 0).
         plate_angle_deg: angle of the plate in the grid frame (0 for flight; -alpha aligns the
         grid with the free stream for fixed-plate studies).
@@ -114,11 +117,11 @@ class CfdParams:
     gravity: float = 9.806
     control_dt: float = 2e-5
     substeps: int = 3
-    cells_per_chord: int = 50
-    nx: int = 200
-    ny: int = 128
-    levels: int = 6
-    center_x: float = 0.75
+    cells_per_chord: int = 200
+    nx: int = 288
+    ny: int = 144
+    levels: int = 8
+    center_x: float = 0.0
     center_y: float = 0.0
     plate_angle_deg: float = 0.0
     warmup_convective: float = 20.0
@@ -126,10 +129,10 @@ class CfdParams:
     ib_retraction: float = 0.0
     kernel: str = "roma3"
     jump_correction: str = "none"
-    diffusion: str = "explicit"
+    diffusion: str = "crank_nicolson"
     precision: str = "float32"
     max_cfl: float = 0.75
-    max_substeps: int = 24
+    max_substeps: int = 96
 
     def __post_init__(self):
         p = "cfd."
