@@ -96,7 +96,11 @@ GRIDS_LOCAL = {"c50_in100": {"cells_per_chord": 100, "nx": 240, "ny": 128, "leve
                "c50_in200": {"cells_per_chord": 200, "nx": 288, "ny": 144, "levels": 8, "center_x": 0.0, "max_substeps": 96,
                              "diffusion": "crank_nicolson"},
                "c50_in200_edge": {"cells_per_chord": 200, "nx": 280, "ny": 128, "levels": 8, "center_x": 0.18, "max_substeps": 96,
-                                  "diffusion": "crank_nicolson"}}
+                                  "diffusion": "crank_nicolson"},
+               # a grid 2x finer than the default at the plate: c/400 over 1.24c x 0.6c (0.12c beyond each edge),
+               # then c/200 over 2.48c x 1.2c, ..., 9 levels (the coarsest 0.64c); about 1.5 h of a core per angle
+               "c50_in400": {"cells_per_chord": 400, "nx": 496, "ny": 240, "levels": 9, "center_x": 0.0, "max_substeps": 192,
+                             "diffusion": "crank_nicolson"}}
 LOCAL_FAMILY = ["c50_in100", "c50_in200"]  # with c/50: the finest spacing halved twice
 LOCAL_H = [1 / 50, 1 / 100, 1 / 200]  # the finest spacing of c50_L6 and LOCAL_FAMILY
 # The 2-point (hat) delta instead of the 3-point one (aerorl/cfd/body.py): on the flight grid (the
@@ -506,7 +510,7 @@ def forces_table() -> list[str]:
             cells = [f"{100 * (res[n]['per_alpha'][str(a)][qn]['mean'] / base - 1):+.2f}%" for n in variants]
             out.append(f"| {a} | {qn} | {base:.4f} | " + " | ".join(cells) + " |")
         out.append("")
-    return out + series_l6_table() + finest_grid_table() + local_table() + accuracy_table() + treatment_table("hat") + treatment_table("sj") + shear_fine_table() + long_table() + box_table()
+    return out + series_l6_table() + finest_grid_table() + local_table() + finest_local_table() + accuracy_table() + treatment_table("hat") + treatment_table("sj") + shear_fine_table() + long_table() + box_table()
 
 
 def series_l6_table() -> list[str]:
@@ -632,6 +636,33 @@ def local_table() -> list[str]:
     ms = [uniform["c50_L6"]["ms_per_plate_control_step"], uniform["c80_L6"]["ms_per_plate_control_step"],
           (np.median([v["_ms"] for v in fine.values()]) if fine else float("nan"))] + [r["ms_per_plate_control_step"] for r in local.values()]
     out.append("| | ms per plate control step | | | " + " | ".join(f"{m:.0f}" for m in ms) + " |" + " |" * (3 * family))
+    return out + [""]
+
+
+def finest_local_table() -> list[str]:
+    """c/400 over the plate (c50_in400) at its computed angles: h -> 0 of c/100, c/200, c/400 at the
+    plate (the finest grid 2x finer than the default's) and the default grid's (c50_in200) distance
+    from it, beside the uniform references."""
+    fine400 = part_angles("c50_in400")
+    res = computed(["c50_in100", "c50_in200", *UNIFORM])
+    if not fine400 or len(res) < 5:
+        return []
+    uniform, fine = {n: res[n] for n in UNIFORM}, part_angles("c128_L6")
+    out = ["c/400 over the plate (c50_in400, angles computed so far): h -> 0 of c/100, c/200, c/400 at the plate, "
+           "and the default grid's distance from it and from the uniform reference:", "",
+           "| alpha | quantity | c50_in100 | c50_in200 (default) | c50_in400 | order | h->0 | c50_in200 vs h->0 | "
+           "reference (uniform) | c50_in200 vs reference | c50_in400 vs reference | SE (c50_in400) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for a, qn, _ in QUANTITIES:
+        if a not in fine400:
+            continue
+        vals = [res["c50_in100"]["per_alpha"][str(a)][qn]["mean"], res["c50_in200"]["per_alpha"][str(a)][qn]["mean"],
+                fine400[a][qn]["mean"]]
+        c = celik([1 / 100, 1 / 200, 1 / 400], vals)
+        ref, where = reference(a, qn, uniform, fine)
+        out.append(f"| {a} | {qn} | " + " | ".join(f"{v:.4f}" for v in vals) + f" | {order_text(c)} | {c['extrapolated']:.4f} | "
+                   f"{distance_cell(vals[1], c)} | {ref['extrapolated']:.4f} ({where}) | {distance_cell(vals[1], ref)} | "
+                   f"{distance_cell(vals[2], ref)} | {fine400[a][qn]['se']:.4f} |")
     return out + [""]
 
 

@@ -687,3 +687,22 @@ def test_validation_long_table_extrapolates_the_uniform_long_series_and_places_t
     assert rows["40cD"][-3:-1] == ["1.00", "1.0000"] and rows["40cD"][-1].rstrip(" |") == "+1.0%"
     assert rows["40cD"][-5:-3] == ["-", "-"]  # no c50_in100: no local family
     assert rows["30cL"][4:6] == ["-", "-"] and rows["30cL"][-1].rstrip(" |") == "-"  # c/50 lacks 30 deg
+
+
+def test_validation_finest_local_table_extrapolates_c100_c200_c400_at_the_computed_angles(tmp_path, monkeypatch):
+    """experiments/cfd_validation.py: with c/400 over the plate at one angle, c/100, c/200, c/400
+    (phi = 1 + 2h) extrapolate to 1 at order 1 and the default grid is +1.0% from it."""
+    import json
+
+    import experiments.cfd_validation as V
+
+    monkeypatch.setattr(V, "OUT", tmp_path)
+    (tmp_path / "forces").mkdir()
+    assert V.finest_local_table() == []
+    for n, cpc in (("c32_L6", 32), ("c50_L6", 50), ("c80_L6", 80), ("c50_in100", 100), ("c50_in200", 200)):
+        (tmp_path / "forces" / f"{n}.json").write_text(json.dumps(_forces_case(cpc, 2.0)))
+    (tmp_path / "forces" / "c50_in400.a10.json").write_text(json.dumps(_forces_case(400, 2.0, alphas=[10])))
+    rows = [r.split(" | ") for r in V.finest_local_table() if r.startswith("| 10 ")]
+    assert len(rows) == 2  # cL and cD at 10 deg only
+    assert rows[0][5:8] == ["1.00", "1.0000", "+1.0%"]
+    assert rows[0][8] == "1.0000 (c/32-c/80)" and rows[0][10] == "+0.5%"
