@@ -893,12 +893,13 @@ def figures() -> None:
         fig.savefig(IMG / "cfd_polar.png", dpi=120)
         plt.close(fig)
         fig, ax = plt.subplots(figsize=(7, 3.4))
-        pa = res["c50"]["per_alpha"]
+        default = load("forces", "c50_in200")  # the default grid, when computed; else the first series' c/50
+        pa = (default or res["c50"])["per_alpha"]
         for a in ALPHAS:
             ax.plot(pa[str(a)]["t"], pa[str(a)]["cl"], lw=0.8, label=f"{a} deg")
         ax.axvline(T_START, color="k", lw=0.6, ls=":")
         ax.set_xlabel("t U0 / c")
-        ax.set_ylabel("$c_L$ (default grid)")
+        ax.set_ylabel("$c_L$ (default grid)" if default else "$c_L$ (c/50, 4 levels)")
         ax.set_ylim(-0.5, 3)
         ax.legend(ncol=4, fontsize=7)
         ax.grid(alpha=0.3)
