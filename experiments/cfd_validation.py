@@ -98,7 +98,7 @@ GRIDS_LOCAL = {"c50_in100": {"cells_per_chord": 100, "nx": 240, "ny": 128, "leve
                "c50_in200_edge": {"cells_per_chord": 200, "nx": 280, "ny": 128, "levels": 8, "center_x": 0.18, "max_substeps": 96,
                                   "diffusion": "crank_nicolson"},
                # a grid 2x finer than the default at the plate: c/400 over 1.24c x 0.6c (0.12c beyond each edge),
-               # then c/200 over 2.48c x 1.2c, ..., 9 levels (the coarsest 0.64c); about 1.5 h of a core per angle
+               # then c/200 over 2.48c x 1.2c, ..., 9 levels (the coarsest 0.64c); about 1 h of a core per angle (60 min at 10 deg)
                "c50_in400": {"cells_per_chord": 400, "nx": 496, "ny": 240, "levels": 9, "center_x": 0.0, "max_substeps": 192,
                              "diffusion": "crank_nicolson"}}
 LOCAL_FAMILY = ["c50_in100", "c50_in200"]  # with c/50: the finest spacing halved twice
@@ -649,9 +649,9 @@ def finest_local_table() -> list[str]:
         return []
     uniform, fine = {n: res[n] for n in UNIFORM}, part_angles("c128_L6")
     out = ["c/400 over the plate (c50_in400, angles computed so far): h -> 0 of c/100, c/200, c/400 at the plate, "
-           "and the default grid's distance from it and from the uniform reference:", "",
+           "and the default grid's distance from it and from the reference of study 1:", "",
            "| alpha | quantity | c50_in100 | c50_in200 (default) | c50_in400 | order | h->0 | c50_in200 vs h->0 | "
-           "reference (uniform) | c50_in200 vs reference | c50_in400 vs reference | SE (c50_in400) |",
+           "reference (study 1) | c50_in200 vs reference | c50_in400 vs reference | SE (c50_in400) |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for a, qn, _ in QUANTITIES:
         if a not in fine400:
