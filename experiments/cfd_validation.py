@@ -645,7 +645,7 @@ def finest_local_table() -> list[str]:
     from it, beside the uniform references."""
     fine400 = part_angles("c50_in400")
     res = computed(["c50_in100", "c50_in200", *UNIFORM])
-    if not fine400 or len(res) < 5:
+    if not fine400 or len(res) < 2 + len(UNIFORM):
         return []
     uniform, fine = {n: res[n] for n in UNIFORM}, part_angles("c128_L6")
     out = ["c/400 over the plate (c50_in400, angles computed so far): h -> 0 of c/100, c/200, c/400 at the plate, "
@@ -674,13 +674,13 @@ def accuracy_table() -> list[str]:
     fine = part_angles("c128_L6")
     if not all(uniform.values()) or not fine:
         return []
-    rows = {**uniform, "c128_L6": {"per_alpha": {str(a): v for a, v in fine.items()},
-                                   "ms_per_plate_control_step": float(np.median([v["_ms"] for v in fine.values()]))},
-            **computed([*GRIDS_LOCAL, *GRIDS_HAT, *GRIDS_SHEAR])}
-    fine_sj = part_angles("c128_L6_sj")
-    if fine_sj:
-        rows["c128_L6_sj"] = {"per_alpha": {str(a): v for a, v in fine_sj.items()},
-                              "ms_per_plate_control_step": float(np.median([v["_ms"] for v in fine_sj.values()]))}
+    def as_case(parts: dict) -> dict:  # part_angles() in the shape of a loaded case
+        return {"per_alpha": {str(a): v for a, v in parts.items()},
+                "ms_per_plate_control_step": float(np.median([v["_ms"] for v in parts.values()]))}
+
+    rows = {**uniform, "c128_L6": as_case(fine), **computed([*GRIDS_LOCAL, *GRIDS_HAT, *GRIDS_SHEAR])}
+    if fine_sj := part_angles("c128_L6_sj"):
+        rows["c128_L6_sj"] = as_case(fine_sj)
     refs = {(a, qn): reference(a, qn, uniform, fine)[0] for a, qn, _ in QUANTITIES if a >= 10}
     out = ["Every grid against the reference of each mean at 10-60 deg (the means whose reference is clean: order in "
            "[0.5, 3], monotone; c128_L6_sj: its computed angles only):", "",
