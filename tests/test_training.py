@@ -105,9 +105,13 @@ def test_sigterm_checkpoints_the_tick_then_dies_and_the_resume_matches(compose_c
     np.testing.assert_array_equal(read_csv(tmp_path / "ref" / "member_01" / "eval.csv"), read_csv(run / "member_01" / "eval.csv"))
 
 
-def test_ctrl_c_checkpoints_then_raises_keyboardinterrupt(compose_cfg, tmp_path, monkeypatch):
+def test_ctrl_c_checkpoints_then_raises_keyboardinterrupt(compose_cfg, tmp_path, monkeypatch, request):
     import signal
 
+    # Python's own Ctrl-C handler, also where this process inherited SIGINT ignored (a shell's
+    # background job), in which case the trainer rightly leaves it ignored
+    found = signal.signal(signal.SIGINT, signal.default_int_handler)
+    request.addfinalizer(lambda: signal.signal(signal.SIGINT, found))
     overrides = ["agent=sac", "episodes=5", "warmup_episodes=1", "progress=false", "checkpoint_every=50", "seed=2"]
     ref = Trainer(compose_cfg(*overrides), tmp_path / "ref").run()
     tick, n = Trainer._train_tick, [0]
