@@ -124,6 +124,18 @@ GRIDS_LONG = {f"{n}_long": {**kw, "t_end": 80.0, "t_start": 40.0}
 # and on c/128 (Crank-Nicolson, as c128_L6) at some angles: does it converge to the same limit where it overshoots?
 GRIDS_SHEAR_FINE = {"c128_L6_sj": {**GRIDS_L6["c128_L6"], "jump_correction": "shear"}}
 # the boundary treatments measured against the default's h -> 0: (cases, label)
+# The impulsive start resolved in time. The Courant rule sees the uniform start flow, not the edge
+# speeds the first time step creates: on the default grid the first control step's own Courant
+# number is 0.9 at 0 deg, 4.4 at 30, 9.9 at 40 and 40 at 60 deg (8 time steps; max_cfl 0.75), and
+# at 50-60 deg the next steps are held at max_substeps (96). c50_in200_start takes the first
+# control step in 480 time steps and lets the rule go to 480 (Courant <= 0.75 throughout at 60 deg):
+# do the default's means depend on its under-resolved start?
+GRIDS_START = {"c50_in200_start": {**GRIDS_LOCAL["c50_in200"], "max_substeps": 480, "start_substeps": 480}}
+# c/400 over the plate diverges in its first control step at 40 deg with the Courant rule's start
+# (the first-step Courant number grows as h^(-3/2) near the edges: 2.8x the default grid's at equal
+# time steps). Its resolved start, for 40-50 deg: 1000 time steps (2.1x the default's 480; the
+# largest max_substeps allowed), a first-step Courant number of about 0.2 at 40 deg by that scaling.
+GRIDS_START["c50_in400_start"] = {**GRIDS_LOCAL["c50_in400"], "max_substeps": 1000, "start_substeps": 1000}
 TREATMENTS = {"hat": (GRIDS_HAT, "the 2-point kernel"), "sj": (GRIDS_SHEAR, "the tangential jump correction")}
 
 VARIANTS = {name: {**GRIDS["c50"], **kw} for name, kw in {
@@ -297,6 +309,23 @@ def order_text(c: dict) -> str:
 
 
 # ------------------------------------------------------------------------------ cases
+def impulsive_start(p: CfdParams, angles: np.ndarray, start_substeps: int = 0) -> PlateSolver:
+    """Plates at rest in fluid at rest, started at U0 at incidences ``angles`` [deg], after their
+    first control step: in ``start_substeps`` time steps, or (0) in the Courant rule's. The rule sees
+    the uniform flow of the start; the first time step creates the potential flow, whose edge speeds
+    grow as h^(-1/2): the first control step's own Courant number on c/400 is 1.6 at 10 deg, 19 at
+    30 deg and unbounded at 40 deg (it diverges)."""
+    s = PlateSolver(p, plates=len(angles))
+    s.set_body([0, 0], [-p.speed0, 0], -np.radians(angles))
+    if not start_substeps:
+        s.advance(0.0, free=False)
+        return s
+    for _ in range(start_substeps):
+        s.substep(np.zeros(len(angles)), s.vel.copy(), start_substeps)
+    s.last_substeps = np.full(len(angles), start_substeps)
+    return s
+
+
 def forces_case(params: dict, alphas: list[int] = ALPHAS) -> dict:
     """All angles in one batched solver (grid fixed to the plate, as in flight), or with
     ``aligned`` one solver per angle whose grid is aligned with the free stream. ``alphas``: a
@@ -304,6 +333,7 @@ def forces_case(params: dict, alphas: list[int] = ALPHAS) -> dict:
     params = dict(params)
     aligned = params.pop("aligned", False)
     t_end, t_start = params.pop("t_end", T_FORCES), params.pop("t_start", T_START)
+    start_substeps = params.pop("start_substeps", 0)
     p = CfdParams(**params)
     n = int(round(t_end * p.chord / p.speed0 / p.control_dt))
     t = np.empty(n)
@@ -314,17 +344,22 @@ def forces_case(params: dict, alphas: list[int] = ALPHAS) -> dict:
     for cols in groups:
         angles = np.array([alphas[j] for j in cols], dtype=float)
         q = CfdParams(**{**params, "plate_angle_deg": -float(angles[0])}) if aligned else p
-        s = PlateSolver(q, plates=len(cols))
-        s.set_body([0, 0], [-p.speed0, 0], -np.radians(angles))
+        s = impulsive_start(q, angles, start_substeps)
+        subs[cols] += s.last_substeps
         for i in range(n):
-            s.advance(0.0, free=False)
-            subs[cols] += s.last_substeps
+            if i > 0:
+                s.advance(0.0, free=False)
+                subs[cols] += s.last_substeps
             t[i] = s.t[0] * p.speed0 / p.chord
             cl[i, cols], cd[i, cols] = s.coefficients()
             if (i + 1) % 250 == 0:
                 log(f"  forces {angles}: step {i + 1}/{n}, cL {np.round(cl[i, cols], 3)}")
     wall = time.perf_counter() - t0
+    bad = [a for j, a in enumerate(alphas) if not np.all(np.isfinite(cl[:, j])) or not np.all(np.isfinite(cd[:, j]))]
+    if bad:
+        raise RuntimeError(f"forces case diverged at alpha {bad} deg (non-finite forces): nothing written")
     out = {"params": p.__dict__, "aligned": aligned, "alphas": list(alphas), "t_end": t_end, "t_start": t_start,
+           **({"start_substeps": start_substeps} if start_substeps else {}),
            "per_alpha": {}, **provenance(wall)}
     for j, a in enumerate(alphas):
         out["per_alpha"][str(a)] = {"cL": period_mean(t, cl[:, j], cl[:, j], t_start), "cD": period_mean(t, cd[:, j], cl[:, j], t_start),
@@ -452,12 +487,12 @@ def impulsive_case(markers="midpoint", retraction=0.0, grids: dict | None = None
 
 def cases() -> list[tuple[str, str, callable]]:
     out = []
-    for name, kw in {**GRIDS, **VARIANTS, **GRIDS_L6, **GRIDS_LOCAL, **GRIDS_LONG, **GRIDS_HAT, **GRIDS_SHEAR, **GRIDS_SHEAR_FINE}.items():
+    for name, kw in {**GRIDS, **VARIANTS, **GRIDS_L6, **GRIDS_LOCAL, **GRIDS_LONG, **GRIDS_HAT, **GRIDS_SHEAR, **GRIDS_SHEAR_FINE, **GRIDS_START}.items():
         if any(c[1] == name for c in out):
             continue
         out.append(("forces", name, lambda alphas, kw=kw: forces_case(kw, alphas)))
         # flight is always in the plate-fixed grid; none for the long runs and the misplaced level
-        if "aligned" not in kw and "t_end" not in kw and name != "c50_in200_edge":
+        if "aligned" not in kw and "t_end" not in kw and "start_substeps" not in kw and name != "c50_in200_edge":
             out.append(("flight", name, lambda kw=kw: flight_case(kw)))
     out.append(("impulsive", "midpoint", lambda: impulsive_case()))
     out.append(("impulsive", "ends", lambda: impulsive_case("ends")))
@@ -510,7 +545,7 @@ def forces_table() -> list[str]:
             cells = [f"{100 * (res[n]['per_alpha'][str(a)][qn]['mean'] / base - 1):+.2f}%" for n in variants]
             out.append(f"| {a} | {qn} | {base:.4f} | " + " | ".join(cells) + " |")
         out.append("")
-    return out + series_l6_table() + finest_grid_table() + local_table() + finest_local_table() + accuracy_table() + treatment_table("hat") + treatment_table("sj") + shear_fine_table() + long_table() + box_table()
+    return out + series_l6_table() + finest_grid_table() + local_table() + finest_local_table() + accuracy_table() + treatment_table("hat") + treatment_table("sj") + shear_fine_table() + long_table() + start_table() + box_table()
 
 
 def series_l6_table() -> list[str]:
@@ -644,12 +679,16 @@ def finest_local_table() -> list[str]:
     plate (the finest grid 2x finer than the default's) and the default grid's (c50_in200) distance
     from it, beside the uniform references."""
     fine400 = part_angles("c50_in400")
+    started = {a: v for a, v in part_angles("c50_in400_start").items() if a not in fine400}
+    fine400.update(started)
     res = computed(["c50_in100", "c50_in200", *UNIFORM])
     if not fine400 or len(res) < 2 + len(UNIFORM):
         return []
     uniform, fine = {n: res[n] for n in UNIFORM}, part_angles("c128_L6")
     out = ["c/400 over the plate (c50_in400, angles computed so far): h -> 0 of c/100, c/200, c/400 at the plate, "
-           "and the default grid's distance from it and from the reference of study 1:", "",
+           "and the default grid's distance from it and from the reference of study 1"
+           + (f" (c50_in400 at {', '.join(str(a) for a in sorted(started))} deg: c50_in400_start, its impulsive start "
+              "resolved in 1000 time steps)" if started else "") + ":", "",
            "| alpha | quantity | c50_in100 | c50_in200 (default) | c50_in400 | order | h->0 | c50_in200 vs h->0 | "
            "reference (study 1) | c50_in200 vs reference | c50_in400 vs reference | SE (c50_in400) |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -785,6 +824,25 @@ def long_table() -> list[str]:
             default = runs.get("c50_in200", {}).get(a)
             cells.append(distance_cell(default[qn]["mean"], lims["uniform"]) if default and "uniform" in lims else "-")
             out.append(f"| {a} | {qn} | " + " | ".join(cells) + " |")
+    return out + [""]
+
+
+def start_table() -> list[str]:
+    """The default grid with its impulsive start resolved in time (c50_in200_start) against the
+    default (c50_in200) at its computed angles: change of each mean, in % and in the two runs'
+    combined batch-means SE."""
+    runs, default = part_angles("c50_in200_start"), part_angles("c50_in200")
+    if not runs or not default:
+        return []
+    out = ["The impulsive start resolved in time (c50_in200_start: its first control step in 480 time steps, the Courant "
+           "rule up to 480) against the default grid's Courant-rule start (c50_in200):", "",
+           "| alpha | quantity | c50_in200 | c50_in200_start | change | change / SE |", "|---|---|---|---|---|---|"]
+    for a in sorted(runs):
+        for qn in ("cL", "cD"):
+            x, y = default[a][qn], runs[a][qn]
+            se = math.hypot(x["se"], y["se"])
+            out.append(f"| {a} | {qn} | {x['mean']:.4f} | {y['mean']:.4f} | {100 * (y['mean'] / x['mean'] - 1):+.2f}% | "
+                       + (f"{(y['mean'] - x['mean']) / se:+.1f} |" if se > 0 else "- |"))
     return out + [""]
 
 

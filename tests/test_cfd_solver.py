@@ -706,3 +706,60 @@ def test_validation_finest_local_table_extrapolates_c100_c200_c400_at_the_comput
     assert len(rows) == 2  # cL and cD at 10 deg only
     assert rows[0][5:8] == ["1.00", "1.0000", "+1.0%"]
     assert rows[0][8] == "1.0000 (c/32-c/80)" and rows[0][10] == "+0.5%"
+
+
+def test_validation_impulsive_start_in_the_courant_rule_or_in_start_substeps(monkeypatch):
+    """experiments/cfd_validation.py: an impulsive start without ``start_substeps`` is one
+    ``advance`` (the Courant rule's steps), bit for bit; with it, the first control step is that many
+    equal time steps of control_dt / start_substeps; a forces case whose forces turn non-finite
+    raises instead of writing means (here the divergence is injected)."""
+    import experiments.cfd_validation as V
+
+    p = CfdParams(**C16)
+    angles = np.array([10.0, 40.0])
+    ref = PlateSolver(p, plates=2)
+    ref.set_body([0, 0], [-p.speed0, 0], -np.radians(angles))
+    ref.advance(0.0, free=False)
+    s = V.impulsive_start(p, angles)
+    np.testing.assert_array_equal(np.concatenate(s.coefficients()), np.concatenate(ref.coefficients()))
+    np.testing.assert_array_equal(s.last_substeps, ref.last_substeps)
+
+    fine = PlateSolver(p, plates=2)
+    fine.set_body([0, 0], [-p.speed0, 0], -np.radians(angles))
+    for _ in range(6):
+        fine.substep(np.zeros(2), fine.vel.copy(), 6)
+    s = V.impulsive_start(p, angles, start_substeps=6)
+    np.testing.assert_array_equal(np.concatenate(s.coefficients()), np.concatenate(fine.coefficients()))
+    np.testing.assert_array_equal(s.last_substeps, [6, 6])
+    assert s.t[0] == pytest.approx(p.control_dt, rel=1e-12)
+    assert not np.allclose(np.concatenate(fine.coefficients()), np.concatenate(ref.coefficients()), rtol=1e-6)
+
+    res = V.forces_case({**C16, "t_end": 0.2, "t_start": 0.0, "start_substeps": 6}, alphas=[40])
+    assert res["start_substeps"] == 6 and "start_substeps" not in res["params"]
+
+    advance = PlateSolver.advance
+
+    def diverges(self, *args, **kwargs):
+        advance(self, *args, **kwargs)
+        self.force[:] = np.nan
+
+    monkeypatch.setattr(PlateSolver, "advance", diverges)
+    with pytest.raises(RuntimeError, match=r"diverged at alpha \[40\]"):
+        V.forces_case({**C16, "t_end": 0.06, "t_start": 0.0}, alphas=[40])
+
+
+def test_validation_start_table_compares_the_resolved_start_with_the_default_at_its_angles(tmp_path, monkeypatch):
+    """experiments/cfd_validation.py: c50_in200_start at one angle against c50_in200 (means
+    1 + 2/200 = 1.01 and 1 + 2/400 = 1.005): -0.50%, in SE units (0.001 each) -3.5."""
+    import json
+
+    import experiments.cfd_validation as V
+
+    monkeypatch.setattr(V, "OUT", tmp_path)
+    (tmp_path / "forces").mkdir()
+    (tmp_path / "forces" / "c50_in200.json").write_text(json.dumps(_forces_case(200, 2.0)))
+    assert V.start_table() == []
+    (tmp_path / "forces" / "c50_in200_start.a40.json").write_text(json.dumps(_forces_case(400, 2.0, alphas=[40])))
+    rows = [r.split(" | ") for r in V.start_table() if r.startswith("| 40 ")]
+    assert [r[:2] for r in rows] == [["| 40", "cL"], ["| 40", "cD"]]
+    assert rows[0][2:] == ["1.0100", "1.0050", "-0.50%", "-3.5 |"]
