@@ -123,7 +123,6 @@ GRIDS_LONG = {f"{n}_long": {**kw, "t_end": 80.0, "t_start": 40.0}
                             **{m: GRIDS_SHEAR[m] for m in ("c50_L6_sj", "c80_L6_sj")}}.items()}
 # and on c/128 (Crank-Nicolson, as c128_L6) at some angles: does it converge to the same limit where it overshoots?
 GRIDS_SHEAR_FINE = {"c128_L6_sj": {**GRIDS_L6["c128_L6"], "jump_correction": "shear"}}
-# the boundary treatments measured against the default's h -> 0: (cases, label)
 # The impulsive start resolved in time. The Courant rule sees the uniform start flow, not the edge
 # speeds the first time step creates: on the default grid the first control step's own Courant
 # number is 0.9 at 0 deg, 4.4 at 30, 9.9 at 40 and 40 at 60 deg (8 time steps; max_cfl 0.75), and
@@ -136,6 +135,7 @@ GRIDS_START = {"c50_in200_start": {**GRIDS_LOCAL["c50_in200"], "max_substeps": 4
 # time steps). Its resolved start, for 40-50 deg: 1000 time steps (2.1x the default's 480; the
 # largest max_substeps allowed), a first-step Courant number of about 0.2 at 40 deg by that scaling.
 GRIDS_START["c50_in400_start"] = {**GRIDS_LOCAL["c50_in400"], "max_substeps": 1000, "start_substeps": 1000}
+# the boundary treatments measured against the default's h -> 0: (cases, label)
 TREATMENTS = {"hat": (GRIDS_HAT, "the 2-point kernel"), "sj": (GRIDS_SHEAR, "the tangential jump correction")}
 
 VARIANTS = {name: {**GRIDS["c50"], **kw} for name, kw in {
@@ -317,12 +317,7 @@ def impulsive_start(p: CfdParams, angles: np.ndarray, start_substeps: int = 0) -
     30 deg and unbounded at 40 deg (it diverges)."""
     s = PlateSolver(p, plates=len(angles))
     s.set_body([0, 0], [-p.speed0, 0], -np.radians(angles))
-    if not start_substeps:
-        s.advance(0.0, free=False)
-        return s
-    for _ in range(start_substeps):
-        s.substep(np.zeros(len(angles)), s.vel.copy(), start_substeps)
-    s.last_substeps = np.full(len(angles), start_substeps)
+    s.advance(0.0, free=False, substeps=start_substeps or None)
     return s
 
 
@@ -688,7 +683,7 @@ def finest_local_table() -> list[str]:
     out = ["c/400 over the plate (c50_in400, angles computed so far): h -> 0 of c/100, c/200, c/400 at the plate, "
            "and the default grid's distance from it and from the reference of study 1"
            + (f" (c50_in400 at {', '.join(str(a) for a in sorted(started))} deg: c50_in400_start, its impulsive start "
-              "resolved in 1000 time steps)" if started else "") + ":", "",
+              f"resolved in {GRIDS_START['c50_in400_start']['start_substeps']} time steps)" if started else "") + ":", "",
            "| alpha | quantity | c50_in100 | c50_in200 (default) | c50_in400 | order | h->0 | c50_in200 vs h->0 | "
            "reference (study 1) | c50_in200 vs reference | c50_in400 vs reference | SE (c50_in400) |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -834,8 +829,9 @@ def start_table() -> list[str]:
     runs, default = part_angles("c50_in200_start"), part_angles("c50_in200")
     if not runs or not default:
         return []
-    out = ["The impulsive start resolved in time (c50_in200_start: its first control step in 480 time steps, the Courant "
-           "rule up to 480) against the default grid's Courant-rule start (c50_in200):", "",
+    n = GRIDS_START["c50_in200_start"]["start_substeps"]
+    out = [f"The impulsive start resolved in time (c50_in200_start: its first control step in {n} time steps, the Courant "
+           f"rule up to {n}) against the default grid's Courant-rule start (c50_in200):", "",
            "| alpha | quantity | c50_in200 | c50_in200_start | change | change / SE |", "|---|---|---|---|---|---|"]
     for a in sorted(runs):
         for qn in ("cL", "cD"):

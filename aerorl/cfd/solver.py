@@ -495,14 +495,15 @@ class PlateSolver:
         return np.minimum(n, max(p.max_substeps, base))
 
     # ------------------------------------------------------------------ time stepping
-    def advance(self, beta_dot, free: bool = True, vel=None, active=None) -> None:
+    def advance(self, beta_dot, free: bool = True, vel=None, active=None, substeps: int | None = None) -> None:
         """One control step at constant pitch rates ``beta_dot`` (N,) for the plates in ``active``
         (a boolean mask, default all); the others keep their state. Plates translate under the
         fluid force and gravity if ``free``; otherwise they move at ``vel`` (N, 2; default: their
-        current velocity). ``last_substeps`` records each plate's time steps (0 if not active)."""
+        current velocity). Each plate takes ``choose_substeps``' time steps, or ``substeps`` where
+        given. ``last_substeps`` records each plate's time steps (0 if not active)."""
         rate = np.array(np.broadcast_to(np.asarray(beta_dot, dtype=float), (self.N,)))
         active = np.ones(self.N, bool) if active is None else np.asarray(active, bool)
-        n_sub = self.choose_substeps(rate)
+        n_sub = self.choose_substeps(rate) if substeps is None else np.full(self.N, int(substeps))
         target = None
         if not free:
             target = self.vel.copy() if vel is None else np.array(np.broadcast_to(np.asarray(vel, dtype=float), (self.N, 2)))
