@@ -697,6 +697,33 @@ def finest_local_table() -> list[str]:
         out.append(f"| {a} | {qn} | " + " | ".join(f"{v:.4f}" for v in vals) + f" | {order_text(c)} | {c['extrapolated']:.4f} | "
                    f"{distance_cell(vals[1], c)} | {ref['extrapolated']:.4f} ({where}) | {distance_cell(vals[1], ref)} | "
                    f"{distance_cell(vals[2], ref)} | {fine400[a][qn]['se']:.4f} |")
+    return out + [""] + history_convergence(res["c50_in100"], res["c50_in200"], fine400)
+
+
+def history_convergence(coarse: dict, mid: dict, fine400: dict) -> list[str]:
+    """Whether the force histories themselves converge, whatever a window's mean does: the RMS over
+    T_START to the end of the difference between consecutive grids (c/100 to c/200, c/200 to c/400 at
+    the plate), and its ratio (2^p at order p), at each angle of c50_in400."""
+    out = [f"The force histories on c/100, c/200, c/400 at the plate: RMS of the difference between consecutive grids over "
+           f"{T_START:g}-{T_FORCES:g} c/U0, and its ratio (2^p at order p):", "",
+           "| alpha | cL: c/200 - c/100 | cL: c/400 - c/200 | ratio | cD: c/200 - c/100 | cD: c/400 - c/200 | ratio |",
+           "|---|---|---|---|---|---|---|"]
+    validated = {(a, qn) for a, qn, _ in QUANTITIES}  # no lift at 0 deg (zero by symmetry)
+    for a in sorted(fine400):
+        runs = [coarse["per_alpha"][str(a)], mid["per_alpha"][str(a)], fine400[a]]
+        t = np.asarray(runs[0]["t"])
+        if any(len(r["t"]) != len(t) or not np.allclose(r["t"], t) for r in runs):
+            raise ValueError(f"forces at {a} deg: the three grids' histories are not sampled at the same times")
+        m = t >= T_START
+        cells = []
+        for key, qn in (("cl", "cL"), ("cd", "cD")):
+            if (a, qn) not in validated:
+                cells += ["-"] * 3
+                continue
+            q = [np.asarray(r[key])[m] for r in runs]
+            d1, d2 = (float(np.sqrt(np.mean((q[i + 1] - q[i]) ** 2))) for i in (0, 1))
+            cells += [f"{d1:.4f}", f"{d2:.4f}", f"{d1 / d2:.2f}"]
+        out.append(f"| {a} | " + " | ".join(cells) + " |")
     return out + [""]
 
 

@@ -633,9 +633,13 @@ def test_validation_treatment_table_sets_each_grid_beside_the_default_boundary_a
 
 
 def _forces_case(cpc, k, alphas=None, odd=None, ms=5.0):
-    """A synthetic forces case of experiments/cfd_validation.py: every mean 1 + k h (+0.05 at angle ``odd``)."""
+    """A synthetic forces case of experiments/cfd_validation.py: every mean 1 + k h (+0.05 at angle
+    ``odd``), its histories over 0.1-35 c/U0 1 + k h (1 + sin t) (cD twice that error)."""
     alphas = alphas or [0, 10, 20, 30, 40, 50, 60]
-    per = {str(a): {q: {"mean": 1 + k / cpc + (0.05 if a == odd else 0.0), "se": 0.001} for q in ("cL", "cD")} for a in alphas}
+    t = np.round(np.arange(1, 351) * 0.1, 10)
+    per = {str(a): {**{q: {"mean": 1 + k / cpc + (0.05 if a == odd else 0.0), "se": 0.001} for q in ("cL", "cD")},
+                    "t": t.tolist(), "cl": (1 + k / cpc * (1 + np.sin(t))).tolist(),
+                    "cd": (1 + 2 * k / cpc * (1 + np.sin(t))).tolist()} for a in alphas}
     return {"params": {"cells_per_chord": cpc}, "alphas": alphas, "per_alpha": per, "wall_s": 10.0, "ms_per_plate_control_step": ms}
 
 
@@ -701,11 +705,23 @@ def test_validation_finest_local_table_extrapolates_c100_c200_c400_at_the_comput
     assert V.finest_local_table() == []
     for n, cpc in (("c32_L6", 32), ("c50_L6", 50), ("c80_L6", 80), ("c50_in100", 100), ("c50_in200", 200)):
         (tmp_path / "forces" / f"{n}.json").write_text(json.dumps(_forces_case(cpc, 2.0)))
-    (tmp_path / "forces" / "c50_in400.a10.json").write_text(json.dumps(_forces_case(400, 2.0, alphas=[10])))
-    rows = [r.split(" | ") for r in V.finest_local_table() if r.startswith("| 10 ")]
-    assert len(rows) == 2  # cL and cD at 10 deg only
+    (tmp_path / "forces" / "c50_in400.a0-10.json").write_text(json.dumps(_forces_case(400, 2.0, alphas=[0, 10])))
+    out = V.finest_local_table()
+    k = next(i for i, r in enumerate(out) if r.startswith("The force histories"))
+    rows = [r.split(" | ") for r in out[:k] if r.startswith("| 10 ")]
+    assert len(rows) == 2  # cL and cD at 10 deg
     assert rows[0][5:8] == ["1.00", "1.0000", "+1.0%"]
     assert rows[0][8] == "1.0000 (c/32-c/80)" and rows[0][10] == "+0.5%"
+    # the histories' differences halve with h: (1/100 - 1/200) / (1/200 - 1/400) = 2; no lift at 0 deg
+    hist = {r.split(" | ")[0][2:]: r.rstrip(" |").split(" | ")[1:] for r in out[k:] if r[:3] in ("| 0", "| 1")}
+    rms = np.sqrt(np.mean((1 + np.sin(np.arange(150, 351) * 0.1)) ** 2))
+    assert hist["10"] == [f"{0.01 * rms:.4f}", f"{0.005 * rms:.4f}", "2.00", f"{0.02 * rms:.4f}", f"{0.01 * rms:.4f}", "2.00"]
+    assert hist["0"][:3] == ["-", "-", "-"] and hist["0"][5] == "2.00"
+    shifted = _forces_case(400, 2.0, alphas=[0, 10])
+    shifted["per_alpha"]["10"]["t"] = (np.asarray(shifted["per_alpha"]["10"]["t"]) + 0.05).tolist()
+    (tmp_path / "forces" / "c50_in400.a0-10.json").write_text(json.dumps(shifted))
+    with pytest.raises(ValueError, match="at 10 deg: the three grids' histories are not sampled at the same times"):
+        V.finest_local_table()
 
 
 def test_validation_impulsive_start_in_the_courant_rule_or_in_start_substeps(monkeypatch):
