@@ -132,8 +132,11 @@ GRIDS_SHEAR_FINE = {"c128_L6_sj": {**GRIDS_L6["c128_L6"], "jump_correction": "sh
 GRIDS_START = {"c50_in200_start": {**GRIDS_LOCAL["c50_in200"], "max_substeps": 480, "start_substeps": 480}}
 # c/400 over the plate diverges in its first control step at 40 deg with the Courant rule's start
 # (the first-step Courant number grows as h^(-3/2) near the edges: 2.8x the default grid's at equal
-# time steps). Its resolved start, for 40-50 deg: 1000 time steps (2.1x the default's 480; the
-# largest max_substeps allowed), a first-step Courant number of about 0.2 at 40 deg by that scaling.
+# time steps). Its resolved start, for 40-60 deg: 1000 time steps (2.1x the default's 480; the
+# largest max_substeps allowed). The flow that start leaves has a Courant number of 0.049, 0.056,
+# 0.060 at 40, 50, 60 deg at its time step (the default's 480-step start: 0.012-0.066 at 0-60;
+# its Courant-rule start: 0.94, 4.4, 9.9, 40 at 0, 30, 40, 60), and the rule takes the next
+# control step in 66-81 time steps.
 GRIDS_START["c50_in400_start"] = {**GRIDS_LOCAL["c50_in400"], "max_substeps": 1000, "start_substeps": 1000}
 # the boundary treatments measured against the default's h -> 0: (cases, label)
 TREATMENTS = {"hat": (GRIDS_HAT, "the 2-point kernel"), "sj": (GRIDS_SHEAR, "the tangential jump correction")}
