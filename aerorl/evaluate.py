@@ -4,7 +4,10 @@ RUN_DIR is a single run's directory, one ``member_XX`` directory of an ensemble 
 ensemble run's top directory (then every member is evaluated in turn, each figure in its member
 directory, and a last line counts the members that won). The tested policy (``policy.pt``: the final one for Task 1, the best one for Task 2) is run
 deterministically on the run's test sets (or on the named sets: fixed, eval4, eval11,
-random100, ood); won/lost and the returns are printed and ``test.png`` is written.
+random100, ood); won/lost and the returns are printed and ``test.png`` is written. A CFD run's
+solver is a local server, or the one of ``--cfd-host``/``--cfd-port``: never the address in the run
+directory's configuration (a run folder received from someone else cannot send ``$AERORL_CFD_TOKEN``
+elsewhere).
 """
 
 from __future__ import annotations
@@ -25,9 +28,13 @@ from aerorl.envs.task import eval_set
 from aerorl.plots import run_figure
 from aerorl.tensorfile import load_tensors, require_keys
 from aerorl.training import agent_kwargs, test_policy
+from aerorl.training.settings import take_user_keys
 
 
-def load_run(run_dir: Path):
+def load_run(run_dir: Path, cfd_server: dict | None = None):
+    """(config, task, agent, policy) of a finished run directory. ``cfd_server``: the user's
+    ``env.cfd.host``/``port`` (dotted keys; default none: a local server), which replace the run's
+    own (a run folder does not choose where the CFD token goes; see USER_KEYS)."""
     from omegaconf import OmegaConf
 
     cfg_file = rf.config_path(run_dir)
@@ -35,6 +42,9 @@ def load_run(run_dir: Path):
         raise FileNotFoundError(f"{run_dir} is not a finished run directory (needs {rf.CONFIG} and {rf.POLICY}, "
                                 f"or {rf.MEMBER_PREFIX}XX/ directories holding them)")
     cfg = OmegaConf.load(cfg_file)
+    note = take_user_keys(cfg, cfd_server or {})
+    if note:
+        print(note + " (--cfd-host H --cfd-port P connects to a running server)", file=sys.stderr)
     cfg.members = 1
     cfg.device = "cpu"
     task = make_task(cfg.env)
@@ -67,10 +77,10 @@ def member_dirs(run_dir: Path) -> list[Path]:
     return sorted(d for d in run_dir.glob(rf.MEMBER_PREFIX + "[0-9]*") if d.is_dir() and (d / rf.POLICY).exists())
 
 
-def evaluate_run(run_dir: Path, sets, seed: int, out: Path | None, label: str = "") -> bool:
+def evaluate_run(run_dir: Path, sets, seed: int, out: Path | None, label: str = "", cfd_server: dict | None = None) -> bool:
     """Test the policy of one run (or member) directory, print its verdicts, write its figure;
     whether every set was won. Raises FileNotFoundError, KeyError or FileFormatError on bad input."""
-    cfg, task, agent, policy = load_run(run_dir)
+    cfg, task, agent, policy = load_run(run_dir, cfd_server)
     names = sets or list(cfg.env.test_sets)
     sets_xy = {n: task.check_target(eval_set(n, task), f"--set {n}").reshape(-1, 2) for n in names}
     hist = rf.read_eval(run_dir / rf.EVAL) if (run_dir / rf.EVAL).exists() else None
@@ -98,17 +108,23 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None,
                     help="figure path (default RUN_DIR/test.png); for an ensemble's top directory, a folder "
                          "receiving member_XX.png (default: each member's directory)")
+    ap.add_argument("--cfd-host", default=None, help="a CFD run's solver: connect to the server at this address "
+                    "(default: start a local one; the run directory's own env.cfd.host is never used)")
+    ap.add_argument("--cfd-port", type=int, default=None, help="the port of --cfd-host")
     args = ap.parse_args(argv)
+    if (args.cfd_host is None) != (args.cfd_port is None):
+        ap.error("--cfd-host and --cfd-port go together")
+    server = {"env.cfd.host": args.cfd_host, "env.cfd.port": args.cfd_port}
     members = member_dirs(args.run_dir)
     try:
         if not members:
-            return 0 if evaluate_run(args.run_dir, args.sets, args.seed, args.out) else 1
+            return 0 if evaluate_run(args.run_dir, args.sets, args.seed, args.out, cfd_server=server) else 1
         if args.out is not None:
             args.out.mkdir(parents=True, exist_ok=True)
         won = []
         for i, d in enumerate(members):
             out = None if args.out is None else args.out / f"{d.name}.png"
-            won.append(evaluate_run(d, args.sets, args.seed, out, label=f"[{d.name}, {i + 1}/{len(members)}] "))
+            won.append(evaluate_run(d, args.sets, args.seed, out, label=f"[{d.name}, {i + 1}/{len(members)}] ", cfd_server=server))
     except (FileNotFoundError, KeyError, FileFormatError, ConfigError, CfdServerError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -7,7 +7,10 @@ outputs into Hydra's run directory.
 
 ``resume=<run dir>`` continues a killed run from its last checkpoint, with the configuration saved
 in that directory (``config.yaml``; overrides beside it may only repeat it, or set ``progress``,
-``threads``, ``checkpoint_every``, ``tb_loss_every``), and skips a finished one. The directory is taken literally:
+``threads``, ``checkpoint_every``, ``tb_loss_every``), and skips a finished one. Where its CFD solver
+runs is this command's choice, never the directory's: ``env.cfd.host``, ``port``, ``token`` and
+``cache_dir`` are taken from the command line (``+env.cfd.host=H +env.cfd.port=P``; default: a
+local server), so a run folder received from someone else cannot send ``$AERORL_CFD_TOKEN`` elsewhere. The directory is taken literally:
 a sweep's job directory (``multirun/<date>/<time>/agent=sac,seed=0``) needs no quoting. A sweep
 resumes as a whole when the same multirun is rerun with its ``hydra.sweep.dir``.
 
@@ -24,7 +27,7 @@ import hydra
 from omegaconf import DictConfig
 
 from aerorl.errors import ConfigError, FileFormatError
-from aerorl.training.settings import FREE_ON_RESUME
+from aerorl.training.settings import FREE_ON_RESUME, USER_KEYS, take_user_keys
 
 RESUME = "resume"
 
@@ -67,7 +70,7 @@ def resumed_config(cfg, run_dir: str, overrides):
                           f"(written when a run starts); {saved_file} does not exist")
     saved = OmegaConf.load(saved_file)
     for key, text in _override_keys(overrides):
-        if key == RESUME or key.startswith("hydra.") or key == "hydra":
+        if key == RESUME or key.startswith("hydra.") or key == "hydra" or key in USER_KEYS:
             continue
         mine = OmegaConf.select(cfg, key, default=None)
         if key in FREE_ON_RESUME:
@@ -80,6 +83,9 @@ def resumed_config(cfg, run_dir: str, overrides):
                 f"{key}={plain[0]!r}", f"{key}={plain[1]!r}, ")
             raise ConfigError(f"{given} is not allowed with {RESUME}={run_dir}: the run continues with its own "
                               f"configuration ({kept}{saved_file}); leave {text!r} out, or start a new run")
+    note = take_user_keys(saved, cfg)
+    if note:
+        print(note + " (+env.cfd.host=H +env.cfd.port=P connects to a running server)", file=sys.stderr)
     return saved
 
 

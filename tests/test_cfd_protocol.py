@@ -699,7 +699,7 @@ def test_operator_cache_keeps_sets_in_use_and_a_bounded_number_of_unused_ones():
 
 
 def test_is_loopback():
-    from aerorl.cfd.server import is_loopback
+    from aerorl.cfd.protocol import is_loopback
 
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.10") and not is_loopback("example.org")

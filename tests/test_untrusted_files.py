@@ -121,3 +121,143 @@ def test_evaluate_refuses_a_policy_that_does_not_fit_the_run(tmp_path):
                            env=env, timeout=600)
         assert q.returncode == 2 and message in q.stderr and "policy.pt" in q.stderr, q.stderr[-2000:]
         assert "Traceback" not in q.stderr
+
+
+# ------------------------------------------------------------------ a run folder and the CFD token
+class Listener:
+    """A loopback socket that accepts connections and records every byte it is sent."""
+
+    def __init__(self):
+        import socket
+        import threading
+
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.received, self.connections = b"", 0
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self):
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                return
+            self.connections += 1
+            conn.settimeout(2.0)
+            try:
+                while chunk := conn.recv(65536):
+                    self.received += chunk
+            except OSError:
+                pass
+            conn.close()
+
+    def close(self):
+        self.sock.close()
+
+
+TOKEN = "s3cret-token-of-the-user"
+TINY_CFD = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5,
+            "center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}
+
+
+def received_cfd_run(tmp_path, compose_cfg, port: int) -> Path:
+    """A finished CFD run folder (tiny grid, 3 control steps) whose config.yaml points its solver at
+    127.0.0.1:``port``: what someone else could send."""
+    from omegaconf import OmegaConf
+
+    from aerorl.envs import make_task
+    from aerorl.training import agent_kwargs
+
+    over = ["env=cfd", "env.task.max_steps=3", *[f"env.cfd.solver.{k}={v}" for k, v in TINY_CFD.items()],
+            "env.cfd.host=127.0.0.1", f"env.cfd.port={port}", f"env.cfd.cache_dir={tmp_path / 'theirs'}"]
+    cfg = compose_cfg(*over)
+    run = tmp_path / "received"
+    run.mkdir()
+    OmegaConf.save(cfg, run / rf.CONFIG)
+    task = make_task(cfg.env)
+    agent = SAC(task.obs_dim, task.act_dim, seed=0, **agent_kwargs(cfg))
+    torch.save({"actor": agent.actor_state(0), "algo": "sac", "policy": "final", "episode": 0}, run / rf.POLICY)
+    return run
+
+
+def test_a_received_run_folder_does_not_send_the_token_to_its_server(tmp_path, compose_cfg, monkeypatch, capsys):
+    """evaluate RUN starts a local server (or the one of --cfd-host): the address in RUN/config.yaml
+    gets no connection, so no token, and the user is told; the cache directory is the user's too."""
+    from aerorl.evaluate import main
+
+    fake = Listener()
+    try:
+        run = received_cfd_run(tmp_path, compose_cfg, fake.port)
+        monkeypatch.setenv("AERORL_CFD_TOKEN", TOKEN)
+        monkeypatch.setenv("AERORL_CFD_CACHE", str(tmp_path / "mine"))
+        code = main([str(run)])
+        assert code in (0, 1)  # evaluated (won or lost), on a local server
+        assert fake.connections == 0 and TOKEN.encode() not in fake.received
+        err = capsys.readouterr().err
+        assert f"127.0.0.1:{fake.port}" in err and "not used" in err
+        assert not (tmp_path / "theirs").exists() and (tmp_path / "mine").is_dir()
+    finally:
+        fake.close()
+
+
+def test_the_cfd_server_of_an_evaluation_is_the_command_lines(tmp_path, compose_cfg, monkeypatch):
+    """--cfd-host/--cfd-port are where the token goes (here a listener that is not a server: the
+    evaluation fails with a message, after sending its hello there)."""
+    from aerorl.evaluate import main
+
+    fake, theirs = Listener(), Listener()
+    try:
+        run = received_cfd_run(tmp_path, compose_cfg, theirs.port)
+        monkeypatch.setenv("AERORL_CFD_TOKEN", TOKEN)
+        monkeypatch.setenv("AERORL_CFD_CACHE", str(tmp_path / "mine"))
+        fake.sock.settimeout(None)
+        code = main([str(run), "--cfd-host", "127.0.0.1", "--cfd-port", str(fake.port)])
+        assert code == 2  # no answer: a CfdServerError, reported
+        assert theirs.connections == 0 and fake.connections == 1 and TOKEN.encode() in fake.received
+        with pytest.raises(SystemExit):
+            main([str(run), "--cfd-host", "127.0.0.1"])  # a host without its port
+    finally:
+        fake.close()
+        theirs.close()
+
+
+def test_a_resumed_run_takes_its_cfd_server_from_the_command(tmp_path, compose_cfg):
+    """resume=RUN keeps the run's numbers (its solver) but not its server address: null (a local
+    server) unless this command names one; a checkpoint written with the old address still matches."""
+    from aerorl.train import resumed_config
+    from aerorl.training.settings import FREE_ON_RESUME, run_config, without_user_keys
+
+    fake = Listener()
+    try:
+        run = received_cfd_run(tmp_path, compose_cfg, fake.port)
+        cfg = resumed_config(compose_cfg(), str(run), [f"resume={run}"])
+        assert cfg.env.cfd.host is None and cfg.env.cfd.port is None and cfg.env.cfd.cache_dir is None
+        assert cfg.env.cfd.solver.cells_per_chord == 16  # the run's own solver
+        mine = resumed_config(compose_cfg("+env.cfd.host=localhost", "+env.cfd.port=5555"), str(run),
+                              [f"resume={run}", "+env.cfd.host=localhost", "+env.cfd.port=5555"])
+        assert (mine.env.cfd.host, mine.env.cfd.port) == ("localhost", 5555)
+        from omegaconf import OmegaConf
+
+        saved = OmegaConf.to_container(OmegaConf.load(run / rf.CONFIG), resolve=True)
+        old = {k: v for k, v in saved.items() if k not in (*FREE_ON_RESUME, "record_training")}  # as checkpoints held it
+        assert old["env"]["cfd"]["port"] == fake.port and without_user_keys(old) == run_config(cfg)
+        assert fake.connections == 0
+    finally:
+        fake.close()
+
+
+def test_a_client_warns_before_it_speaks_to_a_server_off_loopback(capsys, monkeypatch):
+    """0.0.0.0 is not a loopback address (on Linux it reaches this machine): the warning names the
+    address and the token before anything is sent; the server's absence is then a CfdServerError."""
+    from aerorl.cfd.client import CfdBatchPhysics, CfdServerError
+
+    monkeypatch.setenv("AERORL_CFD_TOKEN", TOKEN)
+    fake = Listener()
+    try:
+        with pytest.raises(CfdServerError):
+            CfdBatchPhysics(1, TINY_CFD, host="0.0.0.0", port=fake.port, connect_timeout=1.0)
+    finally:
+        fake.close()
+    err = capsys.readouterr().err
+    assert f"WARNING: connecting to the CFD server at 0.0.0.0:{fake.port}, not on loopback" in err and "AERORL_CFD_TOKEN" in err

@@ -211,6 +211,10 @@ class CfdBatchPhysics:
                 server = ServerProcess(cache_dir, start_timeout, threads, server_cmd)
             self.server = server.acquire()
             host, port = server.host, server.port
+        elif not P.is_loopback(str(host)):
+            print(f"WARNING: connecting to the CFD server at {host}:{port}, not on loopback: the stream is plaintext"
+                  + (f" and carries ${TOKEN_ENV}" if self.token else "") + "; tunnel it (e.g. ssh -L) across networks",
+                  file=sys.stderr, flush=True)
         self.host, self.port = host, port
         self._connect()
         self.control_dt = float(self.server_info["control_dt"])

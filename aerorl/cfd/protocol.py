@@ -11,6 +11,7 @@ how much had arrived when it passed.
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import math
 import socket
@@ -175,3 +176,13 @@ def vector(msg: dict, key: str, n: int, required: bool = True, value=None):
     if not isinstance(v, list) or len(v) != n or not all(is_finite_number(e) for e in v):
         raise ProtocolError("bad_value", f"field '{key}' must be a list of {n} finite numbers, got {_short(v)}")
     return [float(e) for e in v]
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` names this machine's loopback interface (``localhost``, 127.0.0.0/8, ::1)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hmac
-import ipaddress
 import logging
 import math
 import os
@@ -474,15 +473,6 @@ def _client_thread(conn, addr, session, idle_timeout, frame_timeout, done):
     log.info("client %s:%d done", *addr[:2])
 
 
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 def serve(host: str = "127.0.0.1", port: int = 0, once: bool = False, cache_dir=None,
           idle_timeout: float | None = SERVER_LIMITS["idle_timeout"], exit_with_parent: bool = False,
           max_connections: int = SERVER_LIMITS["connections"], frame_timeout: float = SERVER_LIMITS["frame_timeout"],
@@ -494,7 +484,7 @@ def serve(host: str = "127.0.0.1", port: int = 0, once: bool = False, cache_dir=
     ``max_connections`` clients at a time; one more is answered ``busy`` and closed. ``token``:
     the shared secret every ``hello`` must carry (None: none required).
     """
-    if not is_loopback(host):
+    if not P.is_loopback(host):
         print(f"WARNING: the CFD server listens on {host}, not on loopback: any host that reaches it can use it"
               + ("" if token else " (no --token is set)") + "; the stream is plaintext: tunnel it (e.g. ssh -L) across networks",
               file=sys.stderr, flush=True)

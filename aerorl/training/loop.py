@@ -38,7 +38,7 @@ from aerorl.training.metrics import EpisodeMetrics
 from aerorl.training.recorder import TrainingRecorder
 from aerorl.training.rollout import test_policy
 from aerorl.training.report import job_label, log, to_log_files
-from aerorl.training.settings import agent_kwargs, key_settings, run_config
+from aerorl.training.settings import agent_kwargs, key_settings, run_config, without_user_keys
 from aerorl.training.signals import CheckpointOnSignal
 from aerorl.training.tblog import StepMetrics, flat_hparams, log_config_text, log_hparams, log_updates
 
@@ -468,7 +468,8 @@ class Trainer:
         if d is None:
             return False
         plain = checkpoint.read_meta(d)
-        if plain.get("config") != self._run_config():
+        saved = plain.get("config")
+        if not isinstance(saved, dict) or without_user_keys(saved) != self._run_config():
             raise ConfigError(f"{self.run_dir} holds a checkpoint of another configuration; resume it with the "
                               f"same settings (see {self.run_dir / rf.CONFIG}) or use a new run directory")
         checkpoint.restore(d, plain, self, self.buffer, self.agent.device, "a checkpoint of this run")

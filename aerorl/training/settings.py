@@ -29,6 +29,40 @@ def key_settings(cfg) -> dict:
 
 FREE_ON_RESUME = ("progress", "threads", "checkpoint_every", "tb_loss_every")  # keys a resume may change: not the run's numbers
 
+# Where a CFD run's solver is and what it is told: the user's, never a loaded run folder's (a folder
+# received from someone else must not choose where $AERORL_CFD_TOKEN goes, nor where files are
+# written). A resumed or evaluated run takes them from this command (null: a local server).
+USER_KEYS = ("env.cfd.host", "env.cfd.port", "env.cfd.token", "env.cfd.cache_dir")
+
+
+def without_user_keys(c: dict) -> dict:
+    """``c`` (a plain configuration) without the keys of USER_KEYS (which do not change numbers)."""
+    cfd = c.get("env", {}).get("cfd") if isinstance(c.get("env"), dict) else None
+    if isinstance(cfd, dict):
+        c = {**c, "env": {**c["env"], "cfd": {k: v for k, v in cfd.items() if "env.cfd." + k not in USER_KEYS}}}
+    return c
+
+
+def take_user_keys(loaded, mine) -> str | None:
+    """Set the USER_KEYS of the loaded configuration ``loaded`` (a run folder's) to those of
+    ``mine`` (this command's configuration or a dict of dotted keys; missing: null). A note naming
+    the loaded server address that is not used, or None."""
+    from omegaconf import OmegaConf
+
+    if OmegaConf.select(loaded, "env.cfd", default=None) is None:
+        return None
+    was = {k: OmegaConf.select(loaded, k, default=None) for k in USER_KEYS}
+    for k in USER_KEYS:
+        v = mine.get(k) if isinstance(mine, dict) else OmegaConf.select(mine, k, default=None)
+        OmegaConf.update(loaded, k, v, merge=False)
+    host, port = was["env.cfd.host"], was["env.cfd.port"]
+    now = OmegaConf.select(loaded, "env.cfd.host", default=None), OmegaConf.select(loaded, "env.cfd.port", default=None)
+    if host is not None and (host, port) != now:
+        return (f"note: the run's configuration names the CFD server {host}:{port}; it is not used (a run folder does not "
+                "choose where the CFD token goes): " + ("a local server is started" if now[0] is None else
+                                                         f"connecting to {now[0]}:{now[1]}, as this command says"))
+    return None
+
 
 def run_config(cfg) -> dict:
     """The configuration that determines a run's numbers (what a resume must match)."""
@@ -39,4 +73,4 @@ def run_config(cfg) -> dict:
         c.pop(k, None)
     if not c.get("record_training", False):  # as in checkpoints written before the key existed
         c.pop("record_training", None)
-    return c
+    return without_user_keys(c)
