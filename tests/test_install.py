@@ -1,6 +1,12 @@
 """A plain (non-editable) install works: the wheel built from this checkout, installed in a fresh
-virtualenv that reuses the installed torch (``--system-site-packages``), runs from another directory:
-``python -m aerorl``, ``aerorl-train`` (10 episodes), ``aerorl-evaluate``, Hydra's tab completion.
+virtualenv that reuses the dependencies (torch, gymnasium, hydra, ...) of the environment running
+the tests, runs from another directory: ``python -m aerorl``, ``aerorl-train`` (10 episodes),
+``aerorl-evaluate``, Hydra's tab completion.
+
+That environment is a virtualenv or the system's install, whichever runs pytest: the new
+virtualenv is given its site-packages (``outer_site_dirs``) through a .pth file, not through
+``--system-site-packages``, which would give it the system's packages only (a virtualenv's
+dependencies would then be missing).
 
 About a minute; deselect with ``-m "not install"``."""
 
@@ -27,6 +33,24 @@ def run(cmd, cwd, timeout=300, **env):
     return p
 
 
+def outer_site_dirs() -> list[str]:
+    """The site-packages directories of the interpreter running the tests, in its order: a
+    virtualenv's (with the system's after them where it was made with --system-site-packages), or
+    the system's; the user site where it is enabled."""
+    import site
+    import sysconfig
+
+    dirs = list(site.getsitepackages())
+    if site.ENABLE_USER_SITE:
+        dirs.append(site.getusersitepackages())
+    dirs += [sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]]
+    out: list[str] = []
+    for d in dirs:
+        if d not in out and Path(d).is_dir():
+            out.append(d)
+    return out
+
+
 @pytest.fixture(scope="module")
 def venv(tmp_path_factory):
     """bin/ of a virtualenv where the wheel of this checkout is installed (not editable)."""
@@ -42,8 +66,13 @@ def venv(tmp_path_factory):
     run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", tmp / "dist", src], tmp)
     wheels = list((tmp / "dist").glob("aerorl-*.whl"))
     assert len(wheels) == 1
-    run([sys.executable, "-m", "venv", "--system-site-packages", tmp / "venv"], tmp)
+    run([sys.executable, "-m", "venv", tmp / "venv"], tmp)
     bin_dir = tmp / "venv" / "bin"
+    # the outer environment's site-packages after the new one's: site.addsitedir also runs their .pth
+    # files, as for the system's site-packages of a --system-site-packages virtualenv
+    purelib = run([bin_dir / "python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], tmp).stdout.strip()
+    lines = [f"import site; site.addsitedir({d!r})" for d in outer_site_dirs()]
+    (Path(purelib) / "_outer_site_packages.pth").write_text("\n".join(lines) + "\n")
     # --no-index: nothing is downloaded; the dependencies (torch, hydra, ...) are the reused site-packages'
     run([bin_dir / "python", "-m", "pip", "install", "-q", "--no-index", "--force-reinstall", "--no-deps", wheels[0]], tmp)
     work = tmp / "elsewhere"
