@@ -26,6 +26,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
+from aerorl.cfd.grids import register_configs
 from aerorl.errors import ConfigError, FileFormatError
 from aerorl.training.settings import FREE_ON_RESUME, USER_KEYS, take_user_keys
 
@@ -42,6 +43,7 @@ def config_dir() -> str:
 
 
 CONF_DIR = config_dir()
+register_configs()  # the named CFD grids: cfd_grid=NAME
 
 
 def summary(results: list[dict]) -> str:

@@ -1,11 +1,11 @@
 """Cost of each CFD grid per plate control step: the solver batched on grids of the validation study.
 
-    taskset -c 1 env OMP_NUM_THREADS=1 python benchmarks/cfd_grids.py [--grids c50 c50_L6 c50_in200]
+    taskset -c 1 env OMP_NUM_THREADS=1 python benchmarks/cfd_grids.py [--grids c50_L4 c50_L6 c50_in200]
         [--plates 20] [--steps 150] [--repeats 3] [--json out.json]
 
-``--grids``: case names of experiments/cfd_validation.py (c50: the 4-level box of the first series
-and of benchmarks/cfd_step.py; c50_L6: its 6-level box; c50_in200: c/200 over the plate, the
-default grid; any other of its grids). Each arm steps ``--plates`` plates batched from its own
+``--grids``: case names of experiments/cfd_validation.py (c50_L4: the 4-level box of the first series
+and of benchmarks/cfd_step.py; c50_L6: its 6-level box, the training grid c50; c50_in200: c/200 over the plate, the
+reference grid; any other of its grids). Each arm steps ``--plates`` plates batched from its own
 converged initial flow (the solver's cache), each plate replaying a different recorded pitch-rate
 sequence from the archived CFD test episodes (as benchmarks/cfd_step.py). The arms alternate
 ``--repeats`` times; medians, the ratio to the first arm per repeat, the substeps per control step
@@ -38,7 +38,7 @@ KNOWN = {**GRIDS, **GRIDS_L6, **GRIDS_LOCAL}
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--grids", nargs="+", default=["c50", "c50_L6", "c50_in200"], choices=sorted(KNOWN), metavar="GRID",
+    ap.add_argument("--grids", nargs="+", default=["c50_L4", "c50_L6", "c50_in200"], choices=sorted(KNOWN), metavar="GRID",
                     help=f"validation grids, the first the baseline (among {', '.join(sorted(KNOWN))})")
     ap.add_argument("--plates", type=int, default=20)
     ap.add_argument("--steps", type=int, default=150)

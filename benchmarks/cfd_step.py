@@ -42,8 +42,8 @@ from experiments.cfd_validation import GRIDS, archived_episodes  # noqa: E402
 
 GRID_KEYS = ("cells_per_chord", "nx", "ny", "levels")
 # the benchmark's grid: c/50, 200 x 128 x 4 levels (the first generation's default; --solver levels=6: its
-# 6-level box), explicit diffusion, as the validation's case c50
-BENCH_GRID = GRIDS["c50"]
+# 6-level box), explicit diffusion, as the validation's case c50_L4
+BENCH_GRID = GRIDS["c50_L4"]
 
 
 def parse_kv(items):

@@ -2,8 +2,8 @@
 # docs/configuration.md; values are the paper's baseline (Berger et al. 2024, Tables 2-4).
 defaults:
   - agent: sac
+  - cfd_grid: null     # a named CFD grid over env.cfd.solver (aerorl/cfd/grids.py): env=cfd selects c50; cfd_grid=c50_in200
   - env: low_order
-  - cfd_grid: null     # a named CFD grid over env.cfd.solver (conf/cfd_grid/; cfd_grid=c50)
   - _self_
 
 seed: 0              # drives torch, numpy and the environment

@@ -1,6 +1,6 @@
 """Validation study of the CFD solver (docs/cfd.md): one JSON file per case, tables and figures.
 
-    python experiments/cfd_validation.py run [--only forces,flight,impulsive] [--cases c50,c80]
+    python experiments/cfd_validation.py run [--only forces,flight,impulsive] [--cases c50_L4,c80]
     python experiments/cfd_validation.py report      # docs/results/cfd/tables.md and docs/img/cfd_*.png
 
 ``run`` computes every case that has no file yet under docs/results/cfd/<study>/<case>.json (each
@@ -51,6 +51,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from aerorl.cfd.flow_cache import initial_flow  # noqa: E402
+from aerorl.cfd.grids import uniform as finest  # noqa: E402
 from aerorl.cfd.solver import SOLVER_VERSION, CfdParams, PlateSolver  # noqa: E402
 from aerorl.quasi_steady import PlateParams, QuasiSteadyPhysics  # noqa: E402
 from experiments.archive import machine_provenance  # noqa: E402
@@ -63,17 +64,9 @@ T_FORCES, T_START = 35.0, 15.0  # run length and start of the averaging window, 
 TARGET = (-0.02, 0.002)
 
 
-def finest(cpc: int, width: float = 4.0, height: float = 2.56, levels: int = 4) -> dict:
-    """Grid keys of a finest level of about width x height chords at h = c/cpc, ``levels`` levels,
-    0.75c behind mid-chord, explicit diffusion (the uniform series' settings, written out: the
-    solver's defaults are the locally refined c50_in200)."""
-    return {"cells_per_chord": cpc, "nx": int(round(width * cpc / 4)) * 4, "ny": int(round(height * cpc / 4)) * 4,
-            "levels": levels, "center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}
-
-
 # The first series, on the 4-level box (the default until the box study below showed it too small;
 # the variants are this c/50 grid with one setting changed).
-GRIDS = {"c32": finest(32), "c50": finest(50), "c80": finest(80)}
+GRIDS = {"c32": finest(32), "c50_L4": finest(50), "c80": finest(80)}
 # The same grids, and c/128, on the 6-level box (32x the finest level: ~128c x 82c; the default box).
 # c/128 is computed in parts (run --alphas; 10, 20, 40, 50 and 60 deg so far, 23-71 min of a core per
 # part: docs/cfd.md, study 1), with Crank-Nicolson diffusion, which moves every mean by less than
@@ -141,7 +134,7 @@ GRIDS_START["c50_in400_start"] = {**GRIDS_LOCAL["c50_in400"], "max_substeps": 10
 # the boundary treatments measured against the default's h -> 0: (cases, label)
 TREATMENTS = {"hat": (GRIDS_HAT, "the 2-point kernel"), "sj": (GRIDS_SHEAR, "the tangential jump correction")}
 
-VARIANTS = {name: {**GRIDS["c50"], **kw} for name, kw in {
+VARIANTS = {name: {**GRIDS["c50_L4"], **kw} for name, kw in {
     "c50_L5": {"levels": 5},                               # the box doubled
     "c50_L6": {"levels": 6},                               # and doubled again
     "c50_L7": {"levels": 7},                               # and again
@@ -528,7 +521,7 @@ def forces_table() -> list[str]:
     for a, qn, fi in QUANTITIES:
         vals = [res[g]["per_alpha"][str(a)][qn]["mean"] for g in GRIDS]
         c = celik(hs, vals)
-        d = res["c50"]["per_alpha"][str(a)][qn]
+        d = res["c50_L4"]["per_alpha"][str(a)][qn]
         ext = c["extrapolated"]
         rel = f"{100 * (vals[1] / ext - 1):+.1f}%" if ext else "-"
         order = order_text(c)
@@ -539,7 +532,7 @@ def forces_table() -> list[str]:
     if variants:
         out += ["| alpha | quantity | c/50, 4 levels | " + " | ".join(variants) + " |", "|---|---|---|" + "---|" * len(variants)]
         for a, qn, _ in QUANTITIES:
-            base = res["c50"]["per_alpha"][str(a)][qn]["mean"]
+            base = res["c50_L4"]["per_alpha"][str(a)][qn]["mean"]
             cells = [f"{100 * (res[n]['per_alpha'][str(a)][qn]['mean'] / base - 1):+.2f}%" for n in variants]
             out.append(f"| {a} | {qn} | {base:.4f} | " + " | ".join(cells) + " |")
         out.append("")
@@ -874,7 +867,7 @@ def start_table() -> list[str]:
 
 def box_table() -> list[str]:
     """Each doubling of the box at c/50 (4 -> 5 -> 6 -> 7 levels): change of every mean."""
-    names = ["c50", "c50_L5", "c50_L6", "c50_L7"]
+    names = ["c50_L4", "c50_L5", "c50_L6", "c50_L7"]
     res = {n: load("forces", n) for n in names}
     names = [n for n in names if res[n]]
     if len(names) < 2:
@@ -978,7 +971,7 @@ def figures() -> None:
         plt.close(fig)
         fig, ax = plt.subplots(figsize=(7, 3.4))
         default = load("forces", "c50_in200")  # the default grid, when computed; else the first series' c/50
-        pa = (default or res["c50"])["per_alpha"]
+        pa = (default or res["c50_L4"])["per_alpha"]
         for a in ALPHAS:
             ax.plot(pa[str(a)]["t"], pa[str(a)]["cl"], lw=0.8, label=f"{a} deg")
         ax.axvline(T_START, color="k", lw=0.6, ls=":")
@@ -1013,10 +1006,10 @@ def figures() -> None:
         for g, ls in zip(GRIDS, ("-", "--", ":")):
             for pl, col in zip(fl[g]["plates"], plt.rcParams["axes.prop_cycle"].by_key()["color"]):
                 c = np.array(pl["cfd"])
-                ax[0].plot(c[:, 0] / 0.01, c[:, 1] / 0.01, ls, color=col, lw=1, label=pl["name"] if g == "c50" else None)
+                ax[0].plot(c[:, 0] / 0.01, c[:, 1] / 0.01, ls, color=col, lw=1, label=pl["name"] if g == "c50_L4" else None)
                 if pl["name"] == "hand-made episode":
                     ax[1].plot(np.array(pl["force"])[:, 1], ls, color=col, label=f"c/{fl[g]['params']['cells_per_chord']}")
-        lo = np.array(fl["c50"]["plates"][2]["low_order"])
+        lo = np.array(fl["c50_L4"]["plates"][2]["low_order"])
         ax[0].plot(lo[:, 0] / 0.01, lo[:, 1] / 0.01, "k-.", lw=0.8, label="hand-made, low-order")
         ax[0].plot([TARGET[0] / 0.01], [TARGET[1] / 0.01], "r*", ms=10)
         ax[0].set_xlabel("x / c")
@@ -1036,7 +1029,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("action", choices=["run", "report"])
     ap.add_argument("--only", default="", help="comma-separated studies: forces, flight, impulsive")
-    ap.add_argument("--cases", default="", help="comma-separated case names (c32, c50, c80, c50_L5, ...)")
+    ap.add_argument("--cases", default="", help="comma-separated case names (c32, c50_L4, c80, c50_L5, ...)")
     ap.add_argument("--force", action="store_true", help="recompute cases whose file exists")
     ap.add_argument("--alphas", default="", help="forces: only these angles (a part of each case, joined by report)")
     a = ap.parse_args()

@@ -48,6 +48,10 @@ def preset_signatures() -> dict:
         from hydra import compose, initialize_config_dir
         from hydra.core.global_hydra import GlobalHydra
 
+        from aerorl.cfd.grids import register_configs
+
+        register_configs()  # the CFD presets select a named grid
+
         if GlobalHydra.instance().is_initialized():
             GlobalHydra.instance().clear()
         sigs = {}

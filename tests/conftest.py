@@ -16,6 +16,8 @@ def compose_cfg():
     """Compose the Hydra configuration of conf/ with overrides, as `python -m aerorl.train` does."""
     from hydra import compose, initialize_config_dir
 
+    import aerorl.train  # noqa: F401  (registers the named CFD grids, as the command line does)
+
     def _compose(*overrides):
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
             return compose("config", overrides=list(overrides))

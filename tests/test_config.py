@@ -246,27 +246,60 @@ def test_resume_of_a_directory_that_is_not_a_run(tmp_path):
     assert not (tmp_path / "nowhere,seed=1").exists() and not (tmp_path / "outputs").exists()
 
 
-@pytest.mark.parametrize("env", ["cfd", "cfd_variable"])
-def test_the_cfd_grids_of_conf_are_the_validated_ones(compose_cfg, env):
-    """env=cfd's solver grid is CfdParams' default and the validation's c50_in200 (docs/cfd.md: the
-    cheapest grid within the force target); cfd_grid=c50 puts the validation's uniform c50_L6 in its
-    place, every other solver key as it was."""
-    import dataclasses
-
-    from aerorl.cfd.solver import CfdParams
+@pytest.mark.parametrize("entry", [["env=cfd"], ["env=cfd_variable"], ["+experiment=cfd"], ["+experiment=bvar_cfd"],
+                                   ["+experiment=transfer", "init_from=x"]])
+def test_every_cfd_entry_point_trains_on_the_training_grid(compose_cfg, entry):
+    """env=cfd, env=cfd_variable and the CFD presets run on c50 (aerorl/cfd/grids.py: the uniform
+    c/50 grid on the 6-level box, the validation's c50_L6); cfd_grid=c50_in200 puts the reference
+    grid (the validation's c50_in200) in its place and changes the grid's keys only."""
+    from aerorl.cfd.grids import GRID_KEYS, GRIDS, grid_name
     from experiments.cfd_validation import GRIDS_L6, GRIDS_LOCAL
 
-    default = OmegaConf.to_container(compose_cfg(f"env={env}").env.cfd.solver)
-    fields = {f.name: f.default for f in dataclasses.fields(CfdParams)}
-    assert {k: fields[k] for k in default} == default  # the config repeats the dataclass's defaults
-    assert {k: default[k] for k in GRIDS_LOCAL["c50_in200"]} == GRIDS_LOCAL["c50_in200"]
-    cfg = compose_cfg(f"env={env}", "cfd_grid=c50")
+    assert grid_name(GRIDS_L6["c50_L6"]) == "c50" and grid_name(GRIDS_LOCAL["c50_in200"]) == "c50_in200"
+    cfg = compose_cfg(*entry)
     validate(cfg)
-    c50 = OmegaConf.to_container(cfg.env.cfd.solver)
-    assert {k: c50[k] for k in GRIDS_L6["c50_L6"]} == GRIDS_L6["c50_L6"]
-    changed = sorted(k for k in c50 if c50[k] != default[k])
-    assert changed == sorted(k for k in GRIDS_L6["c50_L6"] if GRIDS_L6["c50_L6"][k] != fields[k])
-    assert len(changed) == 7
+    train = OmegaConf.to_container(cfg.env.cfd.solver)
+    assert grid_name(train) == "c50" and {k: train[k] for k in GRIDS["c50"]} == GRIDS["c50"]
+    ref = OmegaConf.to_container(compose_cfg(*entry, "cfd_grid=c50_in200").env.cfd.solver)
+    assert grid_name(ref) == "c50_in200"
+    assert sorted(k for k in ref if ref[k] != train[k]) == sorted(k for k in GRID_KEYS if GRIDS["c50"][k] != GRIDS["c50_in200"][k])
+    tweaked = OmegaConf.to_container(compose_cfg(*entry, "env.cfd.solver.nx=240").env.cfd.solver)
+    assert tweaked["nx"] == 240 and grid_name(tweaked) == "custom"  # a key of the command line overrides the grid's
+
+
+def test_the_study_trains_the_cfd_row_on_the_training_grid(tmp_path, capsys):
+    """What experiments.reproduce runs for Table 4's CFD row (--dry-run) composes to the c50 grid."""
+    from aerorl.cfd.grids import grid_name
+    from experiments import reproduce as R
+
+    cmds = [c for c in R.plan(["table4"], tmp_path, cfd=True) if any(a.startswith("env=cfd") for a in c.argv)]
+    assert cmds
+    from hydra import compose, initialize_config_dir
+
+    from tests.conftest import CONF_DIR
+
+    for c in cmds:
+        over = [a for a in c.argv if "=" in a and not a.startswith(("hydra.", "-")) and "range(" not in a
+                and not a.startswith(("seed=", "agent="))]
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+            cfg = compose("config", overrides=over)
+        assert grid_name(OmegaConf.to_container(cfg.env.cfd.solver)) == "c50", over
+
+
+def test_an_unknown_cfd_grid_is_refused_with_the_known_names(compose_cfg):
+    from hydra.errors import MissingConfigException
+
+    with pytest.raises(MissingConfigException, match="c50_in200"):
+        compose_cfg("env=cfd", "cfd_grid=c/50")
+
+
+def test_the_gymnasium_cfd_env_takes_a_named_grid(tmp_path):
+    import gymnasium as gym
+
+    from aerorl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"grid='c100' is not allowed: a named CFD grid: one of \['c50', 'c50_in200'\]"):
+        gym.make("aerorl/GliderFixedTargetCFD-v0", grid="c100")
 
 
 def test_a_cfd_grid_with_a_low_order_env_is_refused_naming_the_key(compose_cfg):

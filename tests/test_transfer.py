@@ -114,8 +114,28 @@ def test_zero_shot_configuration_keeps_the_cells_task_and_sets_the_solver(compos
         assert cfg.members == 20 and cfg.agent.name == "ddpg"
         for k, v in SOLVERS[solver].items():
             assert cfg.env.cfd.solver[k] == v
-    assert cfd_config(cell, "default").env.cfd.solver.ib_retraction == 0.0
+    from omegaconf import OmegaConf
+
+    from aerorl.cfd.grids import grid_name
+
+    named = {sv: grid_name(OmegaConf.to_container(cfd_config(cell, sv).env.cfd.solver)) for sv in SOLVERS}
+    assert named == {"c50": "c50", "c50_in200": "c50_in200", "gen1": "custom", "gen1_box6": "custom"}
+    gen1 = cfd_config(cell, "gen1").env.cfd.solver
+    assert (gen1.cells_per_chord, gen1.levels, gen1.ib_retraction, gen1.markers) == (50, 4, 2.0, "ends")
     assert cell.env.physics_model == "low_order"  # the cell's configuration is not changed
+
+
+def test_the_closest_approach_is_measured_between_control_steps():
+    """B = (0, 0): a path passing it at 0.3 between two points 1 apart (each 0.58 away) has its
+    closest approach 0.3; a single point is its own distance; a repeated point is harmless."""
+    from experiments.transfer import closest_approach
+
+    assert closest_approach([[-0.5, 0.3], [0.5, 0.3]], [0.0, 0.0]) == pytest.approx(0.3)
+    # the second segment, (-1, 1) + t (2, 1), is closest at t = 1/5: (-0.6, 1.2), at sqrt(1.8) (the points: sqrt(2), sqrt(5))
+    assert closest_approach([[-2.0, 1.0], [-1.0, 1.0], [1.0, 2.0]], [0.0, 0.0]) == pytest.approx(np.sqrt(1.8))
+    assert closest_approach([[3.0, 4.0]], [0.0, 0.0]) == pytest.approx(5.0)
+    assert closest_approach([[3.0, 4.0], [3.0, 4.0], [0.0, 4.0]], [0.0, 0.0]) == pytest.approx(4.0)
+    assert closest_approach([[1.0, -1.0], [1.0, 1.0]], [0.0, 0.0]) == pytest.approx(1.0)  # the segment's middle
 
 
 def test_a_finished_run_is_archived_as_a_transfer_source_with_its_networks(tmp_path, compose_cfg):

@@ -31,14 +31,14 @@ def uniform(cpc: int, width: float = 4.0, height: float = 2.56, levels: int = 4)
     """A uniform grid: a finest level of about width x height chords at h = c/cpc, ``levels``
     levels (each doubling the spacing), 0.75c behind mid-chord, explicit diffusion, up to 24 substeps."""
     return {"cells_per_chord": cpc, "nx": int(round(width * cpc / 4)) * 4, "ny": int(round(height * cpc / 4)) * 4,
-            "levels": levels, "center_x": 0.75, "center_y": 0.0, "diffusion": "explicit", "max_substeps": 24}
+            "levels": levels, "center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}
 
 
 TRAINING = "c50"
 REFERENCE = "c50_in200"
 
 GRIDS = {
-    TRAINING: uniform(50, levels=6),
+    TRAINING: {**uniform(50, levels=6), "center_y": 0.0},
     REFERENCE: {"cells_per_chord": 200, "nx": 288, "ny": 144, "levels": 8, "center_x": 0.0, "center_y": 0.0,
                 "diffusion": "crank_nicolson", "max_substeps": 96},
 }

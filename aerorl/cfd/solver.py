@@ -51,6 +51,7 @@ import scipy.linalg as sla
 
 from aerorl.cfd.body import DELTAS, PlateMarkers, roma_delta  # noqa: F401  (roma_delta: part of the public API)
 from aerorl.cfd.grid import NestedGrid, dst2
+from aerorl.cfd.grids import GRIDS, REFERENCE
 from aerorl.errors import require
 
 SOLVER_VERSION = 2  # bump when the discretisation changes: invalidates cached initial flows
@@ -71,11 +72,15 @@ LIMITS = {"nx": 4096, "ny": 4096, "levels": 12, "cells": 1 << 24, "cells_per_cho
           "substeps": 1000, "max_substeps": 1000, "plates": 256}
 
 
+_REF = GRIDS[REFERENCE]
+
+
 @dataclass
 class CfdParams:
-    """Physical and numerical parameters of the CFD plate. Defaults: the validated default grid,
-    c/200 over the plate within c/100 and c/50 levels (8 levels of 288 x 144, Crank-Nicolson; the
-    cheapest grid of docs/cfd.md's validation within 3% of h -> 0 at 10-60 deg).
+    """Physical and numerical parameters of the CFD plate. The grid's defaults are the reference
+    grid ``c50_in200`` of :mod:`aerorl.cfd.grids` (c/200 over the plate within c/100 and c/50
+    levels, 8 levels of 288 x 144, Crank-Nicolson: the cheapest grid of docs/cfd.md's validation
+    within 3% of h -> 0 at 10-60 deg); the training entry points select ``c50`` there.
 
     Attributes:
         chord [m], speed0 [m/s] (reference speed U0), reynolds (U0 c / nu), fluid_density
@@ -117,22 +122,22 @@ class CfdParams:
     gravity: float = 9.806
     control_dt: float = 2e-5
     substeps: int = 3
-    cells_per_chord: int = 200
-    nx: int = 288
-    ny: int = 144
-    levels: int = 8
-    center_x: float = 0.0
-    center_y: float = 0.0
+    cells_per_chord: int = _REF["cells_per_chord"]
+    nx: int = _REF["nx"]
+    ny: int = _REF["ny"]
+    levels: int = _REF["levels"]
+    center_x: float = _REF["center_x"]
+    center_y: float = _REF["center_y"]
     plate_angle_deg: float = 0.0
     warmup_convective: float = 20.0
     markers: str = "midpoint"
     ib_retraction: float = 0.0
     kernel: str = "roma3"
     jump_correction: str = "none"
-    diffusion: str = "crank_nicolson"
+    diffusion: str = _REF["diffusion"]
     precision: str = "float32"
     max_cfl: float = 0.75
-    max_substeps: int = 96
+    max_substeps: int = _REF["max_substeps"]
 
     def __post_init__(self):
         p = "cfd."

@@ -16,7 +16,8 @@ Registered Gymnasium ids (available after ``import aerorl``):
 Every id truncates after 150 control steps (``spec.max_episode_steps``, the task's ``max_steps``).
 ``gymnasium.make("aerorl/GliderFixedTarget-v0", physics={"density_ratio": 150})`` passes its
 keyword arguments to :class:`LowOrderGliderEnv`; ``gymnasium.make("aerorl/GliderFixedTargetCFD-v0",
-cfd={"solver": {...}, "host": ...})`` to :class:`~aerorl.envs.cfd.CfdGliderEnv`.
+cfd={"solver": {...}, "host": ...})`` to :class:`~aerorl.envs.cfd.CfdGliderEnv`. The CFD ids train on the
+training grid ``c50`` of :mod:`aerorl.cfd.grids`; ``grid="c50_in200"`` selects the reference grid.
 """
 
 from __future__ import annotations

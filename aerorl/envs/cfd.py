@@ -11,7 +11,8 @@ connection (:class:`~aerorl.cfd.client.CfdBatchPhysics`): one request and one re
 The ``cfd`` mapping (also ``env.cfd`` in the Hydra config):
 
     solver:           CfdParams fields (grid, Reynolds number, density ratio, ...); chord and
-                      speed0 are the task's (:class:`~aerorl.envs.physics.Plate`): leave them out
+                      speed0 are the task's (:class:`~aerorl.envs.physics.Plate`): leave them out.
+                      The Gymnasium env puts them over its ``grid`` (default the training grid c50)
     host, port:       a running server; host null starts one
     start_timeout, connect_timeout, step_timeout, reset_timeout:  seconds (see CfdBatchPhysics)
     token:            the server's shared secret (default $AERORL_CFD_TOKEN)
@@ -22,6 +23,8 @@ The ``cfd`` mapping (also ``env.cfd`` in the Hydra config):
 from __future__ import annotations
 
 from aerorl.cfd.client import CfdClientPhysics
+from aerorl.cfd.grids import GRIDS, TRAINING
+from aerorl.errors import require
 from aerorl.envs.glider import GliderEnv
 from aerorl.envs.physics import CFD_KEYS, Plate, cfd_settings, make_physics
 from aerorl.envs.task import TaskConfig, config_dict, task_config
@@ -41,14 +44,19 @@ class CfdGliderEnv(GliderEnv):
     Args:
         task: a :class:`TaskConfig` or a dict of its fields.
         cfd: the ``cfd`` mapping described in the module docstring.
+        grid: the named grid of :mod:`aerorl.cfd.grids` under ``cfd["solver"]`` (whose own grid keys
+            override it): ``c50``, the training grid, by default; ``c50_in200``, the reference grid.
         action_noise, render_mode: as for :class:`GliderEnv`.
         target: shorthand for ``task["target"]`` (``"fixed"`` or ``"variable"``).
     """
 
     def __init__(self, task: TaskConfig | dict | None = None, cfd: dict | None = None, action_noise: float = 0.0,
-                 render_mode: str | None = None, target: str | None = None):
+                 render_mode: str | None = None, target: str | None = None, grid: str = TRAINING):
         task_cfg = task_config(task, target)
         plate = Plate.of(task_cfg)
+        require(grid in GRIDS, "grid", f"a named CFD grid: one of {sorted(GRIDS)}", grid)
+        cfd = config_dict(cfd, "env.cfd")
+        cfd["solver"] = {**GRIDS[grid], **config_dict(cfd.get("solver"), "env.cfd.solver")}
         solver, conn = cfd_settings(plate, cfd)
         physics = CfdClientPhysics(solver, plate=plate, **conn)
         try:

@@ -16,15 +16,23 @@ def agent_kwargs(cfg) -> dict:
 def key_settings(cfg) -> dict:
     """The settings of a run that the paper's tables vary (recorded in results.json)."""
     env = cfg.env
-    if env.get("physics_model", "low_order") == "cfd":  # the solver's own parameters
+    cfd = env.get("physics_model", "low_order") == "cfd"
+    if cfd:  # the solver's own parameters
         density, substeps = env.cfd.solver.density_ratio, 1
     else:
         density, substeps = env.physics.density_ratio, env.physics.substeps
-    return {"hidden_sizes": list(cfg.agent.hidden_sizes), "batch_size": int(cfg.agent.batch_size),
-            "buffer_capacity": int(cfg.buffer.capacity), "warmup_episodes": int(cfg.warmup_episodes),
-            "c1": float(env.task.c1), "c2": float(env.task.c2), "dense_reward": str(env.task.dense_reward),
-            "density_ratio": float(density), "substeps": int(substeps),
-            "action_noise": float(env.action_noise), "target": str(env.task.target)}
+    out = {"hidden_sizes": list(cfg.agent.hidden_sizes), "batch_size": int(cfg.agent.batch_size),
+           "buffer_capacity": int(cfg.buffer.capacity), "warmup_episodes": int(cfg.warmup_episodes),
+           "c1": float(env.task.c1), "c2": float(env.task.c2), "dense_reward": str(env.task.dense_reward),
+           "density_ratio": float(density), "substeps": int(substeps),
+           "action_noise": float(env.action_noise), "target": str(env.task.target)}
+    if cfd:  # the named grid of aerorl.cfd.grids the solver runs on ("custom": none of them)
+        from omegaconf import OmegaConf
+
+        from aerorl.cfd.grids import grid_name
+
+        out["cfd_grid"] = grid_name(OmegaConf.to_container(env.cfd.solver, resolve=True))
+    return out
 
 
 FREE_ON_RESUME = ("progress", "threads", "checkpoint_every", "tb_loss_every")  # keys a resume may change: not the run's numbers

@@ -1,6 +1,11 @@
 # Task 1 (fixed target B = (-2c, 0.2c)) on our Navier-Stokes solver (docs/cfd.md), coupled through a
 # socket (docs/cfd_protocol.md). The paper trains the CFD cases for 500 episodes: run
 #   python -m aerorl.train env=cfd agent=sac episodes=500
+# The grid is a named one of aerorl/cfd/grids.py: the training grid c50 (uniform c/50, 6 levels);
+# cfd_grid=c50_in200 trains on the reference grid (c/200 over the plate: 8x dearer, forces within 1.9%).
+defaults:
+  - override /cfd_grid@_global_.cfd_grid: c50
+  - _self_
 name: cfd
 physics_model: cfd
 task:
@@ -27,23 +32,13 @@ cfd:
     gravity: 9.806
     control_dt: 2.0e-5   # one control step [s]
     substeps: 3          # the fewest solver time steps per control step
-    # The default grid (docs/cfd.md: the cheapest validated grid within 3% of h -> 0 at 10-60 deg):
-    # c/200 over the plate (1.44c x 0.72c), c/100 and c/50 around it, 8 levels in all.
-    # cfd_grid=c50 (conf/cfd_grid/c50.yaml): the uniform c/50 grid, 8x cheaper, forces 3-8% off.
-    cells_per_chord: 200 # finest grid spacing h = c/200
-    nx: 288              # cells per grid level (finest level 1.44c x 0.72c)
-    ny: 144
-    levels: 8            # nested grids, each doubling the spacing (coarsest 184c x 92c; docs/cfd.md: box)
-    center_x: 0.0        # grid centre behind mid-chord [chords]
-    center_y: 0.0
+    # the grid (cells_per_chord, nx, ny, levels, center_x, center_y, diffusion, max_substeps): cfd_grid
     markers: midpoint    # one immersed-boundary marker at the centre of each of c/h segments (or: ends)
     ib_retraction: 0.0   # marker span ends this many cells inside each edge (2.0 with ends: the first-generation solver)
     kernel: roma3        # regularised delta of the boundary: roma3 (3-point) or hat (2-point)
     jump_correction: none  # or shear: no-slip at the plate itself through the shear's jump (docs/cfd.md)
-    diffusion: crank_nicolson  # implicit diffusion (or explicit: AB2, nu dt / h^2 <= 1/16, 3x the substeps at c/200)
     precision: float32   # vorticity and streamfunction fields (force solve and plate state: float64)
     max_cfl: 0.75        # more substeps when the flow's Courant number would exceed this
-    max_substeps: 96
     warmup_convective: 20.0  # initial flow (alpha = 0 at U0): computed once, cached
   host: null             # null: start a local server (subprocess, free loopback port); else connect here
   port: null
@@ -51,7 +46,7 @@ cfd:
   threads: 1             # numpy threads of a started server
   start_timeout: 60.0    # [s] for a started server to listen
   connect_timeout: 120.0 # [s] connection and handshake
-  step_timeout: 300.0    # [s] one control step of all plates (default grid: ~0.17 s per plate, ~7 s per new substep count)
+  step_timeout: 300.0    # [s] one control step of all plates (reference grid: ~0.17 s per plate, ~7 s per new substep count)
   reset_timeout: 1800.0  # [s] a reset (the first on a new grid computes the initial flow)
 action_noise: 0.0        # std of the pitch-rate noise, fraction of pitch_rate_max
 eval_set: fixed          # evaluation after each episode (each evaluation is a CFD episode)
