@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -79,7 +80,12 @@ def member_dir(run_dir, member: int, members: int) -> Path:
 
 
 def write_results(path, record: dict) -> None:
-    Path(path).write_text(json.dumps(record, indent=2))
+    """results.json, written whole or not at all (beside it, then renamed): it marks a finished run,
+    so a kill while writing must not leave a part of one."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    os.replace(tmp, path)
 
 
 def read_json_object(path, what: str) -> dict:

@@ -368,7 +368,6 @@ class Trainer:
                 "best_episode": int(self.best[e][1]), "best_eval_return": float(self.best[e][0]),
                 "settings": self._key_settings(),
             }
-            rf.write_results(d / rf.RESULTS, res)
             if self._writers:
                 log_hparams(self.writer(e), self._hparams(res), {"won": float(res["won"]), "test_return": res["test_return"],
                             "best_eval_return": res["best_eval_return"]}, int(self.env_steps[e]))
@@ -383,6 +382,8 @@ class Trainer:
             results.append(res)
         if self.recorder is not None:
             self._write_training_record(tests[primary], results[0])
+        for e, res in enumerate(results):  # last: results.json marks a finished run (a kill before it resumes)
+            rf.write_results(self.member_dir(e) / rf.RESULTS, res)
         with torch.no_grad():
             for k, v in self.agent.actor.state_dict().items():
                 v.copy_(final_actor[k])
