@@ -28,7 +28,7 @@ from omegaconf import DictConfig
 
 from aerorl.cfd.grids import register_configs
 from aerorl.errors import ConfigError, FileFormatError
-from aerorl.training.settings import FREE_ON_RESUME, USER_KEYS, take_user_keys
+from aerorl.training.settings import USER_KEYS, free_on_resume, take_user_keys
 
 RESUME = "resume"
 
@@ -63,7 +63,7 @@ def _override_keys(overrides) -> list[tuple[str, str]]:
 
 def resumed_config(cfg, run_dir: str, overrides):
     """The configuration saved in ``run_dir`` (what its checkpoint was written with); ``cfg`` (this
-    command's) may differ from it only in the keys of FREE_ON_RESUME."""
+    command's) may differ from it only in the keys of free_on_resume(saved)."""
     from omegaconf import OmegaConf
 
     saved_file = Path(run_dir) / "config.yaml"
@@ -75,7 +75,7 @@ def resumed_config(cfg, run_dir: str, overrides):
         if key == RESUME or key.startswith("hydra.") or key == "hydra" or key in USER_KEYS:
             continue
         mine = OmegaConf.select(cfg, key, default=None)
-        if key in FREE_ON_RESUME:
+        if key in free_on_resume(saved):
             OmegaConf.update(saved, key, mine, merge=False)
             continue
         theirs = OmegaConf.select(saved, key, default=None)

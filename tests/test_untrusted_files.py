@@ -226,7 +226,7 @@ def test_a_resumed_run_takes_its_cfd_server_from_the_command(tmp_path, compose_c
     """resume=RUN keeps the run's numbers (its solver) but not its server address: null (a local
     server) unless this command names one; a checkpoint written with the old address still matches."""
     from aerorl.train import resumed_config
-    from aerorl.training.settings import FREE_ON_RESUME, run_config, without_user_keys
+    from aerorl.training.settings import free_on_resume, run_config, without_user_keys
 
     fake = Listener()
     try:
@@ -240,7 +240,7 @@ def test_a_resumed_run_takes_its_cfd_server_from_the_command(tmp_path, compose_c
         from omegaconf import OmegaConf
 
         saved = OmegaConf.to_container(OmegaConf.load(run / rf.CONFIG), resolve=True)
-        old = {k: v for k, v in saved.items() if k not in (*FREE_ON_RESUME, "record_training")}  # as checkpoints held it
+        old = {k: v for k, v in saved.items() if k not in (*free_on_resume(saved), "record_training")}  # as checkpoints hold it
         assert old["env"]["cfd"]["port"] == fake.port and without_user_keys(old) == run_config(cfg)
         assert fake.connections == 0
     finally:

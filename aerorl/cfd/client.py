@@ -180,6 +180,7 @@ class CfdBatchPhysics:
     """
 
     batched = True  # an attribute older callers test for; the Physics protocol has no such flag
+    restores_mid_episode = False  # a reset restarts the flow: exact at an episode's start only
     VERSION = 2
 
     def __init__(self, plates: int = 1, params: dict | None = None, host: str | None = None, port: int | None = None,

@@ -26,7 +26,7 @@ from aerorl.envs.task import GliderTask, TaskConfig, config_dict, task_config
 from aerorl.errors import require
 
 __all__ = ["CFD_KEYS", "PHYSICS_MODELS", "Physics", "Plate", "PlateList", "cfd_physics", "cfd_settings",
-           "low_order_physics", "make_physics"]
+           "low_order_physics", "make_physics", "restores_mid_episode"]
 
 
 @runtime_checkable
@@ -38,6 +38,10 @@ class Physics(Protocol):
     at pitch rates ``beta_dot`` (N,) [rad/s], the others stay. Both return the state (N, 5) of all
     plates. ``last_forces`` is the fluid force on each plate over the last step, (N, 2) [N], or
     None for a model that reports none. ``close()`` releases what the model holds (a server).
+
+    A model whose plates carry more state than (N, 5) (the CFD solver's flow) sets the attribute
+    ``restores_mid_episode = False``: ``reset(state)`` then restores a plate exactly only at the
+    start of an episode (see :func:`restores_mid_episode`), and the trainer checkpoints it there.
     """
 
     @property
@@ -89,6 +93,13 @@ class Plate:
         return out
 
 
+def restores_mid_episode(physics) -> bool:
+    """Whether ``reset(state)`` puts a plate of ``physics`` back exactly where it was in the middle of
+    an episode (the low-order model: its state is the plate's state); not for a model that sets
+    ``restores_mid_episode = False``."""
+    return bool(getattr(physics, "restores_mid_episode", True))
+
+
 class PlateList:
     """N one-plate physics objects seen as one N-plate :class:`Physics` (plate i is ``plates[i]``)."""
 
@@ -109,6 +120,10 @@ class PlateList:
             if mask is None or mask[i]:
                 self.state[i] = p.advance(np.asarray(beta_dot)[i : i + 1])[0]
         return self.state.copy()
+
+    @property
+    def restores_mid_episode(self) -> bool:
+        return all(restores_mid_episode(p) for p in self.plates)
 
     @property
     def last_forces(self) -> np.ndarray | None:

@@ -30,6 +30,7 @@ from aerorl.agents import AGENTS
 from aerorl.buffers import ReplayBuffer
 from aerorl.envs import make_physics, make_task
 from aerorl.envs.batch import GliderBatch
+from aerorl.envs.physics import restores_mid_episode
 from aerorl.envs.task import eval_set
 from aerorl.errors import ConfigError
 from aerorl.training import checkpoint, initialization
@@ -105,6 +106,13 @@ class Trainer:
         self.history = [[] for _ in range(E)]  # rows of eval.csv (run_format.EVAL_COLUMNS)
         self.best = [(-np.inf, -1, None) for _ in range(E)]  # (score, episode, actor state)
         self.recorder = TrainingRecorder() if cfg.get("record_training", False) else None  # member 0's episodes
+        # A plate whose physics cannot be put back mid-episode (the CFD solver's flow) is checkpointed
+        # only where no plate is mid-episode: a member that ends episode k * checkpoint_every is held
+        # (reset, not stepped) until every member has and every evaluation is over; then the
+        # checkpoint, then all go on. The uninterrupted run holds at the same points, so a run
+        # stopped at any moment and resumed from its last checkpoint gives the same numbers.
+        self.barrier = 0 if restores_mid_episode(self.train_env.physics) else int(cfg.checkpoint_every)
+        self.held = np.zeros(E, dtype=bool)
         self.metrics = EpisodeMetrics(E, self.agent.device)
         every = int(cfg.get("tb_loss_every", TB_LOSS_EVERY))  # TensorBoard only: not in a checkpoint
         self.step_metrics = StepMetrics(E, every, self.agent.device) if every else None
@@ -188,20 +196,24 @@ class Trainer:
         with CheckpointOnSignal(enabled=ckpt_every > 0) as stop:
             while np.any(self.phase != DONE):
                 self._checkpoint_due = False
-                training = self.phase == TRAIN
+                training = (self.phase == TRAIN) & ~self.held
                 if training.any() or E > 1:  # E > 1: every tick draws the same random numbers (see _train_tick)
                     self._train_tick(training, warmup, B)
                 if ev.busy.any():
                     for e in ev.tick():
                         self._finish_eval(e, time.perf_counter() - t0, bar, ckpt_every)
+                if self.held.any() and self.held.all() and not ev.busy.any():  # no plate is mid-episode
+                    self.held[:] = False
+                    self._checkpoint_due = True
                 killed = stop.received is not None
-                if self._checkpoint_due or killed:  # at the end of a tick, so that a resume continues exactly
+                # at the end of a tick, so that a resume continues exactly; a held run keeps its last one
+                if self._checkpoint_due or (killed and not self.barrier):
                     self.elapsed = time.perf_counter() - t0
                     self.save_checkpoint()
                     if on_checkpoint is not None:
                         on_checkpoint(self)
-                    if killed:
-                        stop.pass_on()
+                if killed:
+                    stop.pass_on()
         self.elapsed = time.perf_counter() - t0
         if bar is not None:
             bar.close()
@@ -271,6 +283,8 @@ class Trainer:
         if not trained:
             self.obs[e] = self.train_env.reset([e])[0]
         self.evaluator.episode_ended(e, stats, trained)
+        if self.barrier and not trained and self.episode[e] % self.barrier == 0:
+            self.held[e] = True
 
     def _finish_eval(self, e: int, wall: float, bar, ckpt_every: int) -> None:
         stats, score, won = self.evaluator.result(e)
@@ -297,7 +311,8 @@ class Trainer:
             bar.set_postfix(self.ensemble_postfix())
         # checkpoint each time the slowest member has completed another ckpt_every evaluations
         slowest = min(len(h) for h in self.history)
-        if ckpt_every and slowest % ckpt_every == 0 and slowest > self._checkpointed and np.any(self.phase != DONE):
+        if not self.barrier and ckpt_every and slowest % ckpt_every == 0 and slowest > self._checkpointed \
+                and np.any(self.phase != DONE):
             self._checkpointed = slowest
             self._checkpoint_due = True
 
@@ -470,7 +485,10 @@ class Trainer:
             return False
         plain = checkpoint.read_meta(d)
         saved = plain.get("config")
-        if not isinstance(saved, dict) or without_user_keys(saved) != self._run_config():
+        mine = self._run_config()
+        if isinstance(saved, dict) and "checkpoint_every" not in saved:  # written when it was free on every resume
+            mine.pop("checkpoint_every", None)
+        if not isinstance(saved, dict) or without_user_keys(saved) != mine:
             raise ConfigError(f"{self.run_dir} holds a checkpoint of another configuration; resume it with the "
                               f"same settings (see {self.run_dir / rf.CONFIG}) or use a new run directory")
         checkpoint.restore(d, plain, self, self.buffer, self.agent.device, "a checkpoint of this run")

@@ -62,7 +62,8 @@ def take_user_keys(loaded, mine) -> str | None:
     was = {k: OmegaConf.select(loaded, k, default=None) for k in USER_KEYS}
     for k in USER_KEYS:
         v = mine.get(k) if isinstance(mine, dict) else OmegaConf.select(mine, k, default=None)
-        OmegaConf.update(loaded, k, v, merge=False)
+        if v is not None or k.rsplit(".", 1)[1] in loaded.env.cfd:  # a key the run lacks stays absent (null)
+            OmegaConf.update(loaded, k, v, merge=False)
     host, port = was["env.cfd.host"], was["env.cfd.port"]
     now = OmegaConf.select(loaded, "env.cfd.host", default=None), OmegaConf.select(loaded, "env.cfd.port", default=None)
     if host is not None and (host, port) != now:
@@ -72,12 +73,22 @@ def take_user_keys(loaded, mine) -> str | None:
     return None
 
 
+def free_on_resume(cfg) -> tuple:
+    """The keys of FREE_ON_RESUME that a resume of ``cfg`` may change: on the CFD, checkpoint_every
+    sets where the members are held for a checkpoint (aerorl.training.loop), so it stays."""
+    from omegaconf import OmegaConf
+
+    cfd = OmegaConf.select(cfg, "env.physics_model", default="low_order") == "cfd" if OmegaConf.is_config(cfg) else \
+        (cfg.get("env") or {}).get("physics_model", "low_order") == "cfd"
+    return tuple(k for k in FREE_ON_RESUME if not (cfd and k == "checkpoint_every"))
+
+
 def run_config(cfg) -> dict:
     """The configuration that determines a run's numbers (what a resume must match)."""
     from omegaconf import OmegaConf
 
     c = OmegaConf.to_container(cfg, resolve=True)
-    for k in FREE_ON_RESUME:
+    for k in free_on_resume(cfg):
         c.pop(k, None)
     if not c.get("record_training", False):  # as in checkpoints written before the key existed
         c.pop("record_training", None)

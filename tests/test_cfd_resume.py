@@ -1,0 +1,105 @@
+"""A CFD run stopped at any moment resumes to the same numbers: its checkpoints are taken where no
+plate is mid-episode (aerorl.training.loop: the members are held there), and a stop between two of
+them resumes from the last one, on this machine or on a fresh one through the study's carry of
+unfinished checkpoints (experiments.archive.carry / restore_unfinished).
+
+Tiny grid (c/16, two levels), 3 members, episodes of 10 control steps: about a minute in all."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from aerorl import run_format as rf
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5,
+        "center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}
+EPISODES, EVERY, STEPS = 6, 2, 10
+
+
+def overrides(run_dir: Path) -> list:
+    return ["env=cfd", "agent=td3", "members=3", "seed=4", f"episodes={EPISODES}", "warmup_episodes=1",
+            f"checkpoint_every={EVERY}", f"env.task.max_steps={STEPS}", "progress=false", "agent.batch_size=16",
+            *[f"env.cfd.solver.{k}={v}" for k, v in TINY.items()], f"hydra.run.dir={run_dir}"]
+
+
+def train(args: list, cache: Path, timeout: float = 600):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "AERORL_CFD_CACHE": str(cache)}
+    return subprocess.run([sys.executable, "-m", "aerorl.train", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, env=env, start_new_session=True)
+
+
+def outputs(run_dir: Path) -> dict:
+    """Each member's eval.csv (bytes) and results.json (without its wall time)."""
+    out = {}
+    for e in range(3):
+        d = rf.member_dir(run_dir, e, 3)
+        res = json.loads((d / rf.RESULTS).read_text())
+        res.pop("wall_time", None)
+        out[e] = ((d / rf.EVAL).read_bytes(), res)
+    return out
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("cfd_resume")
+    run = tmp / "whole"
+    p = train(overrides(run), tmp / "cache")
+    assert p.returncode == 0, p.stderr[-3000:]
+    return tmp, outputs(run)
+
+
+def stopped(tmp: Path, name: str, tick: int, train_signalled_at_tick, monkeypatch) -> Path:
+    """A run sent SIGTERM before its tick ``tick``, after its first checkpoint; its directory."""
+    run = tmp / name
+    monkeypatch.setenv("AERORL_CFD_CACHE", str(tmp / "cache"))
+    p = train_signalled_at_tick(tick, "os.kill(os.getpid(), signal.SIGTERM)", overrides(run))
+    assert p.returncode != 0 and not (rf.member_dir(run, 0, 3) / rf.RESULTS).exists(), p.stderr[-3000:]
+    assert (run / rf.CHECKPOINT).is_dir(), "no checkpoint before the stop"
+    return run
+
+
+@pytest.mark.parametrize("tick", [36, 66])
+def test_a_cfd_run_stopped_mid_episode_resumes_to_the_same_bytes(uninterrupted, tick, train_signalled_at_tick,
+                                                                  monkeypatch):
+    """Stopped mid-episode (10-step episodes, held for the evaluation after episodes 2 and 4: ticks
+    36 and 66 are inside episodes 3 and 5, after the first and the second checkpoint), resumed in
+    place: eval.csv and results.json as the uninterrupted run's."""
+    tmp, whole = uninterrupted
+    run = stopped(tmp, f"stopped_{tick}", tick, train_signalled_at_tick, monkeypatch)
+    p = train([f"resume={run}"], tmp / "cache")
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert outputs(run) == whole
+
+
+def test_a_stopped_cfd_run_resumes_exactly_on_a_fresh_machine_from_the_carried_checkpoint(
+        uninterrupted, tmp_path, train_signalled_at_tick, monkeypatch):
+    """The study carries the stopped run's checkpoint into the archive; a fresh root (and an empty
+    initial-flow cache: the flow is computed again) restores it, the same command continues it from
+    there, to the same bytes."""
+    from experiments.archive import carry, restore_unfinished
+
+    tmp, whole = uninterrupted
+    run = stopped(tmp, "carried", 45, train_signalled_at_tick, monkeypatch)
+    cells = {("cfd", "td3"): (run, [rf.member_dir(run, e, 3) / rf.RESULTS for e in range(3)])}
+    written = carry(tmp_path / "archive", cells, log=lambda *a: None)
+    assert written
+    fresh = tmp_path / "fresh" / "run"
+    back = restore_unfinished(tmp_path / "archive", {("cfd", "td3"): (fresh, [rf.member_dir(fresh, e, 3) / rf.RESULTS
+                                                                           for e in range(3)])})
+    assert back == [fresh] and (fresh / rf.CHECKPOINT).is_dir()
+    p = train(overrides(fresh), tmp_path / "fresh_cache")  # the study reruns the same command there
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert outputs(fresh) == whole
+
+
+def test_a_cfd_run_keeps_its_checkpoint_spacing_on_resume(uninterrupted, train_signalled_at_tick, monkeypatch):
+    """checkpoint_every sets where a CFD run's members are held: a resume may not change it."""
+    tmp, _ = uninterrupted
+    run = stopped(tmp, "respaced", 36, train_signalled_at_tick, monkeypatch)
+    p = train([f"resume={run}", "checkpoint_every=3"], tmp / "cache")
+    assert p.returncode == 2 and "checkpoint_every=3 is not allowed with resume=" in p.stderr, p.stderr[-2000:]
