@@ -167,3 +167,111 @@ def test_tensorboard_of_learn_has_losses_per_window_and_hparams(tmp_path):
     assert steps == list(range(70, 261, 20))  # every 20 gradient steps, from step 51 on
     assert {"train/return", "eval/return", "loss/critic", "final/eval_return"} <= set(tags)
     assert {"_hparams_/experiment", "_hparams_/session_start_info"} <= set(acc.PluginTagToContent("hparams"))
+
+
+# --------------------------------------------------------------------- Stable-Baselines3's conventions
+def test_learn_takes_total_timesteps_and_reset_num_timesteps():
+    by_name = SAC(pendulum(), hidden_sizes=[8], seed=1)
+    by_name.learn(total_timesteps=120, learning_starts=50)
+    positional = SAC(pendulum(), hidden_sizes=[8], seed=1)
+    positional.learn(120, learning_starts=50)
+    assert by_name.num_timesteps == 120
+    torch.testing.assert_close(params(by_name), params(positional), rtol=0, atol=0)
+    # False (the default here): the count continues, every step past learning_starts updates
+    positional.learn(total_timesteps=80, learning_starts=50, reset_num_timesteps=False)
+    assert positional.num_timesteps == 200 and int(positional.updates[0]) == 70 + 80
+    # True: counted from 0 again, so the first 50 steps are random again; the buffer is kept
+    by_name.learn(total_timesteps=80, learning_starts=50, reset_num_timesteps=True)
+    assert by_name.num_timesteps == 80 and int(by_name.updates[0]) == 70 + 30
+    assert by_name._learner.buffer.size.tolist() == [200]
+    with pytest.raises(TypeError, match="total_steps.*total_timesteps"):
+        by_name.learn(10, total_timesteps=10)
+    with pytest.raises(TypeError, match="total_timesteps"):
+        by_name.learn()
+    with pytest.raises(ConfigError, match="total_timesteps"):
+        by_name.learn(total_timesteps=-5)
+    with pytest.raises(ConfigError, match="reset_num_timesteps"):
+        by_name.learn(10, reset_num_timesteps=True, resume=True, checkpoint_dir="unused")
+
+
+@pytest.mark.parametrize("cls", [SAC, TD3, DDPG])
+def test_the_policy_string_form_is_the_env_form(cls):
+    sb3 = cls("MlpPolicy", pendulum(), hidden_sizes=[8], seed=3)
+    ours = cls(pendulum(), hidden_sizes=[8], seed=3)
+    assert sb3.env.spec.id == PENDULUM and sb3.members == 1
+    torch.testing.assert_close(params(sb3), params(ours), rtol=0, atol=0)
+    by_id = cls("MlpPolicy", PENDULUM, hidden_sizes=[8], seed=3)  # an env id, made with gymnasium.make
+    assert by_id.env.spec.id == PENDULUM
+    torch.testing.assert_close(params(by_id), params(ours), rtol=0, atol=0)
+    assert cls(PENDULUM, members=2).env_factory is not None  # an id is a factory: members work
+    with pytest.raises(ConfigError, match=rf"policy='CnnPolicy'.*{cls.__name__}\('MlpPolicy', env\)"):
+        cls("CnnPolicy", pendulum())
+    with pytest.raises(ConfigError, match=r"env=None.*after the policy name"):
+        cls("MlpPolicy")
+    with pytest.raises(ConfigError, match="registered Gymnasium id"):
+        cls("MlpPolicy", "NoSuchEnv-v0")
+
+
+def test_a_sync_vector_env_gives_one_member_per_sub_env():
+    vec = gym.make_vec(PENDULUM, 2, vectorization_mode="sync")
+    agent = SAC(vec, hidden_sizes=[8], seed=2)
+    assert agent.members == 2 and agent.vector_env is vec
+    agent.learn(120, learning_starts=50)
+    ln = agent._learner
+    assert ln.envs[0] is vec.envs[0] and ln.envs[1] is vec.envs[1]
+    agent.learn(30, learning_starts=20)  # another learning_starts: the learner is built anew, same sub-envs
+    assert agent._learner is not ln and [id(e) for e in agent._learner.envs] == [id(e) for e in vec.envs]
+    # the same numbers as members from a factory
+    factory = SAC(pendulum, members=2, hidden_sizes=[8], seed=2)
+    factory.learn(120, learning_starts=50)
+    factory.learn(30, learning_starts=20)
+    torch.testing.assert_close(params(agent), params(factory), rtol=0, atol=0)
+    assert SAC(gym.make_vec(PENDULUM, 3), members=3).members == 3
+    assert SAC(gym.make_vec(PENDULUM, 1)).env_factory is None  # one sub-env: a single env
+    with pytest.raises(ConfigError, match=r"members=3 is not allowed: 2, the vector env's num_envs"):
+        SAC(vec, members=3)
+
+
+def test_async_and_wrapped_vector_envs_are_refused_naming_the_alternatives():
+    from gymnasium.wrappers.vector import RecordEpisodeStatistics
+
+    wrapped = RecordEpisodeStatistics(gym.make_vec(PENDULUM, 2, vectorization_mode="sync"))
+    with pytest.raises(ConfigError, match=r"vectorization_mode='sync'.*members=2"):
+        SAC(wrapped)
+    vec = gym.make_vec(PENDULUM, 2, vectorization_mode="async")
+    try:
+        with pytest.raises(ConfigError, match=r"env=AsyncVectorEnv.*vectorization_mode='sync'.*members=2"):
+            SAC(vec)
+    finally:
+        vec.close()
+
+
+def test_predict_names_the_expected_observation_shape():
+    agent = SAC(pendulum(), hidden_sizes=[8])
+    for bad in (np.zeros(5), np.zeros(6), np.zeros((4, 2))):
+        with pytest.raises(ConfigError, match=r"obs.shape=.*expected \(3,\) .* or \(B, 3\)"):
+            agent.predict(bad)
+    assert agent.predict(np.zeros(3))[0].shape == (1,) and agent.predict(np.zeros((4, 3)))[0].shape == (4, 1)
+    members = SAC(3, 1, members=2, hidden_sizes=[8])
+    with pytest.raises(ConfigError, match=r"obs.shape=\(4, 3\).*expected \(2, 3\) .* or \(2, B, 3\)"):
+        members.predict(np.zeros((4, 3)))
+    with pytest.raises(ConfigError, match=r"obs.shape=\(3,\)"):
+        members.act(np.zeros(3))
+    assert members.predict(np.zeros((2, 5, 3)))[0].shape == (2, 5, 1)
+
+
+def test_learn_threads_sets_torchs_thread_count_for_the_call():
+    before = torch.get_num_threads()
+    seen = []
+    try:
+        torch.set_num_threads(2)
+        agent = SAC(pendulum(), hidden_sizes=[8])
+        agent.learn(3, threads=1, callback=lambda ln: seen.append(torch.get_num_threads()))
+        assert seen == [1, 1, 1] and torch.get_num_threads() == 2  # put back after the call
+        seen.clear()
+        agent.learn(2, threads=0, callback=lambda ln: seen.append(torch.get_num_threads()))
+        assert seen == [2, 2]  # 0: left as it is
+        with pytest.raises(ConfigError, match="threads"):
+            agent.learn(2, threads=-1)
+    finally:
+        torch.set_num_threads(before)

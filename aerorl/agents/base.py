@@ -36,8 +36,34 @@ if TYPE_CHECKING:
     from aerorl.training.learner import Callback
 
 #: What an agent is built from: a Gymnasium env, a function that makes one (needed for members > 1
-#: in :meth:`OffPolicyAgent.learn`), or the observation size (then ``act_dim`` is given too).
-EnvLike = Union["gym.Env", Callable[[], "gym.Env"], int]
+#: in :meth:`OffPolicyAgent.learn`), a registered Gymnasium id, a Gymnasium SyncVectorEnv (one
+#: member per sub-env), or the observation size (then ``act_dim`` is given too).
+EnvLike = Union["gym.Env", Callable[[], "gym.Env"], str, "gym.vector.VectorEnv", int]
+
+#: Stable-Baselines3's policy names: ``SAC("MlpPolicy", env)`` is ``SAC(env)`` (MLP networks are the
+#: only kind these agents have; ``hidden_sizes`` sets their widths); the others are refused.
+SB3_POLICIES = ("MlpPolicy", "CnnPolicy", "MultiInputPolicy")
+
+
+class _SubEnvs:
+    """The env factory of an agent built from a SyncVectorEnv of n sub-envs: sub-env 0 is the
+    agent's ``env``, and the n - 1 calls the learner makes (one per further member) return sub-envs
+    1 .. n - 1 in turn, again from sub-env 1 when it builds its envs anew."""
+
+    def __init__(self, envs: list) -> None:
+        self.envs, self.calls = list(envs), 0
+
+    def __call__(self):
+        env = self.envs[1 + self.calls % (len(self.envs) - 1)]
+        self.calls += 1
+        return env
+
+
+def _vector_alternatives(n: int) -> str:
+    return (f"a SyncVectorEnv without vector wrappers (gymnasium.make_vec(id, {n}, vectorization_mode='sync'), "
+            f"wrappers of the sub-envs in make_vec(..., wrappers=[...])), or a function returning a new env with "
+            f"members={n} (SAC(lambda: gymnasium.make(id), members={n})): aerorl steps each member's env itself, "
+            "in this process")
 
 
 class class_or_instance_method:
@@ -50,6 +76,12 @@ class class_or_instance_method:
 
     def __get__(self, obj, cls=None):
         return types.MethodType(self.func, cls if obj is None else obj)
+
+
+def _is_vector_env(env) -> bool:
+    import gymnasium as gym
+
+    return isinstance(env, gym.vector.VectorEnv)
 
 
 def box_spaces(env) -> tuple[int, int, np.ndarray, np.ndarray]:
@@ -138,12 +170,43 @@ class OffPolicyAgent:
         observations of ``env`` values (an int) and actions of ``act_dim`` values in
         [``action_low``, ``action_high``] (default [-1, 1]).
 
+        Stable-Baselines3's forms work too: ``SAC("MlpPolicy", env, ...)`` is ``SAC(env, ...)``
+        (other policy names are refused); a registered Gymnasium id (``SAC("Pendulum-v1")``) is
+        the factory ``gymnasium.make(id)``; a ``SyncVectorEnv`` of n sub-envs
+        (``gymnasium.make_vec(id, n)``) gives ``members=n``, member e stepping sub-env e itself
+        (the vector env's step, autoreset and vector wrappers are not used; an ``AsyncVectorEnv``
+        or a wrapped vector env is refused, naming these alternatives).
+
         ``config``: the agent's config dataclass (:attr:`config_class`); or its fields as keyword
         arguments (``hidden_sizes=[64, 64], actor_lr=3e-4, members=4, device="cuda"``), every
         default the one documented in docs/agents.md. ``seed`` draws the initial networks and
         everything drawn while training.
         """
-        self.env, self.env_factory = None, None
+        self.env, self.env_factory, self.vector_env = None, None, None
+        if isinstance(env, str) and env in SB3_POLICIES:  # Stable-Baselines3's form: SAC("MlpPolicy", env, ...)
+            name = type(self).__name__
+            require(env == "MlpPolicy", "policy", f"'MlpPolicy' (the agents' networks are MLPs): {name}('MlpPolicy', env) "
+                    f"or {name}(env, hidden_sizes=[64, 64])", env)
+            require(act_dim is not None and action_low is None and action_high is None, "env",
+                    f"given after the policy name: {name}('MlpPolicy', env, seed=0, ...) (or {name}(env, ...))", act_dim)
+            env, act_dim = act_dim, None
+        if isinstance(env, str):
+            import gymnasium as gym
+
+            require(env in gym.registry, "env", "a Gymnasium env, a function returning one, a registered Gymnasium id "
+                    "(e.g. 'Pendulum-v1'), a SyncVectorEnv, or obs_dim (an int)", env)
+            env = functools.partial(gym.make, env)  # a factory: members > 1 work too
+        if _is_vector_env(env):
+            n = int(env.num_envs)
+            require(env is env.unwrapped and hasattr(env, "envs"), "env", _vector_alternatives(n), env)
+            given = config.members if config is not None else overrides.get("members", n)
+            require(given == n, "members", f"{n}, the vector env's num_envs (one member per sub-env), or left out", given)
+            if config is None:
+                overrides["members"] = n
+            self.vector_env = env
+            if n > 1:  # member 0 steps sub-env 0 (the agent's env), member e sub-env e
+                self.env_factory = _SubEnvs(env.envs)
+            env = env.envs[0]
         if isinstance(env, (int, np.integer)) and not isinstance(env, bool):
             obs_dim = int(env)
             require(act_dim is not None, "act_dim", "the number of action values, given with obs_dim", act_dim)
@@ -158,7 +221,8 @@ class OffPolicyAgent:
                 self.env_factory = env
                 self.env = env()
             else:
-                require(False, "env", "a Gymnasium env, a function returning one, or obs_dim (an int)", env)
+                require(False, "env", "a Gymnasium env, a function returning one, a registered Gymnasium id, "
+                        "a SyncVectorEnv, or obs_dim (an int)", env)
             obs_dim, act_dim, action_low, action_high = box_spaces(self.env)
         require(int(obs_dim) >= 1 and int(act_dim) >= 1, "obs_dim/act_dim", "integers >= 1", (obs_dim, act_dim))
         obs_dim, act_dim = int(obs_dim), int(act_dim)
@@ -208,11 +272,23 @@ class OffPolicyAgent:
         ``obs`` is (obs_dim,) for a single member, (E, obs_dim) for one observation per member,
         or (E, B, obs_dim). The result has the same leading shape with act_dim last.
         """
-        o = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        o = np.asarray(obs, dtype=np.float32)
+        self._check_obs_shape(o.shape)
+        o = torch.as_tensor(o, device=self.device)
         shape = o.shape[:-1]
         o = o.reshape(self.members, -1, self.obs_dim)
         a = self.policy(o, deterministic).cpu().numpy().reshape(*shape, self.act_dim)
         return self.action_low + (a + 1.0) * 0.5 * (self.action_high - self.action_low)
+
+    def _check_obs_shape(self, shape: tuple) -> None:
+        """Refuse observations that :meth:`act` cannot take, naming the shapes it takes."""
+        d, E = self.obs_dim, self.members
+        if E == 1:
+            ok, forms = len(shape) >= 1 and shape[-1] == d, f"({d},) (one observation) or (B, {d}) (a batch of B)"
+        else:
+            ok = len(shape) >= 2 and shape[0] == E and shape[-1] == d
+            forms = f"({E}, {d}) (one observation per member) or ({E}, B, {d}) (B per member)"
+        require(ok, "obs.shape", f"expected {forms}: observations of {d} values, {E} member(s)", tuple(shape))
 
     def normalize_action(self, action) -> np.ndarray:
         """Map environment-space actions to [-1, 1]."""
@@ -280,7 +356,7 @@ class OffPolicyAgent:
         :meth:`act` gives them (``deterministic``: the test policy, e.g. SAC's tanh(mean)). The
         second value and the ``state`` and ``episode_start`` arguments stand for a recurrent state,
         which these agents do not have (the shape of Stable-Baselines3's ``predict``)."""
-        return self.act(obs, deterministic=deterministic), None
+        return self.act(obs, deterministic=deterministic), None  # act refuses a shape, naming the expected one
 
     def save(self, path: str | Path) -> None:
         """Write the whole agent (networks, targets, optimisers, RNG, hyper-parameters, action bounds)
@@ -308,12 +384,24 @@ class OffPolicyAgent:
         load_into(self_or_cls, path)
         return self_or_cls
 
-    def learn(self, total_steps: int, *, callback: "Callback | Sequence[Callback] | None" = None,
+    def learn(self, total_steps: int | None = None, *, callback: "Callback | Sequence[Callback] | None" = None,
               eval_env: Any = None, eval_freq: int = 0, n_eval_episodes: int = 5, learning_starts: int = 1000,
               buffer_size: int = 100_000, progress_bar: bool = False, tensorboard_log: str | Path | None = None,
               log_interval: int = 100, checkpoint_dir: str | Path | None = None, checkpoint_freq: int = 10_000,
-              resume: bool = False) -> "OffPolicyAgent":
+              resume: bool = False, total_timesteps: int | None = None, reset_num_timesteps: bool = False,
+              threads: int = 0) -> "OffPolicyAgent":
         """Train on the agent's env for ``total_steps`` more environment steps per member.
+
+        Stable-Baselines3's names work too: ``total_timesteps`` is ``total_steps`` (give one of
+        them); ``reset_num_timesteps=True`` first sets :attr:`num_timesteps` back to 0, so that
+        ``total_timesteps`` counts from 0 and the ``learning_starts`` random steps come again, and
+        restarts the episodes in progress (from their reset seeds); the replay buffer, networks,
+        optimisers and update counters are kept. Its default here is False (Stable-Baselines3's is
+        True): a later ``learn`` continues the count, as it always has in aerorl.
+
+        ``threads``: ``torch.set_num_threads(threads)`` for this call (the previous count is put
+        back at its end); 0 keeps torch's default, which on a few busy cores is often much slower
+        for these small networks than 1 (see docs/agents.md).
 
         Every member steps its own env (``members`` > 1: the agent was built from an env factory,
         one env per member); the first ``learning_starts`` steps (counted over every ``learn``
@@ -325,10 +413,32 @@ class OffPolicyAgent:
         """
         from aerorl.training.learner import learn
 
-        learn(self, total_steps, callback=callback, eval_env=eval_env, eval_freq=eval_freq,
-              n_eval_episodes=n_eval_episodes, learning_starts=learning_starts, buffer_size=buffer_size,
-              progress_bar=progress_bar, tensorboard_log=tensorboard_log, log_interval=log_interval,
-              checkpoint_dir=checkpoint_dir, checkpoint_freq=checkpoint_freq, resume=resume)
+        if (total_steps is None) == (total_timesteps is None):
+            raise TypeError("learn() takes the number of steps once: learn(total_steps) or learn(total_timesteps=...), "
+                            f"got total_steps={total_steps!r}, total_timesteps={total_timesteps!r}")
+        total = total_steps if total_timesteps is None else total_timesteps
+        ok = isinstance(total, (int, np.integer)) and not isinstance(total, bool) and total >= 0
+        require(bool(ok), "total_steps" if total_timesteps is None else "total_timesteps", "an integer >= 0", total)
+        require(isinstance(reset_num_timesteps, (bool, np.bool_)), "reset_num_timesteps", "True or False", reset_num_timesteps)
+        require(not (reset_num_timesteps and resume), "reset_num_timesteps",
+                "False with resume=True (a resume continues the checkpoint's count)", reset_num_timesteps)
+        ok = isinstance(threads, (int, np.integer)) and not isinstance(threads, bool) and threads >= 0
+        require(bool(ok), "threads", "an integer >= 0 (torch.set_num_threads; 0 keeps torch's default)", threads)
+        if reset_num_timesteps:
+            self.num_timesteps = 0
+            if self._learner is not None:
+                self._learner.obs = None  # the learner starts its episodes anew
+        previous = torch.get_num_threads()
+        if threads:
+            torch.set_num_threads(int(threads))
+        try:
+            learn(self, total, callback=callback, eval_env=eval_env, eval_freq=eval_freq,
+                  n_eval_episodes=n_eval_episodes, learning_starts=learning_starts, buffer_size=buffer_size,
+                  progress_bar=progress_bar, tensorboard_log=tensorboard_log, log_interval=log_interval,
+                  checkpoint_dir=checkpoint_dir, checkpoint_freq=checkpoint_freq, resume=resume)
+        finally:
+            if threads:
+                torch.set_num_threads(previous)
         return self
 
     def actor_state(self, member: int, actor: torch.nn.Module | None = None) -> dict:
