@@ -31,7 +31,8 @@ from typing import Callable
 from aerorl.errors import ConfigError
 
 __all__ = ["SCHEMA", "Boolean", "Check", "Choice", "Device", "ListOf", "Node", "Integer", "Number", "Optional",
-           "Pair", "Probability", "Sizes", "Text", "available_memory", "buffer_bytes", "clamp_warmup", "unlisted", "validate"]
+           "Pair", "Probability", "Sizes", "Text", "available_memory", "buffer_bytes", "check_memory", "clamp_warmup",
+           "network_bytes", "unlisted", "validate"]
 
 _MAX_EXACT = 2 ** 53  # larger floats do not hold every integer
 
@@ -294,6 +295,11 @@ class Switch(Check):
 
 # ---------------------------------------------------------------------------------------- the schema
 SEED_MAX = 2 ** 32 - 1
+# upper bounds of keys that otherwise ask for unbounded work in one step (docs/configuration.md, Bounds)
+THREADS_MAX = max(os.cpu_count() or 1, 1)  # threads, env.cfd.threads: more than the CPUs only slow down (and
+# thousands of threads exhaust the process)
+MAX_STEPS = 100_000  # env.task.max_steps (the paper's episodes: 150 control steps)
+PHYSICS_SUBSTEPS_MAX = 1000  # env.physics.substeps (the paper: 1, 2, 5); one control step is one uninterruptible call
 
 AGENT_COMMON = {
     "name": Choice("ddpg", "sac", "td3"),
@@ -338,7 +344,7 @@ def _task_node() -> Node:
         "c1": Number(0.0, what="a reward weight"), "c2": Number(0.0, what="a reward weight"),
         "dense_reward": Choice("progress", "constant"),
         "won_tolerance": Number(0.0, 1.0, lo_open=True, hi_open=True, what="a fraction of rho0"),
-        "max_steps": Integer(1, what="control steps"),
+        "max_steps": Integer(1, MAX_STEPS, what="control steps"),
         "lose_if_backwards": Boolean(),
     }, fields=TaskConfig)
 
@@ -349,7 +355,7 @@ def _physics_node() -> Node:
     return Node({
         "chord": Positive("metres"), "span": Positive("metres"), "thickness": Positive("metres"),
         "fluid_density": Positive("kg/m^3"), "density_ratio": Positive(), "gravity": Number(0.0, what="m/s^2"),
-        "dt": Positive("seconds"), "substeps": Integer(1, what="physical steps per control step"),
+        "dt": Positive("seconds"), "substeps": Integer(1, PHYSICS_SUBSTEPS_MAX, what="physical steps per control step"),
         "cl_amp": Number(), "cd_mean": Number(), "cd_amp": Number(),
     }, fields=PlateParams)
 
@@ -386,7 +392,7 @@ def _cfd_node() -> Node:
         "host": Optional(Text("a host name or address"), "start a local server"),
         "port": Optional(Integer(1, 65535, what="a TCP port"), "any free port"),
         "cache_dir": Optional(Text("a directory"), "$AERORL_CFD_CACHE or ~/.cache/aerorl/cfd"),
-        "threads": Integer(1, what="numpy threads of a started server"),
+        "threads": Integer(1, THREADS_MAX, what="numpy threads of a started server; at most this machine's CPUs"),
         "start_timeout": seconds, "connect_timeout": seconds, "step_timeout": seconds, "reset_timeout": seconds,
     })
 
@@ -417,7 +423,7 @@ SCHEMA = Node({
     "seed": Integer(0, SEED_MAX),
     "members": Integer(1, what="independent members of an ensemble"),
     "device": Device(),
-    "threads": Integer(0, what="torch threads; 0 keeps torch's default"),
+    "threads": Integer(0, THREADS_MAX, what="torch threads; 0 keeps torch's default; at most this machine's CPUs"),
     "episodes": Integer(1, what="training episodes per member"),
     "warmup_episodes": Integer(0, what="episodes of random actions before learning"),
     "buffer": Node({"capacity": Integer(1, what="transitions per member")}, required=("capacity",)),
@@ -492,6 +498,47 @@ def available_memory(device: str = "cpu") -> int | None:
     return min(found) if found else None
 
 
+def network_bytes(agent: dict, members: int) -> int:
+    """Bytes the agent's networks take (members x (actor and critics: parameters, targets, gradients
+    and the two moments of Adam), float32), from its name and ``hidden_sizes``: computed, never allocated."""
+    from aerorl.agents import AGENTS
+    from aerorl.envs.task import GliderTask
+
+    cls = AGENTS[agent["name"]]
+    obs, act, hs = GliderTask.obs_dim, GliderTask.act_dim, [int(h) for h in agent["hidden_sizes"]]
+
+    def mlp(n_in: int, n_out: int) -> int:
+        sizes = [n_in, *hs, n_out]
+        return sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+    actor, critic = mlp(obs, cls.actor_outputs * act), cls.n_critics * mlp(obs + act, 1)
+    return int(members) * 5 * (actor + critic) * 4  # parameters, target, gradient, Adam's two moments
+
+
+def check_memory(out: dict, memory: int | None = -1, buffer: bool = True) -> None:
+    """Refuse (ConfigError naming the key) a checked configuration ``out`` whose replay buffer
+    (``buffer``) would take more than ``memory`` bytes (-1: :func:`available_memory`), or whose
+    networks would take more than the memory available (None: neither is checked)."""
+    if memory is None:
+        return
+    available = available_memory(out["device"])
+    cap = out["buffer"]["capacity"]
+    need = buffer_bytes(cap, out["members"]) if buffer else 0
+    if memory == -1:
+        memory = available
+    if memory is not None and need > memory:
+        per = need // (cap * out["members"])
+        most = max(memory // (per * out["members"]), 0)
+        fail("buffer.capacity", cap, f"the replay buffer would take {_size(need)} for members={out['members']} "
+             f"({per} bytes per transition) but {_size(memory)} of memory is available on {out['device']}: "
+             f"at most {most} transitions per member")
+    nets = network_bytes(out["agent"], out["members"])
+    if available is not None and nets > available:  # before anything is allocated, as the buffer's
+        fail("agent.hidden_sizes", out["agent"]["hidden_sizes"], f"the networks of {out['agent']['name']} would take "
+             f"{_size(nets)} for members={out['members']} (parameters, targets, gradients, optimiser state) but "
+             f"{_size(available)} of memory is available on {out['device']}: narrower or fewer layers, or fewer members")
+
+
 def _size(n: float) -> str:
     for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
         if n < 1000 or unit == "PB":
@@ -528,12 +575,14 @@ def _rename_cfd(err: ConfigError) -> ConfigError:
 INIT_FROM_REQUIRED = "required"
 
 
-def validate(cfg, memory: int | None = -1) -> dict:
+def validate(cfg, memory: int | None = -1, buffer: bool = True) -> dict:
     """Check a composed training configuration against :data:`SCHEMA` and the rules across keys.
 
     Raises a ConfigError naming the first bad key (its full path, as typed) and what is allowed.
     Returns the configuration as plain containers, integer keys as ints. ``memory``: bytes the replay
-    buffer may take (-1: what :func:`available_memory` finds; None: no memory check).
+    buffer may take (-1: what :func:`available_memory` finds; None: no memory check, of the networks
+    either, which must fit in the memory available); ``buffer``: False where no replay buffer is
+    built (evaluating a run's policy).
     """
     try:
         plain = _plain(cfg)
@@ -551,15 +600,7 @@ def validate(cfg, memory: int | None = -1) -> dict:
     cap = out["buffer"]["capacity"]
     if out["agent"]["batch_size"] > cap:
         fail("agent.batch_size", out["agent"]["batch_size"], f"at most buffer.capacity={cap}")
-    need = buffer_bytes(cap, out["members"])
-    if memory == -1:
-        memory = available_memory(out["device"])
-    if memory is not None and need > memory:
-        per = need // (cap * out["members"])
-        most = max(memory // (per * out["members"]), 0)
-        fail("buffer.capacity", cap, f"the replay buffer would take {_size(need)} for members={out['members']} "
-             f"({per} bytes per transition) but {_size(memory)} of memory is available on {out['device']}: "
-             f"at most {most} transitions per member")
+    check_memory(out, memory, buffer)
     env = out["env"]
     from aerorl.envs.task import TaskConfig
 

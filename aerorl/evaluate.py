@@ -35,18 +35,28 @@ def load_run(run_dir: Path, cfd_server: dict | None = None):
     """(config, task, agent, policy) of a finished run directory. ``cfd_server``: the user's
     ``env.cfd.host``/``port`` (dotted keys; default none: a local server), which replace the run's
     own (a run folder does not choose where the CFD token goes; see USER_KEYS)."""
-    from omegaconf import OmegaConf
+    from omegaconf import open_dict
+
+    from aerorl.config_schema import validate
 
     cfg_file = rf.config_path(run_dir)
     if cfg_file is None or not (run_dir / rf.POLICY).exists():
         raise FileNotFoundError(f"{run_dir} is not a finished run directory (needs {rf.CONFIG} and {rf.POLICY}, "
                                 f"or {rf.MEMBER_PREFIX}XX/ directories holding them)")
-    cfg = OmegaConf.load(cfg_file)
-    note = take_user_keys(cfg, cfd_server or {})
+    cfg = rf.read_config(cfg_file)
+    try:
+        with open_dict(cfg):
+            cfg.members = 1
+            cfg.device = "cpu"
+        validate(cfg, buffer=False)  # as saved by a training run: names a bad key; the networks must fit in memory
+        with open_dict(cfg):
+            note = take_user_keys(cfg, cfd_server or {})
+    except ConfigError as err:
+        raise ConfigError(f"{cfg_file} does not describe a run this aerorl can evaluate: {err}") from None
+    except Exception as err:  # noqa: BLE001 - a configuration received from someone else (a key of the wrong type, ...)
+        raise FileFormatError(cfg_file, f"not a run configuration ({type(err).__name__}: {str(err)[:300]})") from None
     if note:
         print(note + " (--cfd-host H --cfd-port P connects to a running server)", file=sys.stderr)
-    cfg.members = 1
-    cfg.device = "cpu"
     task = make_task(cfg.env)
     agent = AGENTS[cfg.agent.name](task.obs_dim, task.act_dim, seed=int(cfg.seed), **agent_kwargs(cfg))
     policy = load_policy(run_dir / rf.POLICY, agent, 0)
@@ -125,7 +135,7 @@ def main(argv=None) -> int:
         for i, d in enumerate(members):
             out = None if args.out is None else args.out / f"{d.name}.png"
             won.append(evaluate_run(d, args.sets, args.seed, out, label=f"[{d.name}, {i + 1}/{len(members)}] ", cfd_server=server))
-    except (FileNotFoundError, KeyError, FileFormatError, ConfigError, CfdServerError) as err:
+    except (OSError, KeyError, FileFormatError, ConfigError, CfdServerError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"ensemble of {len(members)} members in {args.run_dir}: {sum(won)}/{len(members)} won every test set")

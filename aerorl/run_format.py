@@ -18,6 +18,7 @@ import csv
 import json
 import math
 import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -88,16 +89,154 @@ def write_results(path, record: dict) -> None:
     os.replace(tmp, path)
 
 
+# bounds on the files read back (a received run folder): nesting of JSON and YAML, size of config.yaml
+MAX_NESTING = 100  # levels of objects/lists (aerorl writes fewer than 10)
+CONFIG_MAX_BYTES = 1 << 20  # config.yaml (aerorl writes a few KB)
+CONFIG_MAX_NODES = 20_000  # YAML nodes, aliases counted as often as they are used (aerorl writes about 200)
+
+
+def read_regular(path, max_bytes: int | None = None) -> bytes:
+    """The bytes of the regular file ``path``: a FIFO, device or folder there is refused without
+    waiting on it, and a file beyond ``max_bytes`` before it is read (FileFormatError naming it)."""
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except FileNotFoundError:
+        raise FileFormatError(path, "no such file") from None
+    except OSError as err:
+        raise FileFormatError(path, f"not readable ({type(err).__name__}: {err.strerror or err})") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise FileFormatError(path, "not a regular file (a folder, FIFO or device is never read)")
+        if max_bytes is not None and st.st_size > max_bytes:
+            raise FileFormatError(path, f"{st.st_size} bytes, more than the {max_bytes} such a file may have")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(max_bytes + 1) if max_bytes is not None else f.read()
+        if max_bytes is not None and len(data) > max_bytes:
+            raise FileFormatError(path, f"more than the {max_bytes} bytes such a file may have")
+        return data
+    except OSError as err:
+        raise FileFormatError(path, f"not readable ({type(err).__name__}: {err})") from None
+    finally:
+        os.close(fd)
+
+
+def nesting(obj, limit: int = MAX_NESTING) -> int:
+    """How deep lists and dicts nest in ``obj`` (counted without recursion), up to ``limit`` + 1."""
+    deepest, stack = 0, [(obj, 1)]
+    while stack:
+        o, d = stack.pop()
+        if isinstance(o, (dict, list, tuple)):
+            deepest = max(deepest, d)
+            if d > limit:
+                return d
+            stack.extend((v, d + 1) for v in (o.values() if isinstance(o, dict) else o))
+    return deepest
+
+
+def parse_json(text, path):
+    """The JSON value of ``text`` (the contents of ``path``), nested at most :data:`MAX_NESTING` deep."""
+    try:
+        obj = json.loads(text)
+    except RecursionError:
+        obj = None
+        deep = True
+    else:
+        deep = nesting(obj) > MAX_NESTING
+    if deep:
+        raise FileFormatError(path, f"its JSON nests deeper than {MAX_NESTING} levels (aerorl writes fewer than 10)")
+    return obj
+
+
 def read_json_object(path, what: str) -> dict:
     """The JSON object of file ``path``; refused naming the file (``what`` it should have been)."""
     path = Path(path)
     try:
-        obj = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        obj = parse_json(read_regular(path).decode("utf-8"), path)
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise FileFormatError(path, f"not {what} ({type(err).__name__}: {err})") from None
+    except FileFormatError as err:
+        raise FileFormatError(path, f"not {what}: {err.problem}") from None
     if not isinstance(obj, dict):
         raise FileFormatError(path, f"holds a {type(obj).__name__}, expected a JSON object")
     return obj
+
+
+def _yaml_nodes(root, limit: int, depth_limit: int) -> None:
+    """Refuse (ValueError) a YAML node graph of more than ``limit`` nodes once aliases are
+    expanded, or nested deeper than ``depth_limit`` (a few lines of anchors can stand for billions)."""
+    count, stack = 0, [(root, 1)]
+    while stack:
+        node, d = stack.pop()
+        count += 1
+        if count > limit:
+            raise ValueError(f"it holds more than {limit} values (an alias *name counted each time it is used)")
+        if d > depth_limit:
+            raise ValueError(f"it nests deeper than {depth_limit} levels")
+        value = getattr(node, "value", None)
+        if isinstance(value, list):
+            for item in value:
+                if isinstance(item, tuple):  # a mapping's (key, value) pair
+                    stack.extend((n, d + 1) for n in item)
+                else:
+                    stack.append((item, d + 1))
+
+
+def _yaml_loader():
+    """OmegaConf.load's YAML loader (its number syntax, duplicate keys refused) over libyaml where
+    there is one (a received file of a few hundred KB parses in milliseconds, not seconds)."""
+    import yaml
+    from omegaconf._utils import get_yaml_loader
+
+    base = get_yaml_loader()
+    if not getattr(yaml, "__with_libyaml__", False):  # pragma: no cover
+        return base
+
+    class Loader(yaml.CSafeLoader):
+        yaml_implicit_resolvers = base.yaml_implicit_resolvers
+
+        def construct_mapping(self, node, deep=False):
+            keys = set()
+            for key_node, _ in node.value:
+                if key_node.tag == yaml.resolver.BaseResolver.DEFAULT_SCALAR_TAG:
+                    if key_node.value in keys:
+                        raise yaml.constructor.ConstructorError("while constructing a mapping", node.start_mark,
+                                                                f"found duplicate key {key_node.value}", key_node.start_mark)
+                    keys.add(key_node.value)
+            return super().construct_mapping(node, deep=deep)
+
+    return Loader
+
+
+def read_config(path):
+    """A run's ``config.yaml`` as an OmegaConf DictConfig; FileFormatError naming the file if it is
+    not a readable configuration (not YAML, not a mapping, too large, nested or aliased beyond
+    :data:`CONFIG_MAX_BYTES`, :data:`MAX_NESTING`, :data:`CONFIG_MAX_NODES`)."""
+    from omegaconf import OmegaConf
+
+    path = Path(path)
+    data = read_regular(path, CONFIG_MAX_BYTES)
+    try:
+        loader = _yaml_loader()(data.decode("utf-8"))
+        try:
+            node = loader.get_single_node()
+            _yaml_nodes(node, CONFIG_MAX_NODES, MAX_NESTING)  # before anything is built from it
+            obj = None if node is None else loader.construct_document(node)
+        finally:
+            loader.dispose()
+        if not isinstance(obj, dict):
+            raise FileFormatError(path, f"holds {'nothing' if obj is None else 'a ' + type(obj).__name__}, "
+                                        "expected a mapping of configuration keys")
+        cfg = OmegaConf.create(obj)
+    except FileFormatError:
+        raise
+    except RecursionError:
+        raise FileFormatError(path, f"not a readable configuration: it nests deeper than {MAX_NESTING} levels") from None
+    except Exception as err:  # noqa: BLE001 - a YAML file received from someone else: every failure is one clear error
+        said = " ".join(str(err).split())
+        raise FileFormatError(path, f"not a readable configuration ({type(err).__name__}: {said[:300]})") from None
+    return cfg
 
 
 def read_results(path) -> dict:
@@ -242,11 +381,13 @@ def verify_manifest(directory) -> list[str]:
     directory = Path(directory)
     path = directory / MANIFEST
     try:
-        manifest = json.loads(path.read_text())
+        manifest = parse_json(read_regular(path, 1 << 20).decode("utf-8"), path)
         files = manifest["files"]
         ok = isinstance(files, dict) and all(isinstance(v, dict) and isinstance(v.get("sha256"), str) for v in files.values())
-    except FileNotFoundError:
-        raise FileFormatError(path, "missing: a checkpoint lists the checksum of each of its files") from None
+    except FileFormatError as err:
+        if err.problem == "no such file":
+            raise FileFormatError(path, "missing: a checkpoint lists the checksum of each of its files") from None
+        raise
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as err:
         raise FileFormatError(path, f"not a checkpoint manifest ({type(err).__name__}: {err})") from None
     if not ok:

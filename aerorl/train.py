@@ -66,11 +66,13 @@ def resumed_config(cfg, run_dir: str, overrides):
     command's) may differ from it only in the keys of free_on_resume(saved)."""
     from omegaconf import OmegaConf
 
+    from aerorl import run_format as rf
+
     saved_file = Path(run_dir) / "config.yaml"
     if not saved_file.is_file():
         raise ConfigError(f"{RESUME}={run_dir!r} is not allowed: a run directory holding config.yaml "
                           f"(written when a run starts); {saved_file} does not exist")
-    saved = OmegaConf.load(saved_file)
+    saved = rf.read_config(saved_file)
     for key, text in _override_keys(overrides):
         if key == RESUME or key.startswith("hydra.") or key == "hydra" or key in USER_KEYS:
             continue
@@ -89,6 +91,12 @@ def resumed_config(cfg, run_dir: str, overrides):
     if note:
         print(note + " (+env.cfd.host=H +env.cfd.port=P connects to a running server)", file=sys.stderr)
     return saved
+
+
+def _cfd_error(err: BaseException) -> bool:
+    """Whether ``err`` is a CfdServerError (its module, which imports the solver, is loaded only by CFD runs)."""
+    client = sys.modules.get("aerorl.cfd.client")
+    return client is not None and isinstance(err, client.CfdServerError)
 
 
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
@@ -127,6 +135,11 @@ def train(cfg: DictConfig) -> float:
     except FileFormatError as err:
         print(f"refused file: {err}", file=sys.stderr)
         sys.exit(2)
+    except Exception as err:  # a CFD server unreachable, dead, late or refusing: said, not a traceback
+        if not _cfd_error(err):
+            raise
+        print(f"CFD server error: {err}", file=sys.stderr)
+        sys.exit(3)
     print(summary(results))
     print(f"outputs in {run_dir}")
     return float(sum(r["won"] for r in results))

@@ -96,6 +96,58 @@ def read_agent_file(path) -> tuple[dict, dict]:
     return meta, obj["state"]
 
 
+MAX_DIM = 1 << 20  # obs_dim, act_dim and each layer width an agent file may state
+MAX_MEMBERS = 1 << 16
+MAX_LAYERS = 64
+
+
+def _whole(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _numel(tensors, path, name: str) -> int:
+    """Elements of the tensors of ``tensors`` (a state dict), each backed by storage of its own size."""
+    if not isinstance(tensors, dict) or not tensors:
+        raise FileFormatError(path, f"its state's {name!r} entry is not a network's state dict")
+    n = 0
+    for k, t in tensors.items():
+        if not isinstance(t, torch.Tensor):
+            raise FileFormatError(path, f"its state's {name}.{k} is a {type(t).__name__}, expected a tensor")
+        if t.untyped_storage().nbytes() < t.numel() * t.element_size():
+            raise FileFormatError(path, f"its state's {name}.{k} claims {t.numel()} elements over a smaller storage")
+        n += t.numel()
+    return n
+
+
+def check_sizes(meta: dict, state: dict, cls, path) -> None:
+    """Refuse (FileFormatError naming the file) an agent file whose stated sizes (obs_dim, act_dim,
+    hidden_sizes, members) are out of bounds or describe networks other than the tensors it holds:
+    checked before any network is built, so the memory taken is that of the file's own tensors."""
+    fields = cls.config_class.__dataclass_fields__
+    config = meta["config"]
+    hs = config.get("hidden_sizes", fields["hidden_sizes"].default)
+    members = config.get("members", fields["members"].default)
+    obs, act = meta["obs_dim"], meta["act_dim"]
+    ok = (_whole(obs) and _whole(act) and 1 <= obs <= MAX_DIM and 1 <= act <= MAX_DIM
+          and _whole(members) and 1 <= members <= MAX_MEMBERS
+          and isinstance(hs, (list, tuple)) and 1 <= len(hs) <= MAX_LAYERS and all(_whole(h) and 1 <= h <= MAX_DIM for h in hs))
+    if not ok:
+        raise FileFormatError(path, f"its metadata states sizes out of bounds (obs_dim={obs!r}, act_dim={act!r}, "
+                                    f"hidden_sizes={hs!r}, members={members!r}; allowed: integers in [1, {MAX_DIM}], "
+                                    f"1 to {MAX_LAYERS} layers, members in [1, {MAX_MEMBERS}])")
+
+    def mlp(n_in: int, n_out: int) -> int:
+        sizes = [n_in, *hs, n_out]
+        return sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+    want = {"actor": members * mlp(obs, cls.actor_outputs * act), "critic": members * cls.n_critics * mlp(obs + act, 1)}
+    for name, n in want.items():
+        got = _numel(state.get(name), path, name)
+        if got != n:
+            raise FileFormatError(path, f"its metadata (obs_dim={obs}, act_dim={act}, hidden_sizes={list(hs)}, "
+                                        f"members={members}) describes a {name} of {n} parameters, but the file holds {got}")
+
+
 def _load_state(agent, state: dict, path) -> None:
     try:
         agent.load_state_dict(state)
@@ -132,6 +184,7 @@ def load_agent(path, cls=None, env=None, device: str | None = None):
     if cls is not None and cls is not OffPolicyAgent and cls.__name__ != algo:
         raise FileFormatError(path, f"holds a {algo} agent, not a {cls.__name__}: load it with aerorl.agents.{algo}.load")
     cls = classes[algo]
+    check_sizes(meta, state, cls, path)
     config = dict(meta["config"])
     if device is not None:
         config["device"] = str(device)
@@ -141,7 +194,7 @@ def load_agent(path, cls=None, env=None, device: str | None = None):
         if not all(math.isfinite(x) for x in low + high):
             raise ValueError("non-finite action bounds")
         agent = cls(int(meta["obs_dim"]), int(meta["act_dim"]), low, high, config=cfg, seed=int(meta["seed"]))
-    except (TypeError, ValueError, ConfigError) as err:
+    except (TypeError, ValueError, OverflowError, RuntimeError, ConfigError) as err:
         raise FileFormatError(path, f"its metadata does not describe a {algo} agent ({type(err).__name__}: {err})") from None
     _load_state(agent, state, path)
     agent.num_timesteps = int(meta.get("num_timesteps", 0))

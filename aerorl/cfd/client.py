@@ -88,7 +88,7 @@ class ServerProcess:
         line = b""
         with selectors.DefaultSelector() as sel:
             sel.register(self.proc.stdout, selectors.EVENT_READ)
-            while not line.endswith(b"\n"):
+            while b"\n" not in line:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise CfdTimeoutError(f"the CFD server {' '.join(self.cmd)!r} did not report its port within "
@@ -103,10 +103,16 @@ class ServerProcess:
                         raise CfdServerError(f"the CFD server {' '.join(self.cmd)!r} exited with code {code} before "
                                              f"listening:\n{self.stderr_tail()}")
                     line += chunk
+                    if len(line) > 4096:
+                        break  # no port line is this long: refused below
+        line = line.split(b"\n")[0]
         parts = line.decode(errors="replace").split()
-        if len(parts) < 4 or parts[:2] != ["AERORL_CFD_SERVER", "LISTENING"]:
-            raise CfdServerError(f"unexpected first line from the CFD server: {line!r}")
-        return parts[2], int(parts[3])
+        port = parts[3] if len(parts) >= 4 else ""
+        if (len(parts) < 4 or parts[:2] != ["AERORL_CFD_SERVER", "LISTENING"] or not port.isascii()
+                or not port.isdigit() or not 0 < int(port) < 65536):
+            raise CfdServerError(f"unexpected first line from the CFD server {' '.join(self.cmd)!r}: {line[:200]!r} "
+                                 "(expected 'AERORL_CFD_SERVER LISTENING HOST PORT', PORT in 1..65535)")
+        return parts[2], int(port)
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None

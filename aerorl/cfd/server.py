@@ -543,23 +543,61 @@ def serve(host: str = "127.0.0.1", port: int = 0, once: bool = False, cache_dir=
 
 
 def _positive(text: str) -> float:
-    v = float(text)
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
     if not (math.isfinite(v) and v > 0):
         raise argparse.ArgumentTypeError(f"{text!r} is not a positive number")
     return v
 
 
 def _count(text: str) -> int:
-    v = int(text)
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer") from None
     if v < 1:
         raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer")
     return v
 
 
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a TCP port: an integer in [0, 65535] (0 picks a free one)")
+    return v
+
+
+THREADS_MAX = max(os.cpu_count() or 1, 1)
+
+
+def _threads(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if not 1 <= v <= THREADS_MAX:
+        raise argparse.ArgumentTypeError(f"{text!r} is not allowed: an integer in [1, {THREADS_MAX}] (this machine's CPUs)")
+    return v
+
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+def _log_level(text: str) -> str:
+    if text.upper() not in LOG_LEVELS:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a log level: one of {', '.join(LOG_LEVELS)}")
+    return text.upper()
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m aerorl.cfd.server", description=__doc__.split("\n")[0])
     ap.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; others are warned about)")
-    ap.add_argument("--port", type=int, default=5555, help="TCP port; 0 picks a free one (default 5555)")
+    ap.add_argument("--port", type=_port, default=5555, help="TCP port in [0, 65535]; 0 picks a free one (default 5555)")
     ap.add_argument("--once", action="store_true", help="exit after the first client disconnects")
     ap.add_argument("--cache-dir", default=None, help="initial-flow cache (default $AERORL_CFD_CACHE or ~/.cache/aerorl/cfd)")
     ap.add_argument("--idle-timeout", type=_positive, default=SERVER_LIMITS["idle_timeout"],
@@ -570,12 +608,12 @@ def main(argv=None) -> None:
                     help="clients served at a time; one more is answered 'busy' (default %(default)s)")
     ap.add_argument("--token", default=None, help=f"shared secret required in 'hello' (default ${TOKEN_ENV}; none if unset)")
     ap.add_argument("--exit-with-parent", action="store_true", help="exit when the parent process dies")
-    ap.add_argument("--threads", type=int, default=1, help="threads for numpy/scipy (default 1)")
-    ap.add_argument("--log-level", default="INFO")
+    ap.add_argument("--threads", type=_threads, default=1, help=f"threads for numpy/scipy, 1 to {THREADS_MAX} (default 1)")
+    ap.add_argument("--log-level", type=_log_level, default="INFO", help=f"one of {', '.join(LOG_LEVELS)} (default INFO)")
     a = ap.parse_args(argv)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, str(a.threads))
-    logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr, format="%(asctime)s cfd-server %(levelname)s %(message)s")
+    logging.basicConfig(level=a.log_level, stream=sys.stderr, format="%(asctime)s cfd-server %(levelname)s %(message)s")
     token = a.token if a.token is not None else (os.environ.get(TOKEN_ENV) or None)
     try:
         serve(a.host, a.port, a.once, a.cache_dir, a.idle_timeout, a.exit_with_parent, a.max_connections, a.frame_timeout, token)

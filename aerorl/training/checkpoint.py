@@ -162,7 +162,7 @@ def restore(d: Path, plain: dict, owner, buffer, map_location, what: str) -> Non
     buffer.load(d / rf.CHECKPOINT_BUFFER)
     try:
         owner.load_state_dict(state)
-    except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as err:
+    except (KeyError, IndexError, TypeError, ValueError, OverflowError, RuntimeError, AttributeError) as err:
         if isinstance(err, (FileFormatError, ConfigError)):
             raise
         raise FileFormatError(d, f"does not hold {what} ({type(err).__name__}: {err})") from None

@@ -32,10 +32,18 @@ def source_config(run_dir: Path):
     if not cfg_file.is_file():
         raise ConfigError(f"{KEY}={str(run_dir)!r} is not allowed: a finished run's directory holding {rf.CONFIG}; "
                           f"{cfg_file} does not exist")
+    cfg = rf.read_config(cfg_file)
     try:
-        return OmegaConf.load(cfg_file)
-    except Exception as err:  # noqa: BLE001 - a YAML file received from someone else
-        raise FileFormatError(cfg_file, f"is not a readable configuration ({type(err).__name__}: {err})") from None
+        plain = OmegaConf.to_container(cfg, resolve=True)
+        agent, seed, members = plain.get("agent"), plain.get("seed"), plain.get("members")
+        ok = (isinstance(agent, dict) and isinstance(agent.get("name"), str) and isinstance(agent.get("hidden_sizes"), list)
+              and all(isinstance(v, int) and not isinstance(v, bool) for v in (seed, members)) and members >= 1)
+    except Exception as err:  # noqa: BLE001 - a YAML file received from someone else (an interpolation that fails, ...)
+        raise FileFormatError(cfg_file, f"not a run configuration ({type(err).__name__}: {str(err)[:300]})") from None
+    if not ok:
+        raise FileFormatError(cfg_file, "not a finished run's configuration: it needs agent.name, agent.hidden_sizes "
+                                        "(a list), seed and members (integers, members >= 1)")
+    return OmegaConf.create(plain)
 
 
 def read_networks(path: Path, algo: str) -> dict:
@@ -74,9 +82,10 @@ def initialize(agent, cfg) -> list[Path]:
         if not path.is_file():
             raise ConfigError(f"{KEY}={str(src)!r} is not allowed: {path} does not exist (a finished run writes it; "
                               f"runs of aerorl before it did not)")
+        networks = read_networks(path, algo)  # a refused file: its own FileFormatError, said once
         try:
-            agent.load_member_networks(e, read_networks(path, algo))
-        except ValueError as err:
+            agent.load_member_networks(e, networks)
+        except (ValueError, KeyError, TypeError, RuntimeError, AttributeError, IndexError) as err:
             raise FileFormatError(path, f"its networks do not fit this run's agent: {err}") from None
         files.append(path)
     return files

@@ -33,6 +33,7 @@ from aerorl.envs.batch import GliderBatch
 from aerorl.envs.physics import restores_mid_episode
 from aerorl.envs.task import eval_set
 from aerorl.errors import ConfigError
+from aerorl.tensorfile import save_tensors
 from aerorl.training import checkpoint, initialization
 from aerorl.training.evaluator import DONE, TRAIN, SnapshotEvaluator
 from aerorl.training.metrics import EpisodeMetrics
@@ -349,8 +350,8 @@ class Trainer:
     def finish(self) -> list[dict]:
         final_actor = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
         for e in range(self.E):  # the final networks, from which init_from=<this run> starts another
-            torch.save({"format": rf.NETWORKS_FORMAT, "algo": self.cfg.agent.name, "episode": int(self.episode[e]),
-                        "networks": self.agent.member_networks(e)}, self.member_dir(e) / rf.NETWORKS)
+            save_tensors({"format": rf.NETWORKS_FORMAT, "algo": self.cfg.agent.name, "episode": int(self.episode[e]),
+                          "networks": self.agent.member_networks(e)}, self.member_dir(e) / rf.NETWORKS)
         use_best = bool(self.cfg.env.test_best_policy)
         if use_best:
             for e in range(self.E):
@@ -362,9 +363,9 @@ class Trainer:
         results = []
         for e in range(self.E):
             d = self.member_dir(e)
-            torch.save({"actor": self.agent.actor_state(e), "algo": self.cfg.agent.name,
-                        "policy": "best" if use_best else "final",
-                        "episode": self.best[e][1] if use_best else int(self.cfg.episodes) - 1}, d / rf.POLICY)
+            save_tensors({"actor": self.agent.actor_state(e), "algo": self.cfg.agent.name,  # with its sha256
+                          "policy": "best" if use_best else "final",
+                          "episode": self.best[e][1] if use_best else int(self.cfg.episodes) - 1}, d / rf.POLICY)
             self._write_history(e)
             per_set = {}
             for name, t in tests.items():
@@ -461,6 +462,8 @@ class Trainer:
         self.obs, self.episode, self.env_steps = state["obs"].copy(), state["episode"].copy(), state["env_steps"].copy()
         self.cur = [Episode(float(r), int(n)) for r, n in zip(state["episode_return"], state["episode_length"])]
         self.elapsed, self._checkpointed = float(state["elapsed"]), int(state["checkpointed"])
+        if not 0 <= self.elapsed < float("inf"):  # it becomes results.json's wall_time: JSON has no Infinity or NaN
+            raise ValueError(f"elapsed={self.elapsed!r} is not a finite number of seconds >= 0")
         self.history = [list(h) for h in state["history"]]
         self.best = [(s, ep, st) for (s, ep), st in zip(state["best"], state["best_actors"], strict=True)]
         if len(self.history) != self.E or len(self.best) != self.E:
