@@ -1,13 +1,21 @@
-"""Statistics of win counts and scores, hand-written with numpy (no study knowledge here).
+"""Statistics of win counts and scores (no study knowledge here).
 
-- ``wilson(k, n)``: 95% Wilson score interval of a win rate k/n.
-- ``fisher_p(k1, n1, k2, n2)``: two-sided Fisher exact test of two win rates.
+- ``wilson(k, n)``: 95% Wilson score interval of a win rate k/n, without continuity correction
+  (scipy's ``binomtest(k, n).proportion_ci(method="wilson")``).
+- ``fisher_p(k1, n1, k2, n2)``: two-sided Fisher exact test of two win rates (scipy's ``fisher_exact``).
 - ``iqm(x)``: interquartile mean (mean of the middle 50%).
 - ``stratified_bootstrap(groups, stat)``: percentile CI of a statistic of the pooled trials, with
   trials resampled with replacement within each setting (stratum).
 - ``prob_improvement(x_groups, y_groups)``: P(X > Y), the probability that a trial of agent X
   beats a trial of agent Y on the same setting (Mann-Whitney, ties count 1/2), averaged over
   settings, with a stratified bootstrap CI.
+
+The last three are the aggregates of rliable (Agarwal et al. 2021), written here with numpy:
+rliable pulls in arch, statsmodels, pandas and seaborn, and needs the same number of trials in
+every setting. tests/test_stats.py checks them against rliable where it is installed (the
+``rliable`` extra). One difference: rliable's IQM is ``scipy.stats.trim_mean(x, 0.25)``, which
+drops whole trials; ours weighs the trials at the quartiles fractionally, so the two agree where
+the number of trials is a multiple of 4 (20 per setting in the study).
 """
 
 from __future__ import annotations
@@ -15,35 +23,22 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.stats import binomtest, fisher_exact
 
-Z95 = 1.959963984540054
+Z95 = 1.959963984540054  # the 97.5% normal quantile: the 95% intervals of the odds ratios below
 
 
-def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of the proportion k/n (n > 0)."""
+def wilson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval (no continuity correction) of the proportion k/n; (nan, nan) if n = 0."""
     if n <= 0:
         return float("nan"), float("nan")
-    p = k / n
-    z2 = z * z
-    den = 1.0 + z2 / n
-    centre = (p + z2 / (2 * n)) / den
-    half = z / den * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    ci = binomtest(int(k), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
+    return float(ci.low), float(ci.high)
 
 
 def fisher_p(k1: int, n1: int, k2: int, n2: int) -> float:
     """Two-sided Fisher exact test p-value of the 2x2 table (k1, n1-k1; k2, n2-k2)."""
-    from math import comb
-
-    K, N = k1 + k2, n1 + n2
-    denom = comb(N, K)
-
-    def prob(a):
-        return comb(n1, a) * comb(n2, K - a) / denom
-
-    p_obs = prob(k1)
-    lo, hi = max(0, K - n2), min(K, n1)
-    return float(min(1.0, sum(prob(a) for a in range(lo, hi + 1) if prob(a) <= p_obs * (1 + 1e-7))))
+    return float(fisher_exact([[k1, n1 - k1], [k2, n2 - k2]], alternative="two-sided").pvalue)
 
 
 def iqm(x) -> float:
@@ -204,9 +199,11 @@ def log_odds_ratio(k1: int, n1: int, k2: int, n2: int, z: float = Z95) -> tuple[
 
 def fisher_power(p1: float, p2: float, n1: int = 20, n2: int = 20, alpha: float = ALPHA) -> float:
     """The power of the two-sided Fisher exact test at level alpha of n1 trials at win rate p1
-    against n2 at p2: the probability, by enumerating every pair of counts, that p <= alpha."""
+    against n2 at p2: the probability, by enumerating every pair of counts, that p <= alpha. A p-value
+    equal to alpha counts up to rounding: scipy's p of a table whose exact p is 1/20 (2/4 against 0/12)
+    can land an ulp on either side of 0.05."""
     def binom(k, n, p):
         return math.comb(n, k) * p ** k * (1 - p) ** (n - k)
 
     return float(sum(binom(i, n1, p1) * binom(j, n2, p2) for i in range(n1 + 1) for j in range(n2 + 1)
-                     if fisher_p(i, n1, j, n2) <= alpha))
+                     if fisher_p(i, n1, j, n2) <= alpha * (1 + 1e-9)))
