@@ -9,7 +9,7 @@ second-generation solver, all plates batched; and the fast path's accuracy (docs
 (b) the current solver (the benchmark's grid, or ``--solver`` overrides) steps the same plates batched;
 on the same grid (c/50, 200 x 128 x 4 unless overridden), from the same initial flow (computed
 once by (a)'s code and loaded into both), each plate replaying a different 150-step pitch-rate
-sequence: the actions of the archived CFD test episodes (docs/results/study/archive/cfd), each
+sequence: the actions of the archived CFD test episodes (docs/results/study/archive_solver1/cfd), each
 shifted cyclically by a different number of steps. (a) and (b) alternate ``--repeats`` times;
 medians and the ratio (a)/(b) per repeat are reported with the CPU model. Finally the fast path is
 compared with the current solver in float64 over the same episodes (not timed): each plate's force
@@ -65,7 +65,7 @@ def recorded_sequences(n_plates: int, steps: int) -> np.ndarray:
     """(steps, n_plates) pitch rates [rad/s]: archived test episodes' actions, cyclically shifted."""
     episodes = [np.asarray(a) for a in archived_episodes()]
     if not episodes:
-        raise SystemExit("no archived CFD test trajectories under docs/results/study/archive/cfd")
+        raise SystemExit("no archived CFD test trajectories under docs/results/study/archive_solver1/cfd")
     out = np.empty((steps, n_plates))
     for j in range(n_plates):
         a = episodes[j % len(episodes)]

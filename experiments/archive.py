@@ -274,10 +274,18 @@ def unfinished_archive(archive, preset: str, agent: str, rel: str = ".") -> Path
     return Path(archive) / UNFINISHED / preset / f"{name}.tar.xz"
 
 
+def _run_dir(trial: Path) -> Path:
+    """The run directory (config.yaml, checkpoint/) of a trial's directory: an ensemble member's
+    (``member_XX``) is its parent; a single run's is itself."""
+    trial = Path(trial)
+    return trial.parent if trial.name.startswith(rf.MEMBER_PREFIX) else trial
+
+
 def _run_dirs(cell: Path, results: list[Path]) -> list[Path]:
     """The directories that can hold a run's checkpoint: the cell (an ensemble, or one run) and
-    the directory of each unfinished trial (single runs: seed_S)."""
-    return sorted({Path(cell)} | {Path(p).parent for p in results if not Path(p).exists()})
+    the run directory of each unfinished trial (single runs: seed_S; jobs of a few seeds:
+    seeds_A-B, whose members are member_XX/)."""
+    return sorted({Path(cell)} | {_run_dir(Path(p).parent) for p in results if not Path(p).exists()})
 
 
 def _carry_files(d: Path) -> list[Path]:
@@ -335,14 +343,13 @@ def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> 
                 log(f"not carried: {d} (its checkpoint was being rewritten; run again)")
                 continue
             written.append(_write_tar(entries, dest, preset=6))
-        trials = _finished_trials(cell, results)  # their outputs, in place of their last checkpoint
-        archived = _members(cell_archive(archive, preset, agent)) if trials else set()  # e.g. a smaller --seeds
-        for d in trials:
-            rel = d.relative_to(cell).as_posix()
-            if f"{rel}/{rf.RESULTS}" in archived:  # restore() brings it back
+        runs = _finished_runs(cell, results)  # their outputs, in place of their last checkpoint
+        archived = _members(cell_archive(archive, preset, agent)) if runs else set()  # e.g. a smaller --seeds
+        for d, trials in runs.items():
+            if all(f"{t.relative_to(cell).as_posix()}/{rf.RESULTS}" in archived for t in trials):  # restore() brings them back
                 continue
-            dest = unfinished_archive(archive, preset, agent, rel)
-            files = _trial_files(d)
+            dest = unfinished_archive(archive, preset, agent, d.relative_to(cell).as_posix())
+            files = [f for t in trials for f in _trial_files(t)]
             if not _up_to_date(dest, files):
                 written.append(_tar_files(files, d, dest))
     return written
@@ -355,12 +362,16 @@ def _members(src: Path) -> set[str]:
         return set(tar.getnames())
 
 
-def _finished_trials(cell: Path, results: list[Path]) -> list[Path]:
-    """The finished single runs (``seed_S``) of a cell: in an unfinished cell of CFD trials they
-    finish one by one, and a lost machine would otherwise take them back to their last carried
-    checkpoint (an ensemble's members finish together)."""
-    return sorted(Path(p).parent for p in results
-                  if Path(p).exists() and Path(p).parent.parent == Path(cell) and Path(p).parent.name.startswith("seed_"))
+def _finished_runs(cell: Path, results: list[Path]) -> dict[Path, list[Path]]:
+    """{run directory: its trial directories} of the finished runs below a cell (single runs
+    ``seed_S``, jobs ``seeds_A-B``): in an unfinished cell of CFD trials they finish one run at a
+    time, and a lost machine would otherwise take them back to their last carried checkpoint (the
+    cell's own ensemble finishes as a whole)."""
+    runs: dict = {}
+    for p in results:
+        runs.setdefault(_run_dir(Path(p).parent), []).append(Path(p))
+    return {d: sorted(p.parent for p in ps) for d, ps in sorted(runs.items())
+            if d != Path(cell) and d.parent == Path(cell) and all(p.exists() for p in ps)}
 
 
 def restore_unfinished(archive, cells: dict) -> list[Path]:

@@ -58,7 +58,7 @@ from experiments.archive import machine_provenance  # noqa: E402
 
 OUT = ROOT / "docs" / "results" / "cfd"
 IMG = ROOT / "docs" / "img"
-ARCHIVE = ROOT / "docs" / "results" / "study" / "archive" / "cfd"
+ARCHIVE = ROOT / "docs" / "results" / "study" / "archive_solver1" / "cfd"  # the first-generation CFD trials, whose test episodes are replayed
 ALPHAS = [0, 10, 20, 30, 40, 50, 60]
 T_FORCES, T_START = 35.0, 15.0  # run length and start of the averaging window, c/U0
 TARGET = (-0.02, 0.002)

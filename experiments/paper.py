@@ -30,6 +30,14 @@ CFD_TABLES = {"table4": ["cfd"], "table5": ["bvar_cfd"], "tableB1": ["bvar_cfd"]
 CFD_CHECKPOINT = ["checkpoint_every=10"]
 CFD_OVERRIDES = {"cfd": ["env=cfd"] + CFD_CHECKPOINT, "bvar_cfd": ["env=cfd_variable"] + CFD_CHECKPOINT}
 CFD_EPISODES = 500
+# A CFD row runs as jobs of a few seeds: one process each, an ensemble whose training plates share
+# one solver server (its evaluation plates another), in (seed, agent) order so that a partial row
+# stays balanced. Jobs of CFD_JOB_MEMBERS seeds (benchmarks/results/cfd_job_size.md: the largest
+# whose projected time on one core fits a working period); the cost of one trial on one core in a
+# job of that size, used to plan jobs before a deadline (--stop-after) until trials of the row
+# itself are measured.
+CFD_JOB_MEMBERS = {"cfd": 3, "bvar_cfd": 1}
+CFD_TRIAL_CORE_H = {"cfd": 0.85, "bvar_cfd": 4.8}
 ALL_TABLES = ("table2", "table3", "table4", "table5", "tableB1")
 
 # metric of each table: how a trial counts as won (see analysis.trial_metric)

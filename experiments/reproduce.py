@@ -40,8 +40,8 @@ from pathlib import Path
 
 from aerorl import run_format as rf
 from experiments.archive import CARRY_LIMIT_MB, DEFAULT_ARCHIVE
-from experiments.paper import (AGENTS, ALL_TABLES, CFD_EPISODES, CFD_OVERRIDES, CFD_TABLES, CONF_DIR, ROOT,
-                               table_presets)
+from experiments.paper import (AGENTS, ALL_TABLES, CFD_EPISODES, CFD_JOB_MEMBERS, CFD_OVERRIDES, CFD_TABLES,
+                               CFD_TRIAL_CORE_H, CONF_DIR, ROOT, table_presets)
 
 LAUNCHERS = {
     "local": [],                                       # Hydra's basic launcher: jobs one after another
@@ -54,11 +54,14 @@ DEFAULT_SEEDS = 20
 
 @dataclass
 class Command:
-    """One Hydra multirun: presets x agents (x seeds for single runs)."""
+    """One Hydra multirun: presets x agents (x seeds for single runs); or one job of a CFD row
+    (``job``: its run directory, an ensemble of ``seeds``)."""
     presets: list
     agents: list
     seeds: list | None  # None: an ensemble of `members` seeds in each job
     argv: list = field(default_factory=list)
+    job: Path | None = None
+    episodes: int = 0  # a job's training episodes
 
     def shell(self) -> str:
         return " ".join(shlex.quote(a) for a in self.argv)
@@ -83,9 +86,26 @@ def run_dir(root, preset: str, agent: str, seed: int | None = None) -> Path:
     return d if seed is None else d / f"seed_{seed}"
 
 
+def cfd_jobs(preset: str, seeds: int) -> list[tuple[int, int]]:
+    """The jobs of a CFD row: (first seed, last seed) of each, CFD_JOB_MEMBERS[preset] seeds a job."""
+    k = CFD_JOB_MEMBERS[preset]
+    return [(s, min(s + k, seeds) - 1) for s in range(0, seeds, k)]
+
+
+def job_dir(root, preset: str, agent: str, first: int, last: int) -> Path:
+    """ROOT/PRESET/AGENT/seeds_A-B: one job of a CFD row (an ensemble of seeds A..B, member_XX/ inside)."""
+    return run_dir(root, preset, agent) / f"seeds_{first}-{last}"
+
+
 def expected_results(root, preset: str, agent: str, seeds: int, single: bool) -> dict:
     """{seed: path of its results.json} of one (preset, agent) in the study layout."""
-    if single or is_cfd(preset):
+    if is_cfd(preset):
+        out = {}
+        for a, b in cfd_jobs(preset, seeds):
+            d = job_dir(root, preset, agent, a, b)
+            out.update({s: rf.member_dir(d, s - a, b - a + 1) / rf.RESULTS for s in range(a, b + 1)})
+        return out
+    if single:
         return {s: run_dir(root, preset, agent, s) / rf.RESULTS for s in range(seeds)}
     d = run_dir(root, preset, agent)
     if seeds == 1:
@@ -195,7 +215,9 @@ def plan(tables, root, seeds: int = DEFAULT_SEEDS, single: bool = False, episode
     root = Path(root).resolve()
     groups: dict = {}
     for p in study_presets(tables, cfd, presets):
-        sgl = single or is_cfd(p)
+        if is_cfd(p):
+            continue  # its jobs, below
+        sgl = single
         warm = None
         if episodes is not None:
             warm = short_warmup(preset_warmup(p), episodes)
@@ -238,6 +260,30 @@ def plan(tables, root, seeds: int = DEFAULT_SEEDS, single: bool = False, episode
                 argv += [f"hydra.launcher.n_jobs={jobs}"]
             argv += list(extra)
             cmds.append(Command(ps, list(ags), list(seed_key) if sgl else None, argv))
+    return cmds + cfd_plan(tables, root, seeds, episodes, cfd, presets, agents, extra, python)
+
+
+def cfd_plan(tables, root, seeds: int = DEFAULT_SEEDS, episodes: int | None = None, cfd: bool = False, presets=None,
+             agents=AGENTS, extra=(), python: str = sys.executable) -> list[Command]:
+    """One command per unfinished job of each CFD row (see CFD_JOB_MEMBERS), in (seed, agent) order:
+    the first seeds of every agent before the next ones."""
+    root = Path(root).resolve()
+    cmds = []
+    for p in study_presets(tables, cfd, presets):
+        if not is_cfd(p):
+            continue
+        n_ep = episodes if episodes is not None else CFD_EPISODES
+        warm = short_warmup(preset_warmup(p), episodes) if episodes is not None else None
+        for a, b in cfd_jobs(p, seeds):
+            for agent in [x for x in AGENTS if x in agents]:
+                d = job_dir(root, p, agent, a, b)
+                if all(rf.member_dir(d, s - a, b - a + 1).joinpath(rf.RESULTS).exists() for s in range(a, b + 1)):
+                    continue
+                argv = [python, "-m", "aerorl.train", *CFD_OVERRIDES[p], f"episodes={n_ep}"]
+                argv += [f"warmup_episodes={warm}"] if warm is not None else []
+                argv += [f"agent={agent}", f"members={b - a + 1}", f"seed={a}", "progress=false", f"hydra.run.dir={d}",
+                         *extra]
+                cmds.append(Command([p], [agent], list(range(a, b + 1)), argv, job=d, episodes=n_ep))
     return cmds
 
 
@@ -296,6 +342,148 @@ def execute(cmds, dry_run: bool = False, log=print) -> int:
     return failed
 
 
+def parse_duration(text: str) -> float:
+    """Seconds of ``2.3h``, ``90m``, ``5400s`` or ``5400`` (ValueError otherwise)."""
+    t = str(text).strip().lower()
+    scale = {"h": 3600.0, "m": 60.0, "s": 1.0}.get(t[-1:], None)
+    value = float(t[:-1] if scale else t)
+    if not (value > 0 and value < 1e7):
+        raise ValueError(f"{text!r}: a positive duration such as 2.3h, 90m or 5400s")
+    return value * (scale or 1.0)
+
+
+def job_progress(cmd: Command) -> float:
+    """The fraction of a CFD job's training episodes already done (its members' eval.csv; a resumed
+    job continues from its last checkpoint, at most checkpoint_every episodes earlier)."""
+    n = len(cmd.seeds)
+    done = [episodes_done(rf.member_dir(cmd.job, e, n) / rf.RESULTS) for e in range(n)]
+    return min(min(done) / cmd.episodes, 1.0) if cmd.episodes else 0.0
+
+
+def trial_core_hours(root, preset: str) -> tuple[float, str]:
+    """(core-hours of one trial of a CFD row, where the figure comes from): the median over the
+    finished jobs under ``root`` of their wall time over their members (one job: one core), else the
+    planning figure CFD_TRIAL_CORE_H (benchmarks/results/cfd_job_size.md)."""
+    per = []
+    for d in sorted(Path(root, preset).glob("*/seeds_*")):
+        res = sorted(d.glob(f"{rf.MEMBER_PREFIX}*/{rf.RESULTS}")) or sorted(d.glob(rf.RESULTS))
+        walls = [json.loads(f.read_text()).get("wall_time") for f in res]
+        if res and all(isinstance(w, (int, float)) for w in walls) and len(res) == _members_of(d):
+            per.append(max(walls) / len(res) / 3600)
+    if per:
+        per.sort()
+        return per[len(per) // 2], f"median of {len(per)} finished job(s) here"
+    return CFD_TRIAL_CORE_H[preset], "planning figure of experiments/paper.py"
+
+
+def _members_of(job: Path) -> int:
+    a, b = job.name.removeprefix("seeds_").split("-")
+    return int(b) - int(a) + 1
+
+
+def execute_jobs(cmds: list[Command], slots: int = 1, deadline: float | None = None, root=None, dry_run: bool = False,
+                 on_done=None, log=print) -> int:
+    """Run the jobs of the CFD rows, ``slots`` at a time (each on a core of its own where the machine
+    has as many), in order. With ``deadline`` (a time.time() instant) a job starts only if its
+    projected time (its trials' core-hours, see trial_core_hours, times what is left of it) ends
+    before then; at the deadline the running jobs are stopped (SIGTERM: each keeps its last
+    checkpoint, taken where no plate is mid-episode) and what is left is said. ``on_done(cmd)``
+    after each job that finished. Returns the number of failed jobs."""
+    todo, running, failed, stopped, skipped = list(cmds), {}, 0, [], []
+    got = []
+    pin = (os.cpu_count() or 1) >= slots and hasattr(os, "sched_setaffinity")
+
+    def forward(signum, frame):
+        got.append(signum)
+        for _c, proc, _ in running.values():
+            try:
+                os.killpg(proc.pid, signum)
+            except ProcessLookupError:
+                pass
+
+    def projected(c: Command) -> float:
+        core_h, _ = trial_core_hours(root, c.presets[0]) if root is not None else (CFD_TRIAL_CORE_H[c.presets[0]], "")
+        return 3600 * core_h * len(c.seeds) * (1.0 - job_progress(c))
+
+    found = {sg: signal.signal(sg, forward) for sg in FORWARDED} if not dry_run else {}
+    clock = [time.time()] * slots  # dry run: when each slot would be free
+    try:
+        while (todo or running) and not got:
+            for slot in sorted((i for i in range(slots) if i not in running), key=lambda i: clock[i]):
+                if not todo:
+                    break
+                c = todo[0]
+                need = projected(c)
+                now = clock[slot] if dry_run else time.time()
+                if deadline is not None and now + need > deadline:  # this one and (in order) every later one wait
+                    log(f"not started: {c.agents[0]} seeds {c.seeds[0]}-{c.seeds[-1]} and the {len(todo) - 1} job(s) after "
+                        f"it: projected {need / 3600:.2f} h, {max(deadline - now, 0) / 3600:.2f} h left")
+                    skipped += todo
+                    todo = []
+                    break
+                todo.pop(0)
+                log(f"[slot {slot}] {c.agents[0]} seeds {c.seeds[0]}-{c.seeds[-1]} (projected {need / 3600:.2f} h): "
+                    f"{c.shell()}")
+                if dry_run:
+                    clock[slot] += need
+                    continue
+                pre = (lambda s=slot: os.sched_setaffinity(0, {s})) if pin else None
+                proc = subprocess.Popen(c.argv, cwd=ROOT, start_new_session=True, preexec_fn=pre)
+                running[slot] = (c, proc, time.time())
+            if dry_run:
+                continue
+            if deadline is not None and time.time() >= deadline and running:
+                log("deadline reached: stopping the running jobs at their last checkpoint")
+                for c, proc, _ in running.values():
+                    os.killpg(proc.pid, signal.SIGTERM)
+                    stopped.append(c)
+                for _c, proc, _ in running.values():
+                    proc.wait()
+                running = {}
+                break
+            for slot, (c, proc, t0) in list(running.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                del running[slot]
+                log(f"[slot {slot}] {c.agents[0]} seeds {c.seeds[0]}-{c.seeds[-1]}: exit {rc} after {time.time() - t0:.0f} s")
+                failed += rc != 0
+                if rc == 0 and on_done is not None:
+                    on_done(c)
+            time.sleep(0.5 if running else 0)
+        for _c, proc, _ in running.values():  # a signal: the jobs stop (at their last checkpoint)
+            proc.wait()
+    finally:
+        for sg, h in found.items():
+            signal.signal(sg, h)
+    left = stopped + skipped + todo + [c for c, _, _ in running.values() if c not in stopped]
+    if left:
+        log(f"left for a later command: {len(left)} job(s) "
+            f"({', '.join(f'{c.agents[0]} {c.seeds[0]}-{c.seeds[-1]}' for c in left)}); rerun the same command to go on")
+    if got:
+        raise SystemExit(128 + got[0])
+    return failed
+
+
+def cfd_status(tables, root, seeds: int = DEFAULT_SEEDS, episodes: int | None = None, presets=None,
+               agents=AGENTS) -> str:
+    """Each CFD row's finished trials per agent and the projected core-hours to go (trial_core_hours
+    times each unfinished job's trials and the part of it left)."""
+    lines = []
+    for p in study_presets(tables, True, presets):
+        if not is_cfd(p):
+            continue
+        core_h, source = trial_core_hours(root, p)
+        res = {a: expected_results(root, p, a, seeds, False) for a in agents}
+        done = {a: sum(f.exists() for f in r.values()) for a, r in res.items()}
+        todo = cfd_plan(tables, root, seeds, episodes, True, [p], agents)
+        left = sum(core_h * len(c.seeds) * (1.0 - job_progress(c)) for c in todo)
+        lines.append(f"{p} (jobs of {CFD_JOB_MEMBERS[p]} seeds): " + ", ".join(f"{a} {done[a]}/{seeds}" for a in agents)
+                     + f" finished; {len(todo)} job(s) to go, projected {left:.1f} core-hours "
+                       f"({core_h:.2f} per trial: {source})")
+    return "\n".join(lines)
+
+
 def _archive(archive, study_cells, carry_limit: float) -> None:
     from experiments.archive import archive_finished, carry
 
@@ -304,6 +492,13 @@ def _archive(archive, study_cells, carry_limit: float) -> None:
     if carry_limit > 0:
         for f in carry(archive, study_cells, carry_limit):
             print(f"carried (a run of an unfinished cell: its checkpoint, or its results once finished): {f}")
+
+
+def _duration(text: str) -> float:
+    try:
+        return parse_duration(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def main(argv=None) -> int:
@@ -340,6 +535,9 @@ def main(argv=None) -> int:
     ap.add_argument("--carry-limit", type=float, default=None, metavar="MB",
                     help="with --archive: also carry the checkpoints of unfinished runs up to MB each into "
                          "DIR/unfinished and restore them into a lost root (default 16: the CFD trials; 0: none)")
+    ap.add_argument("--stop-after", type=_duration, default=None, metavar="DURATION",
+                    help="CFD rows: start only the jobs projected to end within DURATION (2.3h, 90m, 5400s), stop "
+                         "the running ones at their last checkpoint then, and say what is left")
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                     help="extra Hydra override for every command (repeatable), e.g. hydra.launcher.partition=cpu")
     args = ap.parse_args(argv)
@@ -372,6 +570,8 @@ def main(argv=None) -> int:
         _archive(args.archive, study_cells, carry_limit)  # cells finished by an earlier, killed command
     if args.status:
         print(format_status(status(tables, root, args.seeds, args.single, args.episodes, args.cfd, presets, agents), root))
+        if args.cfd:
+            print(cfd_status(tables, root, args.seeds, args.episodes, presets, agents))
         return 0
     failed = 0
     if not args.analyse_only:
@@ -379,7 +579,12 @@ def main(argv=None) -> int:
                     presets, agents, args.override)
         if not cmds:
             print(f"nothing to run: every run of {args.table} under {root} is finished")
-        failed = execute(cmds, args.dry_run)
+        jobs = [c for c in cmds if c.job is not None]
+        failed = execute([c for c in cmds if c.job is None], args.dry_run)
+        if jobs:
+            deadline = None if args.stop_after is None else time.time() + args.stop_after
+            done = (lambda c: _archive(args.archive, study_cells, carry_limit)) if args.archive is not None else None
+            failed += execute_jobs(jobs, args.jobs or 1, deadline, root, args.dry_run, on_done=done)
     if args.archive is not None and not args.dry_run:
         _archive(args.archive, study_cells, carry_limit)
     if args.dry_run or args.no_analyse:

@@ -287,8 +287,9 @@ def test_plan_covers_tables_and_skips_finished(tmp_path):
     assert "members=20" in argv and f"hydra.sweep.dir={tmp_path.resolve()}" in argv
     cfd = R.plan(["table4", "table5"], tmp_path, cfd=True)
     cfd_argv = [c.argv for c in cfd if any(a.startswith("env=cfd") for a in c.argv)]
-    assert len(cfd_argv) == 2 and all("members=1" in a and "episodes=500" in a for a in cfd_argv)
-    assert all("checkpoint_every=10" in a for a in cfd_argv)  # CFD episodes are dear: checkpoint often
+    k = R.CFD_JOB_MEMBERS["cfd"]
+    assert len(cfd_argv) == 3 * (-(-20 // k) + 20)  # Table 4's jobs of k seeds, Bvar^CFD's single runs
+    assert all("episodes=500" in a and "checkpoint_every=10" in a for a in cfd_argv)  # CFD episodes are dear
     assert any("env=cfd_variable" in a for a in cfd_argv)
     # finish baseline/sac (ensemble layout) and one seed of rb_500/ddpg in single mode
     for s in range(20):
@@ -545,6 +546,124 @@ def test_carry_takes_a_finished_trial_of_an_unfinished_cell_as_its_outputs(tmp_p
     (s1 / "eval.csv").write_text("episode,eval_return\n")
     assert AR.restore(arch, cells) == [("cfd", "ddpg")]
     assert (s1 / "results.json").exists() and (s1 / "eval.csv").read_text().count("\n") == 2
+
+
+def test_a_cfd_row_runs_as_jobs_of_a_few_seeds_in_seed_then_agent_order(tmp_path, monkeypatch):
+    """Jobs seeds_A-B of CFD_JOB_MEMBERS seeds (the last one shorter), one process each (an ensemble:
+    members=B-A+1, seed=A), the first seeds of every agent first; a finished job is not planned again."""
+    monkeypatch.setitem(R.CFD_JOB_MEMBERS, "cfd", 3)
+    assert R.cfd_jobs("cfd", 7) == [(0, 2), (3, 5), (6, 6)]
+    cmds = R.cfd_plan(["table4"], tmp_path, seeds=7, cfd=True, presets=["cfd"])
+    assert [(c.agents[0], c.seeds) for c in cmds[:4]] == [("ddpg", [0, 1, 2]), ("td3", [0, 1, 2]), ("sac", [0, 1, 2]),
+                                                          ("ddpg", [3, 4, 5])]
+    assert len(cmds) == 9 and cmds[-1].seeds == [6]
+    c = cmds[1]
+    assert c.job == tmp_path.resolve() / "cfd" / "td3" / "seeds_0-2"
+    assert "members=3" in c.argv and "seed=0" in c.argv and f"hydra.run.dir={c.job}" in c.argv and "-m" not in c.argv[3:]
+    res = R.expected_results(tmp_path.resolve(), "cfd", "td3", 7, False)
+    assert res[4] == c.job.parent / "seeds_3-5" / "member_01" / "results.json"
+    assert res[6] == c.job.parent / "seeds_6-6" / "results.json"  # a job of one seed: no member_XX
+    for s in range(3):
+        fake_trial(c.job / f"member_{s:02d}", "baseline", "td3", s, True)
+    again = R.cfd_plan(["table4"], tmp_path, seeds=7, cfd=True, presets=["cfd"])
+    assert len(again) == 8 and ("td3", [0, 1, 2]) not in [(x.agents[0], x.seeds) for x in again]
+
+
+def test_a_deadline_starts_only_the_jobs_that_end_in_time(tmp_path, monkeypatch):
+    """--stop-after: jobs start in order while their projected time (trial core-hours x trials x the
+    part left) fits; the first that does not, and every later one, wait; the plan says so."""
+    monkeypatch.setitem(R.CFD_JOB_MEMBERS, "cfd", 2)
+    monkeypatch.setitem(R.CFD_TRIAL_CORE_H, "cfd", 0.5)  # a job of 2: 1 h on its core
+    cmds = R.cfd_plan(["table4"], tmp_path, seeds=4, cfd=True, presets=["cfd"])
+    assert len(cmds) == 6
+    log = []
+    R.execute_jobs(cmds, slots=2, deadline=time.time() + 2.5 * 3600, root=tmp_path, dry_run=True, log=log.append)
+    started = [x for x in log if x.startswith("[slot")]
+    assert len(started) == 4  # two slots x two 1-h jobs fit in 2.5 h, the fifth would end after
+    assert any(x.startswith("not started: td3 seeds 2-3 and the 1 job(s) after it") for x in log)
+    assert log[-1].startswith("left for a later command: 2 job(s) (td3 2-3, sac 2-3)")
+    # half of a job done (its checkpointed eval.csv): the part left counts
+    for e in range(2):
+        d = cmds[0].job / f"member_{e:02d}"
+        d.mkdir(parents=True)
+        (d / "eval.csv").write_text("episode\n" + "".join(f"{i}\n" for i in range(250)))
+    assert R.job_progress(cmds[0]) == 0.5
+    log = []
+    R.execute_jobs(cmds[:1], slots=1, deadline=time.time() + 0.6 * 3600, root=tmp_path, dry_run=True, log=log.append)
+    assert log[0].startswith("[slot 0] ddpg seeds 0-1 (projected 0.50 h)")
+
+
+def test_a_deadline_stops_running_jobs_and_says_what_is_left(tmp_path, monkeypatch):
+    """At the deadline the running jobs get SIGTERM (a trainer then keeps its last checkpoint); the
+    jobs not run are listed for the next command."""
+    monkeypatch.setitem(R.CFD_TRIAL_CORE_H, "cfd", 1e-5)  # projected to end long before the deadline
+    script = "import signal, sys, time\nsignal.signal(signal.SIGTERM, lambda *a: sys.exit(143))\ntime.sleep(60)\n"
+    cmds = [R.Command(["cfd"], [a], [0, 1], [sys.executable, "-c", script], job=tmp_path / a / "seeds_0-1")
+            for a in ("ddpg", "td3")]
+    log, t0 = [], time.time()
+    failed = R.execute_jobs(cmds, slots=1, deadline=time.time() + 1.5, root=None, log=log.append)
+    assert time.time() - t0 < 30 and failed == 0
+    assert "deadline reached: stopping the running jobs at their last checkpoint" in log
+    assert log[-1].startswith("left for a later command: 2 job(s) (ddpg 0-1, td3 0-1)")
+
+
+def test_cfd_status_projects_the_core_hours_to_go(tmp_path, monkeypatch):
+    monkeypatch.setitem(R.CFD_JOB_MEMBERS, "cfd", 2)
+    monkeypatch.setitem(R.CFD_TRIAL_CORE_H, "cfd", 0.5)
+    text = R.cfd_status(["table4"], tmp_path, seeds=4, presets=["cfd"])
+    assert "ddpg 0/4, td3 0/4, sac 0/4 finished; 6 job(s) to go, projected 6.0 core-hours (0.50 per trial: planning" in text
+    job = tmp_path / "cfd" / "sac" / "seeds_0-1"  # a finished job, 3600 s on its core for 2 trials
+    for e in range(2):
+        fake_trial(job / f"member_{e:02d}", "baseline", "sac", e, True)
+        res = json.loads((job / f"member_{e:02d}" / "results.json").read_text())
+        (job / f"member_{e:02d}" / "results.json").write_text(json.dumps({**res, "wall_time": 3600.0}))
+    text = R.cfd_status(["table4"], tmp_path, seeds=4, presets=["cfd"])
+    assert "sac 2/4 finished; 5 job(s) to go, projected 5.0 core-hours (0.50 per trial: median of 1 finished job(s) here)" in text
+
+
+@pytest.mark.parametrize("text, seconds", [("2.3h", 8280.0), ("90m", 5400.0), ("5400s", 5400.0), ("60", 60.0)])
+def test_stop_after_takes_hours_minutes_or_seconds(text, seconds):
+    assert R.parse_duration(text) == seconds
+
+
+@pytest.mark.parametrize("bad", ["", "h", "-1h", "0", "soon"])
+def test_stop_after_refuses_what_is_not_a_duration(bad, capsys):
+    with pytest.raises(SystemExit):
+        R.main(["table4", "--cfd", "--dry-run", "--stop-after", bad])
+    assert "--stop-after" in capsys.readouterr().err
+
+
+def test_carry_takes_a_finished_job_of_an_unfinished_cfd_cell_as_its_outputs(tmp_path):
+    """A job of two seeds (seeds_0-1, members member_00, member_01): its checkpoint is carried while
+    it runs (from the job's directory), its members' outputs once it has finished, and a lost
+    machine gets them back as finished."""
+    from experiments import archive as AR
+
+    cell, arch = tmp_path / "root" / "cfd" / "ddpg", tmp_path / "arch"
+    j0, j1 = cell / "seeds_0-1", cell / "seeds_2-3"
+    results = [j / f"member_{e:02d}" / "results.json" for j in (j0, j1) for e in range(2)]
+    for j in (j0, j1):
+        (j / "checkpoint").mkdir(parents=True)
+        (j / "checkpoint" / "trainer.json").write_text('{"episode": 140}')
+        for e in range(2):
+            (j / f"member_{e:02d}").mkdir()
+            (j / f"member_{e:02d}" / "eval.csv").write_text("episode,eval_return\n0,39.4\n")
+    cells = {("cfd", "ddpg"): (cell, results)}
+    written = AR.carry(arch, cells)
+    assert sorted(p.name for p in written) == ["seeds_0-1.tar.xz", "seeds_2-3.tar.xz"]
+    with tarfile.open(AR.unfinished_archive(arch, "cfd", "ddpg", "seeds_0-1")) as tar:
+        assert "checkpoint/trainer.json" in tar.getnames() and "member_01/eval.csv" in tar.getnames()
+    for e in range(2):  # the first job finishes
+        (j0 / f"member_{e:02d}" / "results.json").write_text('{"won": true}')
+    dest = AR.unfinished_archive(arch, "cfd", "ddpg", "seeds_0-1")
+    os.utime(dest, (time.time() - 60, time.time() - 60))
+    assert AR.carry(arch, cells) == [dest]
+    with tarfile.open(dest) as tar:
+        assert sorted(tar.getnames()) == ["member_00/eval.csv", "member_00/results.json", "member_01/eval.csv",
+                                          "member_01/results.json"]
+    shutil.rmtree(tmp_path / "root")  # the machine is lost
+    assert AR.restore_unfinished(arch, cells) == [j0, j1]
+    assert (j0 / "member_01" / "results.json").exists() and (j1 / "checkpoint" / "trainer.json").exists()
 
 
 def test_carry_limit_needs_archive(tmp_path):
