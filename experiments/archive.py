@@ -56,6 +56,8 @@ UNPACK_LIMIT_BYTES = 1 << 30  # what one archive may unpack to (a cell of 20 tri
 UNPACK_LIMIT_MEMBERS = 20000
 TOP_FILES = (rf.CONFIG, ".hydra/overrides.yaml")
 TRIAL_FILES = (rf.RESULTS, rf.EVAL, rf.TEST_TRAJECTORY, rf.POLICY, rf.NETWORKS)
+JOB_PROVENANCE = "provenance.json"  # a CFD job's: written by experiments.reproduce when it starts the job
+RUN_FILES = (rf.CONFIG, JOB_PROVENANCE)  # of each run directory below a cell (seed_S, seeds_A-B)
 
 
 def cell_archive(archive, preset: str, agent: str) -> Path:
@@ -97,6 +99,25 @@ def machine_provenance() -> dict:
     except metadata.PackageNotFoundError:
         torch = UNKNOWN
     return {"commit": commit, "cpu": cpu, "torch": torch}
+
+
+def job_provenance(seeds: list[int], run_dir: Path) -> dict:
+    """Where and with what a CFD job runs: machine_provenance(), the files of the solver and of the
+    package that differ from the commit (none for a clean checkout), the solver's version, the job's
+    seeds and members; experiments.reproduce writes it as RUN_DIR/provenance.json when it starts the job."""
+    import subprocess
+
+    from aerorl.cfd.solver import SOLVER_VERSION
+
+    try:
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "aerorl", "conf"], cwd=ROOT, capture_output=True,
+                               text=True, timeout=10).stdout.split("\n")
+        dirty = sorted(line[3:] for line in dirty if line.strip())
+    except (OSError, subprocess.SubprocessError):
+        dirty = UNKNOWN
+    return {**machine_provenance(), "uncommitted": dirty, "solver_version": SOLVER_VERSION,
+            "job": {"seeds": list(seeds), "members": len(seeds), "run_dir": Path(run_dir).name},
+            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
 def write_provenance(archive, preset: str, agent: str, results: list[Path], machine: dict | None = None) -> Path:
@@ -171,6 +192,8 @@ def pack(cell: Path, results: list[Path], dest: Path) -> Path:
     if missing:
         raise FileNotFoundError(f"cell {cell} is not finished: {len(missing)} results.json missing, e.g. {missing[0]}")
     files = [cell / f for f in TOP_FILES if (cell / f).exists()]
+    for d in sorted({_run_dir(Path(p).parent) for p in results} - {cell}):
+        files += [d / f for f in RUN_FILES if (d / f).exists()]
     for d in sorted({Path(p).parent for p in results}):
         files += _trial_files(d)
     return _tar_files(files, cell, dest)
@@ -349,7 +372,7 @@ def carry(archive, cells: dict, limit_mb: float = CARRY_LIMIT_MB, log=print) -> 
             if all(f"{t.relative_to(cell).as_posix()}/{rf.RESULTS}" in archived for t in trials):  # restore() brings them back
                 continue
             dest = unfinished_archive(archive, preset, agent, d.relative_to(cell).as_posix())
-            files = [f for t in trials for f in _trial_files(t)]
+            files = [d / f for f in RUN_FILES if (d / f).exists()] + [f for t in trials for f in _trial_files(t)]
             if not _up_to_date(dest, files):
                 written.append(_tar_files(files, d, dest))
     return written

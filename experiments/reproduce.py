@@ -428,6 +428,7 @@ def execute_jobs(cmds: list[Command], slots: int = 1, deadline: float | None = N
                     clock[slot] += need
                     continue
                 pre = (lambda s=slot: os.sched_setaffinity(0, {s})) if pin else None
+                _write_job_provenance(c)
                 proc = subprocess.Popen(c.argv, cwd=ROOT, start_new_session=True, preexec_fn=pre)
                 running[slot] = (c, proc, time.time())
             if dry_run:
@@ -463,6 +464,21 @@ def execute_jobs(cmds: list[Command], slots: int = 1, deadline: float | None = N
     if got:
         raise SystemExit(128 + got[0])
     return failed
+
+
+def _write_job_provenance(c: Command) -> None:
+    """RUN_DIR/provenance.json of a job about to start (or to resume: the earlier starts are kept)."""
+    from experiments.archive import JOB_PROVENANCE, job_provenance
+
+    c.job.mkdir(parents=True, exist_ok=True)
+    f = c.job / JOB_PROVENANCE
+    try:
+        starts = json.loads(f.read_text()).get("starts", []) if f.exists() else []
+    except (OSError, ValueError, AttributeError):
+        starts = []
+    prov = job_provenance(c.seeds, c.job)
+    f.write_text(json.dumps({**prov, "starts": [*starts, {k: prov[k] for k in ("commit", "cpu", "started", "uncommitted")}]},
+                            indent=1) + "\n")
 
 
 def cfd_status(tables, root, seeds: int = DEFAULT_SEEDS, episodes: int | None = None, presets=None,

@@ -605,6 +605,10 @@ def test_a_deadline_stops_running_jobs_and_says_what_is_left(tmp_path, monkeypat
     assert time.time() - t0 < 30 and failed == 0
     assert "deadline reached: stopping the running jobs at their last checkpoint" in log
     assert log[-1].startswith("left for a later command: 2 job(s) (ddpg 0-1, td3 0-1)")
+    prov = json.loads((tmp_path / "ddpg" / "seeds_0-1" / "provenance.json").read_text())  # the started job's
+    assert prov["job"] == {"seeds": [0, 1], "members": 2, "run_dir": "seeds_0-1"} and len(prov["starts"]) == 1
+    assert {"commit", "cpu", "torch", "solver_version", "uncommitted"} <= set(prov)
+    assert not (tmp_path / "td3" / "seeds_0-1" / "provenance.json").exists()  # never started
 
 
 def test_cfd_status_projects_the_core_hours_to_go(tmp_path, monkeypatch):
