@@ -252,3 +252,41 @@ def test_reproduce_transfer_tiny_end_to_end_and_restart(tmp_path, capsys):
     assert "fine-tune tune/sac: archived" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         R.main(["transfer", "--stages", "everything"])
+
+
+def test_the_cfd_task2_test_sets_are_the_low_order_ones_point_by_point(compose_cfg):
+    """env=cfd_variable tests on the sets of env=low_order_variable, in the same order, and each set
+    holds the same targets (random100 the same 100 seeded points, ood Table B1's six)."""
+    from aerorl.envs import make_task
+    from aerorl.envs.task import eval_set
+
+    lo, cfd = compose_cfg("env=low_order_variable"), compose_cfg("env=cfd_variable")
+    assert list(cfd.env.test_sets) == list(lo.env.test_sets) == ["eval4", "random100", "eval11", "ood", "fixed"]
+    t_lo, t_cfd = make_task(lo.env), make_task(cfd.env)
+    for name in lo.env.test_sets:
+        a, b = eval_set(name, t_lo), eval_set(name, t_cfd)
+        assert a.shape == b.shape and np.array_equal(a, b), name
+    assert len(eval_set("random100", t_cfd)) == 100 and len(np.unique(eval_set("random100", t_cfd), axis=0)) == 100
+
+
+def test_a_large_test_set_is_flown_in_chunks_with_the_same_results(compose_cfg):
+    """test_policy: 3 members x 7 targets with at most 6 plates at once (chunks of 2 targets) gives
+    the verdicts of the unchunked test and its returns and paths to round-off (the actors' forward
+    pass rounds by its batch's shape: 8e-8 of the returns here), member-major (low-order model)."""
+    from aerorl.agents import TD3
+    from aerorl.envs import make_task
+    from aerorl.envs.task import eval_set
+    from aerorl.training import test_policy
+    from aerorl.training.rollout import test_plates_cap
+
+    cfg = compose_cfg("env=low_order_variable")
+    task = make_task(cfg.env)
+    agent = TD3(task.obs_dim, task.act_dim, members=3, seed=5)
+    targets = eval_set("eval11", task)[:7]
+    whole = test_policy(agent, task, cfg.env, {"s": targets}, np.random.default_rng(0))["s"]
+    rngs = [np.random.default_rng(i) for i in range(21)]
+    parts = test_policy(agent, task, cfg.env, {"s": targets}, rngs, max_plates=6)["s"]
+    assert np.array_equal(whole["won"], parts["won"]) and np.allclose(whole["return"], parts["return"], rtol=1e-6, atol=0)
+    assert all(np.allclose(a, b, rtol=0, atol=1e-7) for a, b in zip(whole["paths"], parts["paths"], strict=True))
+    assert not np.allclose(whole["return"][0], whole["return"][1])  # the members differ: their order is tested
+    assert test_plates_cap(cfg.env) is None and test_plates_cap(compose_cfg("env=cfd_variable").env) == 200

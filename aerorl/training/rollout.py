@@ -77,27 +77,51 @@ class Rollout:
         return self.code == WON
 
 
-def test_policy(agent, task, env_cfg, test_sets: dict, rng) -> dict:
+# the most plates one test asks a CFD solver for at once (aerorl.cfd.solver.LIMITS["plates"] is 256):
+# a larger set is flown in chunks of targets
+CFD_TEST_PLATES = 200
+
+
+def test_plates_cap(env_cfg) -> int | None:
+    """The most plates a test of ``env_cfg`` flies at once: CFD_TEST_PLATES on the CFD, no limit
+    on the low-order model (whose plates cost nothing to batch)."""
+    model = env_cfg.get("physics_model", "low_order") if hasattr(env_cfg, "get") else "low_order"
+    return CFD_TEST_PLATES if model == "cfd" else None
+
+
+def test_policy(agent, task, env_cfg, test_sets: dict, rng, max_plates: int | None = None) -> dict:
     """Deterministic episodes of each of the agent's E members on every target of every test set.
 
     ``rng``: the action-noise Generator, or a list of E * Tmax of them (member e, target j uses
     ``rng[e * Tmax + j]``, Tmax the largest set), so that no member's noise depends on another.
+    ``max_plates`` (default :func:`test_plates_cap`): a set of T targets with E * T above it is
+    flown in chunks of consecutive targets, each chunk on physics of its own (E plates per target).
 
     Returns, per set: targets (T, 2), return (E, T), won (E, T), paths and actions (lists of
     E*T per-episode arrays, member-major).
     """
     out = {}
     E = agent.members
+    cap = test_plates_cap(env_cfg) if max_plates is None else int(max_plates)
     for name, targets in test_sets.items():
         T = len(targets)
-        plate_rng = rng
-        if isinstance(rng, (list, tuple)):  # one generator per (member, target): rng[e * Tmax + j]
-            t_max = len(rng) // E
-            plate_rng = [rng[e * t_max + j] for e in range(E) for j in range(T)]
-        with GliderBatch(task, make_physics(env_cfg, E * T), E * T, float(env_cfg.action_noise), plate_rng) as env:
-            rollout = Rollout(env, E, record=True)
-            rollout.start(np.arange(E * T), np.tile(targets, (E, 1)))
-            rollout.run(agent)
-        out[name] = {"targets": targets, "return": rollout.ret.reshape(E, T), "won": rollout.won().reshape(E, T),
-                     "paths": rollout.paths, "actions": rollout.actions}
+        chunk = T if cap is None else max(1, min(T, cap // E))
+        ret, won = np.zeros((E, T)), np.zeros((E, T), dtype=bool)
+        paths, actions = [None] * (E * T), [None] * (E * T)
+        for j0 in range(0, T, chunk):
+            js = np.arange(j0, min(j0 + chunk, T))
+            plate_rng = rng
+            if isinstance(rng, (list, tuple)):  # one generator per (member, target): rng[e * Tmax + j]
+                t_max = len(rng) // E
+                plate_rng = [rng[e * t_max + j] for e in range(E) for j in js]
+            n = E * len(js)
+            with GliderBatch(task, make_physics(env_cfg, n), n, float(env_cfg.action_noise), plate_rng) as env:
+                rollout = Rollout(env, E, record=True)
+                rollout.start(np.arange(n), np.tile(targets[js], (E, 1)))
+                rollout.run(agent)
+            ret[:, js], won[:, js] = rollout.ret.reshape(E, -1), rollout.won().reshape(E, -1)
+            for e in range(E):
+                for k, j in enumerate(js):
+                    paths[e * T + j], actions[e * T + j] = rollout.paths[e * len(js) + k], rollout.actions[e * len(js) + k]
+        out[name] = {"targets": targets, "return": ret, "won": won, "paths": paths, "actions": actions}
     return out

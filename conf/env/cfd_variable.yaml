@@ -9,5 +9,5 @@ name: cfd_variable
 task:
   target: variable
 eval_set: eval4
-test_sets: [eval4, eval11, fixed]  # fixed: Task 1's B (Figure 19)
+test_sets: [eval4, random100, eval11, ood, fixed]  # as the low-order Task 2 (fixed: Task 1's B, Figure 19); flown in chunks of targets
 test_best_policy: true
