@@ -290,3 +290,30 @@ def test_a_large_test_set_is_flown_in_chunks_with_the_same_results(compose_cfg):
     assert all(np.allclose(a, b, rtol=0, atol=1e-7) for a, b in zip(whole["paths"], parts["paths"], strict=True))
     assert not np.allclose(whole["return"][0], whole["return"][1])  # the members differ: their order is tested
     assert test_plates_cap(cfg.env) is None and test_plates_cap(compose_cfg("env=cfd_variable").env) == 200
+
+
+def test_the_task2_zero_shot_report_counts_in_the_papers_metrics(tmp_path):
+    """eval4/random100: a trial counts when it reaches every target of the set; ood: per point
+    (Table B1's labels, in order); beside the paper's Bvar^CFD row with Fisher's p."""
+    import json
+
+    from experiments import stats
+    from experiments.transfer import task2_report
+
+    d = tmp_path / "zero_shot_task2"
+    d.mkdir()
+    base = {"solver": "c50", "commit": "abc", "cpu": "AMD EPYC", "date": "2026-12-23", "wall_s": 60.0}
+    eval4 = [{"low_order_won": [True] * 4, "cfd_won": [True, True, True, j != 0]} for j in range(3)]  # 2 of 3 win all
+    (d / "bvar_lo.sac.c50.eval4.json").write_text(json.dumps({**base, "cell": "bvar_lo/sac", "test_set": "eval4",
+                                                               "targets": [[0, 0]] * 4, "trials": eval4}))
+    ood = [{"low_order_won": [True, False, True, True, True, True], "cfd_won": [j < 2, True, False, True, True, True]}
+           for j in range(3)]
+    (d / "bvar_lo.sac.c50.ood.json").write_text(json.dumps({**base, "cell": "bvar_lo/sac", "test_set": "ood",
+                                                             "targets": [[0, 0]] * 6, "trials": ood}))
+    rows = {r.split(" | ")[2]: r.split(" | ") for r in task2_report(tmp_path).splitlines() if r.startswith("| bvar_lo/sac")}
+    assert rows["won_eval"][3:5] == ["3/3", "2/3 [{:.2f}, {:.2f}]".format(*stats.wilson(2, 3))]
+    assert rows["won_eval"][5] == "20/20" and rows["won_eval"][6] == f"{stats.fisher_p(2, 3, 20, 20):.3f}"
+    assert rows["won_eval"][7] == "11/12"
+    assert rows["won_ood_y=+0.4c"][3:5] == ["3/3", "2/3 [{:.2f}, {:.2f}]".format(*stats.wilson(2, 3))]
+    assert rows["won_ood_y=-0.4c"][3] == "0/3" and rows["won_ood_y=+0.6c"][4].startswith("0/3")
+    assert (tmp_path / "zero_shot_task2.md").read_text().count("| bvar_lo/sac |") == 7
