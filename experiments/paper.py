@@ -36,8 +36,8 @@ CFD_EPISODES = 500
 # whose projected time on one core fits a working period); the cost of one trial on one core in a
 # job of that size, used to plan jobs before a deadline (--stop-after) until trials of the row
 # itself are measured.
-CFD_JOB_MEMBERS = {"cfd": 3, "bvar_cfd": 1}
-CFD_TRIAL_CORE_H = {"cfd": 0.85, "bvar_cfd": 4.8}
+CFD_JOB_MEMBERS = {"cfd": 2, "bvar_cfd": 1}
+CFD_TRIAL_CORE_H = {"cfd": 1.12, "bvar_cfd": 3.0}  # bvar_cfd: 295,000 plate steps (4 evaluation episodes each), at 1 member
 ALL_TABLES = ("table2", "table3", "table4", "table5", "tableB1")
 
 # metric of each table: how a trial counts as won (see analysis.trial_metric)
