@@ -157,6 +157,7 @@ def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dic
         task, agent = load_members(cfg, trials)
         targets = task.check_target(eval_set("fixed", task), "fixed").reshape(-1, 2)
         lo_paths = _low_order_paths(trials)
+        machine = machine_provenance()  # the code that flies them: at the start
         log(f"{cell}: {members} policies on the CFD ({solver} solver), one batched solver")
         t0 = time.perf_counter()
         test = test_policy(agent, task, cfg.env, {"fixed": targets}, np.random.default_rng(0))["fixed"]
@@ -172,7 +173,6 @@ def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dic
                      "cfd_closest_to_B": closest_approach(path[:, :2], targets[0]),
                      "cfd_path": np.round(path[:, :2], 7).tolist(), "low_order_path": lo_paths[e]})
     solver_cfg = OmegaConf.to_container(cfg.env.cfd.solver, resolve=True)
-    machine = machine_provenance()
     return {"cell": cell, "solver": solver, "solver_settings": solver_cfg, "tolerance": tol, "target": targets[0].tolist(),
             "trials": rows, "commit": machine["commit"], "cpu": machine["cpu"],
             "date": time.strftime("%Y-%m-%d"), "wall_s": round(wall, 1)}
@@ -217,6 +217,7 @@ def zero_shot_task2(cell: str, solver: str, test_set: str, archive: Path = ARCHI
         cfg = cfd_config(cell_cfg, solver)
         task, agent = load_members(cfg, trials)
         targets = task.check_target(eval_set(test_set, task), test_set).reshape(-1, 2)
+        machine = machine_provenance()  # the code that flies them: at the start
         log(f"{cell}: {members} policies x {len(targets)} {test_set} targets on the CFD ({solver}), in chunks")
         t0 = time.perf_counter()
         test = test_policy(agent, task, cfg.env, {test_set: targets}, np.random.default_rng(0))[test_set]
@@ -234,7 +235,6 @@ def zero_shot_task2(cell: str, solver: str, test_set: str, archive: Path = ARCHI
         if test_set != "random100":
             row["cfd_paths"] = [np.round(p, 7).tolist() for p in paths]
         rows.append(row)
-    machine = machine_provenance()
     return {"cell": cell, "solver": solver, "test_set": test_set, "targets": targets.tolist(),
             "solver_settings": OmegaConf.to_container(cfg.env.cfd.solver, resolve=True),
             "tolerances": [float(x) for x in task.cfg.won_tolerance * task.rho0(targets)], "trials": rows,
