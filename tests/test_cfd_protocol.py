@@ -922,3 +922,131 @@ def test_peer_check_during_a_long_reset_never_waits_and_sees_a_live_peer():
         assert _peer_gone(a)
     finally:
         a.close()
+
+
+# ------------------------------------------------------------------------------ work per frame and per session (issue 37)
+def test_a_step_whose_client_has_gone_stops(server):
+    """A step of many plates and time steps (half a minute of CPU) stops within a second or two of
+    its client leaving, and the server serves the next client at once."""
+    with raw_connect(server) as s:
+        n = 8
+        r = call(s, {"type": "hello", "version": 2, "plates": n,
+                     "params": {**TINY, "substeps": 1000, "max_substeps": 1000, "warmup_convective": 0.0}})
+        assert r["type"] == "ready", r
+        assert call(s, {"type": "reset", "plates": list(range(n)), "states": [STATE0] * n})["type"] == "states"
+        P.send_message(s, {"type": "step", "pitch_rates": [100.0] * n})
+        time.sleep(0.5)
+    t0 = time.monotonic()
+    while "closed its connection during a step" not in server.stderr_tail(20000):
+        assert time.monotonic() - t0 < 5, server.stderr_tail(2000)
+        time.sleep(0.1)
+    with raw_connect(server) as s:
+        hello(s)
+        assert time.monotonic() - t0 < 10
+
+
+def test_plate_masses_are_bounded_per_session_not_per_grid(server):
+    from aerorl.cfd.server import SERVER_LIMITS
+
+    limit = SERVER_LIMITS["masses"]
+    grid = {**TINY, "reynolds": 298.0}  # a grid of its own
+    with raw_connect(server) as a, raw_connect(server) as b:
+        for s in (a, b):
+            assert call(s, {"type": "hello", "version": 2, "plates": 1, "params": grid})["type"] == "ready"
+        for k in range(limit):
+            r = call(a, {"type": "reset", "plates": [0], "states": [STATE0], "params": [{"density_ratio": 10.0 + k}]})
+            assert r["type"] == "states", (k, r)
+        r = call(a, {"type": "reset", "plates": [0], "states": [STATE0], "params": [{"density_ratio": 1000.0}]})
+        assert r["code"] == "bad_value" and "per session" in r["message"]
+        for k in range(3):  # another client on the grid is not locked out of masses of its own
+            r = call(b, {"type": "reset", "plates": [0], "states": [STATE0], "params": [{"density_ratio": 500.0 + k}]})
+            assert r["type"] == "states", r
+        assert call(b, {"type": "step", "pitch_rates": [10.0]})["type"] == "states"
+
+
+def test_a_reset_asks_for_a_bounded_number_of_initial_flows(server):
+    from aerorl.cfd.server import SERVER_LIMITS
+
+    n = 40
+    with raw_connect(server) as s:
+        assert call(s, {"type": "hello", "version": 2, "plates": n, "params": TINY})["type"] == "ready"
+        states = [[0.0, 0.0, -10.0, 0.0, 0.01 * k] for k in range(n)]  # 40 angles: 40 initial flows
+        t0 = time.monotonic()
+        r = call(s, {"type": "reset", "plates": list(range(n)), "states": states})
+        assert r["code"] == "bad_value" and f"the limit is {SERVER_LIMITS['initial_flows']} per reset" in r["message"]
+        assert time.monotonic() - t0 < 2  # refused before any flow is computed
+        ok = call(s, {"type": "reset", "plates": list(range(n)), "states": [STATE0] * n})
+        assert ok["type"] == "states"  # one motion for all the plates: one flow
+
+
+class _Listening:
+    def __init__(self, port):
+        self.host, self.port = "127.0.0.1", port
+
+
+@pytest.fixture(scope="module")
+def guarded_server(cache):
+    """A server on every address (0.0.0.0), with a hello deadline of 1 s, an idle one of 2.5 s, 3
+    connections and 1 per address other than loopback."""
+    import subprocess
+
+    cmd = [sys.executable, "-m", "aerorl.cfd.server", "--max-connections", "3", "--hello-timeout", "1", "--idle-timeout",
+           "2.5", "--max-per-address", "1", "--host", "0.0.0.0", "--port", "0", "--cache-dir", cache, "--exit-with-parent"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        words = proc.stdout.readline().split()
+        assert words[:2] == ["AERORL_CFD_SERVER", "LISTENING"], words
+        yield _Listening(int(words[3]))
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def test_silent_and_pinging_connections_do_not_hold_slots(guarded_server):
+    srv = guarded_server
+    silent = [raw_connect(srv) for _ in range(3)]  # every slot, none says hello
+    pinger = None
+    try:
+        t0 = time.monotonic()
+        assert all(_closed_within(s, 5) for s in silent)
+        assert time.monotonic() - t0 < 3  # closed at the hello deadline, not the idle one
+        pinger = raw_connect(srv)
+        hello(pinger)
+        for _ in range(10):  # a ping every 0.4 s is not a request that keeps the connection
+            try:
+                call(pinger, {"type": "ping"})
+            except (P.ConnectionClosed, OSError):
+                break
+            time.sleep(0.4)
+        assert _closed_within(pinger, 3) and time.monotonic() - t0 < 8
+        with raw_connect(srv) as s:  # the real client is served
+            hello(s)
+    finally:
+        for s in [*silent, *([pinger] if pinger else [])]:
+            s.close()
+
+
+def _own_address():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.connect(("10.255.255.255", 9))  # no packet is sent: the address the route would use
+        return s.getsockname()[0]
+    except OSError:
+        return None
+    finally:
+        s.close()
+
+
+def test_one_remote_address_gets_a_share_of_the_connections(guarded_server):
+    from aerorl.cfd.protocol import is_loopback
+
+    me = _own_address()
+    if me is None or is_loopback(me):
+        pytest.skip("no address other than loopback on this machine")
+    with socket.create_connection((me, guarded_server.port), timeout=10) as a:
+        hello(a)
+        with socket.create_connection((me, guarded_server.port), timeout=10) as b:
+            r = P.recv_message(b)
+            assert r["code"] == "busy" and f"from one address ({me})" in r["message"]
+        with raw_connect(guarded_server) as c:  # loopback is not that address
+            hello(c)

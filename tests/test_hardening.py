@@ -16,7 +16,7 @@ import torch
 
 from aerorl import run_format as rf
 from aerorl.errors import ConfigError, FileFormatError
-from aerorl.tensorfile import load_tensors, save_tensors
+from aerorl.tensorfile import load_tensors
 from aerorl.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -222,6 +222,8 @@ def test_a_byte_flip_in_policy_or_networks_is_refused(finished_run, tmp_path, na
 
 
 def test_a_policy_without_a_digest_loads_as_before_and_evaluate_refuses_a_flip(run_copy, capsys):
+    from aerorl.tensorfile import save_tensors
+
     obj = load_tensors(run_copy / rf.POLICY)
     torch.save(obj, run_copy / rf.POLICY)  # as aerorl wrote it before digests
     assert load_tensors(run_copy / rf.POLICY).keys() == obj.keys()
@@ -298,3 +300,86 @@ def test_numbers_do_not_change_with_the_digest(finished_run):
     obj = load_tensors(finished_run / rf.POLICY)
     assert set(obj) == {"actor", "algo", "policy", "episode"}
     assert all(np.isfinite(v.numpy()).all() for v in obj["actor"].values())
+
+
+C16 = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.2,
+       "center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}
+
+
+@pytest.fixture
+def flow_cache_dir(tmp_path):
+    """(solver, cache folder, its flow file at beta 0, another valid flow's file at beta 0.1)."""
+    from aerorl.cfd.flow_cache import initial_flow
+    from aerorl.cfd.solver import CfdParams, PlateSolver
+
+    s = PlateSolver(CfdParams(**C16))
+    initial_flow(s, cache=tmp_path)
+    (f,) = tmp_path.glob("ibpm_*.npz")
+    initial_flow(s, beta=0.1, cache=tmp_path)
+    (other,) = set(tmp_path.glob("ibpm_*.npz")) - {f}
+    return s, tmp_path, f, other
+
+
+def _refused_then_recomputed(s, folder, f, caplog, cached=True):
+    from aerorl.cfd.flow_cache import initial_flow
+
+    import tracemalloc
+
+    caplog.clear()
+    tracemalloc.start()
+    t0 = time.process_time()
+    try:
+        with caplog.at_level("WARNING", logger="aerorl.cfd.flow_cache"):
+            flow = initial_flow(s, cache=folder)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert str(f) in caplog.text and "refused" in caplog.text, caplog.text
+    assert peak < 50e6 and time.process_time() - t0 < 5, (peak, time.process_time() - t0)  # the grid's flow is ~0.1 MB
+    assert np.isfinite(flow["omega"]).all() and flow["omega"].dtype == np.float32
+    return flow
+
+
+def test_a_compressed_initial_flow_is_refused_before_it_unpacks(flow_cache_dir, caplog):
+    import zipfile
+
+    import io
+
+    s, folder, f, _ = flow_cache_dir
+    with zipfile.ZipFile(f) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (16_000_000,)})
+    with zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, data in members.items():
+            if name != "omega.npy":
+                z.writestr(name, data)
+        with z.open("omega.npy", "w", force_zip64=True) as out:  # 128 MB of zeros, deflated to a few hundred KB
+            out.write(header.getvalue())
+            for _ in range(128):
+                out.write(bytes(1_000_000))
+    assert f.stat().st_size < 1 << 20
+    _refused_then_recomputed(s, folder, f, caplog)
+
+
+def test_a_fifo_or_folder_at_the_cache_path_neither_hangs_nor_crashes(flow_cache_dir, caplog):
+    s, folder, f, _ = flow_cache_dir
+    f.unlink()
+    os.mkfifo(f)
+    _refused_then_recomputed(s, folder, f, caplog)  # not waited on; replaced by the computed flow
+    assert f.is_file()
+    f.unlink()
+    f.mkdir()
+    _refused_then_recomputed(s, folder, f, caplog)
+    assert "not cached" in caplog.text and f.is_dir()  # the user's folder stays
+
+
+def test_a_float16_or_another_flows_file_is_refused(flow_cache_dir, caplog):
+    s, folder, f, other = flow_cache_dir
+    with np.load(f) as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez(f, **{**arrays, "omega": arrays["omega"].astype(np.float16)})
+    _refused_then_recomputed(s, folder, f, caplog)
+    shutil.copy(other, f)  # a valid flow, of another motion
+    _refused_then_recomputed(s, folder, f, caplog)
+    assert "not of its name's" in caplog.text

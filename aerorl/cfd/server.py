@@ -12,10 +12,12 @@ prints one line
 on stdout once it accepts connections, which is how a parent process learns the port.
 
 Resources are bounded (docs/cfd_protocol.md, *Limits*): grid and plate counts (``LIMITS`` of
-the solver and ``SERVER_LIMITS`` here), connections (``--max-connections``), the time a
-connection may stay silent (``--idle-timeout``) or take to deliver a started frame
-(``--frame-timeout``), and the operator sets kept with no session using them
-(``OperatorCache.max_idle``, least recently used dropped first).
+the solver and ``SERVER_LIMITS`` here), plate masses and initial motions per session and per
+reset, connections (``--max-connections``, ``--max-per-address``), the time a connection may
+take to say ``hello`` (``--hello-timeout``), go without a request other than ``ping``
+(``--idle-timeout``) or take to deliver a started frame (``--frame-timeout``), and the operator
+sets kept with no session using them (``OperatorCache.max_idle``, least recently used dropped
+first). A step or reset whose client leaves stops.
 """
 
 from __future__ import annotations
@@ -56,10 +58,14 @@ SERVER_LIMITS = {
     # operator build allocates (2^27 nodes: 1 GiB per float64 field set)
     "node_plates": 1 << 27,
     "connections": 32,  # default of --max-connections
-    "idle_timeout": 3600.0,  # default of --idle-timeout [s]
+    "per_address": 8,  # default of --max-per-address: connections from one address that is not loopback
+    "hello_timeout": 10.0,  # default of --hello-timeout [s]: a connection's first 'hello' arrives within it
+    "idle_timeout": 3600.0,  # default of --idle-timeout [s]: time without a request other than 'ping'
     "frame_timeout": 60.0,  # default of --frame-timeout [s]
     "idle_operator_sets": 4,  # operator sets kept with no session using them
-    "masses": 64,  # distinct plate masses per operator set (each keeps its own factorisation)
+    "masses": 64,  # distinct plate masses per session (each keeps a factorisation while a session uses it)
+    "initial_flows": 4,  # distinct initial motions (u, v, beta) per reset frame (each may compute a flow)
+    "session_initial_flows": 32,  # distinct initial motions per session (the initial-flow cache's size)
 }
 
 
@@ -73,7 +79,39 @@ class _Entry:
         self.lock = threading.Lock()  # held while this key's operators are built
         self.ops: Operators | None = None
         self.users = 0
-        self.masses: set[float] = set()
+        self.masses: dict[float, int] = {}  # plate mass -> sessions using it
+
+
+def _forget_masses(ops: Operators, masses) -> None:
+    """Drop the force-system factorisations of ``masses`` (no session uses them any more) from ``ops``;
+    the grid's own mass (built with the operators) stays."""
+    keep = float(ops.p.mass_per_span)
+    gone = {("lu", float(m)) for m in masses if float(m) != keep}
+    with ops._lock:  # noqa: SLF001 - the operators' per-step-size tables, guarded by their lock
+        for table in ops._by_n.values():  # noqa: SLF001
+            for k in gone & set(table):
+                del table[k]
+
+
+class _Watch(dict):
+    """The solver's ``timers`` while it steps for a client: it adds the time of each part of every
+    time step here, and this checks (at most every ``every`` seconds) that the client is still
+    there, raising :class:`ClientGone` otherwise, so a step whose client has left stops."""
+
+    def __init__(self, alive, what: str = "a step", every: float = 0.2):
+        super().__init__()
+        self.alive, self.what, self.every, self.next = alive, what, every, time.monotonic() + every
+
+    def __missing__(self, key):
+        return 0.0
+
+    def __setitem__(self, key, value):
+        super().__setitem__(key, value)
+        now = time.monotonic()
+        if now >= self.next:
+            self.next = now + self.every
+            if not self.alive():
+                raise ClientGone(f"the client closed its connection during {self.what}")
 
 
 def build_operators(p: CfdParams) -> Operators:
@@ -133,16 +171,37 @@ class OperatorCache:
             del self._entries[k]
             log.info("dropped unused operators %s", k)
 
-    def admit_masses(self, key: str, masses) -> None:
-        """Refuse (bad_value) masses that would take an operator set beyond SERVER_LIMITS['masses']
-        distinct ones: the solver keeps one factorisation of the force system per mass."""
+    def admit_masses(self, key: str, masses, held: set) -> None:
+        """Refuse (bad_value) masses that would take a session (its masses so far: ``held``, updated)
+        beyond SERVER_LIMITS['masses'] distinct ones: the solver keeps one factorisation of the force
+        system per mass, on the grid's shared operators, as long as a session uses it."""
+        new = {float(m) for m in masses} - held
+        if len(held) + len(new) > SERVER_LIMITS["masses"]:
+            raise P.ProtocolError("bad_value", f"this session already uses {len(held)} distinct plate masses (density_ratio x "
+                                  f"thickness_ratio), the limit is {SERVER_LIMITS['masses']} per session")
         with self._lock:
             e = self._entries[key]
-            new = {float(m) for m in masses} - e.masses
-            if len(e.masses) + len(new) > SERVER_LIMITS["masses"]:
-                raise P.ProtocolError("bad_value", f"this grid already has {len(e.masses)} distinct plate masses (density_ratio x "
-                                      f"thickness_ratio), the limit is {SERVER_LIMITS['masses']}")
-            e.masses |= new
+            for m in new:
+                e.masses[m] = e.masses.get(m, 0) + 1
+        held |= new
+
+    def release_masses(self, key: str, held: set) -> None:
+        """A session ends its use of the masses ``held``; the factorisations no session uses are dropped."""
+        with self._lock:
+            e = self._entries.get(key)
+            if e is None or e.ops is None:
+                return
+            unused = []
+            for m in held:
+                n = e.masses.get(m, 0) - 1
+                if n > 0:
+                    e.masses[m] = n
+                else:
+                    e.masses.pop(m, None)
+                    unused.append(m)
+            ops = e.ops
+        if unused:
+            _forget_masses(ops, unused)
 
     def keys(self) -> list[str]:
         with self._lock:
@@ -189,14 +248,18 @@ class Session:
         self.params: CfdParams | None = None
         self.op_key = None
         self.n = 0
+        self.masses: set[float] = set()  # the distinct plate masses this session has used (SERVER_LIMITS)
+        self.motions: set = set()  # the distinct initial motions (u, v, beta) it has asked for
 
     @property
     def ready(self) -> bool:
         return self.version is not None
 
     def close(self) -> None:
-        """End the session: its operators may be dropped."""
+        """End the session: its operators (and the factorisations of its masses) may be dropped."""
         if self.op_key is not None:
+            self.operators.release_masses(self.op_key, self.masses)
+            self.masses = set()
             self.operators.release(self.op_key)
             self.op_key = None
         self.solver = None
@@ -305,14 +368,24 @@ class Session:
             raise P.ProtocolError("bad_value", f"state {j}: speed {speed:g} m/s is above 10 speed0 = {10 * self.params.speed0:g}")
 
     def _reset(self, plates, states, masses):
-        self.operators.admit_masses(self.op_key, masses)
+        motions = {(u, v, beta) for _x, _y, u, v, beta in states}
+        if len(motions) > SERVER_LIMITS["initial_flows"]:
+            raise P.ProtocolError("bad_value", f"a reset asks for {len(motions)} distinct initial motions (u, v, beta), each "
+                                  f"an initial flow to compute; the limit is {SERVER_LIMITS['initial_flows']} per reset")
+        new = motions - self.motions
+        if len(self.motions) + len(new) > SERVER_LIMITS["session_initial_flows"]:
+            raise P.ProtocolError("bad_value", f"this session has asked for {len(self.motions)} distinct initial motions "
+                                  f"(u, v, beta); the limit is {SERVER_LIMITS['session_initial_flows']} per session")
+        self.operators.admit_masses(self.op_key, masses, self.masses)
+        self.motions |= new
         s = self.solver
         t0 = time.perf_counter()
         flows = {}
         for _x, _y, u, v, beta in states:  # every initial flow first: one that fails changes no plate
             if (u, v, beta) not in flows:
                 try:
-                    flows[u, v, beta] = initial_flow(s, vel=[u, v], beta=beta, cache=self.cache_dir, log_fn=self._progress)
+                    flows[u, v, beta] = initial_flow(s, vel=[u, v], beta=beta, cache=self.cache_dir, log_fn=self._progress,
+                                                     timers=None if self.alive is None else _Watch(self.alive, "a reset"))
                 except FloatingPointError as e:
                     raise P.ProtocolError("diverged", str(e)) from None
         for i, (x, y, u, v, beta), m in zip(plates, states, masses):
@@ -355,12 +428,16 @@ class Session:
             go = np.array(active, bool) & self.running
         if go.any():
             try:
+                if self.alive is not None:  # a step of many time steps stops when its client leaves
+                    self.solver.timers = _Watch(self.alive)
                 with np.errstate(all="ignore"):
                     self.solver.advance(np.where(go, rates, 0.0), free=True, active=go)
             except Exception:
                 self.running[go] = False  # their states are not trusted any more: reset them
                 self.diverged[go] = True
                 raise
+            finally:
+                self.solver.timers = None
             ok = go & self.solver.finite()
             bad = go & ~ok
             self.running[bad], self.diverged[bad] = False, True
@@ -414,17 +491,33 @@ def _peer_gone(conn: socket.socket) -> bool:
 
 
 def serve_connection(conn: socket.socket, session: Session, idle_timeout: float | None,
-                     frame_timeout: float = SERVER_LIMITS["frame_timeout"]) -> None:
-    """Answer messages until the client closes, sends 'close', breaks the framing, stays silent
-    longer than ``idle_timeout`` or takes longer than ``frame_timeout`` to deliver a started frame."""
+                     frame_timeout: float = SERVER_LIMITS["frame_timeout"],
+                     hello_timeout: float | None = SERVER_LIMITS["hello_timeout"]) -> None:
+    """Answer messages until the client closes, sends 'close', breaks the framing, sends no
+    request but 'ping' for longer than ``idle_timeout`` (counted from its last other request
+    answered without error, or from connecting), sends no valid 'hello' within ``hello_timeout`` of
+    connecting, or takes longer than ``frame_timeout`` to deliver a started frame."""
     session.alive = lambda: not _peer_gone(conn)
+    start = last_work = time.monotonic()
     while True:
-        conn.settimeout(idle_timeout)
+        deadlines = []
+        if idle_timeout is not None:
+            deadlines.append((last_work + idle_timeout, f"with no request but 'ping' for {idle_timeout:g} s"))
+        if hello_timeout is not None and not session.ready:
+            deadlines.append((start + hello_timeout, f"that sent no valid 'hello' within {hello_timeout:g} s"))
+        until, why = min(deadlines) if deadlines else (None, "")
         try:
+            if until is not None:
+                left = until - time.monotonic()
+                if left <= 0:
+                    raise socket.timeout
+                conn.settimeout(left)
+            else:
+                conn.settimeout(None)
             if conn.recv(1, socket.MSG_PEEK) == b"":
                 raise P.ConnectionClosed("peer closed the connection")
         except socket.timeout:
-            log.info("closing a connection idle for %.0f s", idle_timeout)
+            log.info("closing a connection %s", why)
             return
         try:
             msg = P.recv_message(conn, time.monotonic() + frame_timeout)
@@ -446,6 +539,8 @@ def serve_connection(conn: socket.socket, session: Session, idle_timeout: float 
         except Exception as e:  # a bug must not kill the server
             log.error("internal error: %s", traceback.format_exc())
             reply = P.error("internal", f"{type(e).__name__}: {P._short(str(e), 300)}")
+        if msg["type"] != "ping" and reply["type"] != "error":
+            last_work = time.monotonic()
         try:
             data = P.encode(reply)
         except ValueError as e:  # a reply that cannot be JSON (a non-finite value)
@@ -457,12 +552,12 @@ def serve_connection(conn: socket.socket, session: Session, idle_timeout: float 
             return
 
 
-def _client_thread(conn, addr, session, idle_timeout, frame_timeout, done):
+def _client_thread(conn, addr, session, idle_timeout, frame_timeout, done, hello_timeout=SERVER_LIMITS["hello_timeout"]):
     log.info("client %s:%d connected", *addr[:2])
     with conn:
         try:
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            serve_connection(conn, session, idle_timeout, frame_timeout)
+            serve_connection(conn, session, idle_timeout, frame_timeout, hello_timeout)
         except (P.ConnectionClosed, P.Deadline, ClientGone, OSError) as e:
             log.info("client %s:%d gone: %s", addr[0], addr[1], e)
         except Exception:  # noqa: BLE001 - a bug must end this connection only, and be logged
@@ -476,13 +571,16 @@ def _client_thread(conn, addr, session, idle_timeout, frame_timeout, done):
 def serve(host: str = "127.0.0.1", port: int = 0, once: bool = False, cache_dir=None,
           idle_timeout: float | None = SERVER_LIMITS["idle_timeout"], exit_with_parent: bool = False,
           max_connections: int = SERVER_LIMITS["connections"], frame_timeout: float = SERVER_LIMITS["frame_timeout"],
-          token: str | None = None) -> None:
+          token: str | None = None, hello_timeout: float | None = SERVER_LIMITS["hello_timeout"],
+          max_per_address: int = SERVER_LIMITS["per_address"]) -> None:
     """Listen on host:port and serve each client in its own thread (each with its own session).
 
     ``once``: serve a single client, then return. ``exit_with_parent``: return when the process
     that started this one dies (so a killed trainer leaves no server behind). At most
-    ``max_connections`` clients at a time; one more is answered ``busy`` and closed. ``token``:
-    the shared secret every ``hello`` must carry (None: none required).
+    ``max_connections`` clients at a time, and ``max_per_address`` from one address other than
+    loopback; one more is answered ``busy`` and closed. ``token``: the shared secret every
+    ``hello`` must carry (None: none required). ``hello_timeout``: a connection's valid ``hello``
+    arrives within it, else the connection is closed.
     """
     if not P.is_loopback(host):
         print(f"WARNING: the CFD server listens on {host}, not on loopback: any host that reaches it can use it"
@@ -492,10 +590,15 @@ def serve(host: str = "127.0.0.1", port: int = 0, once: bool = False, cache_dir=
     parent = os.getppid()
     count_lock = threading.Lock()
     open_count = [0]
+    per_address: dict[str, int] = {}  # open connections from each address that is not loopback
 
-    def done():
+    def done(address=None):
         with count_lock:
             open_count[0] -= 1
+            if address is not None:
+                per_address[address] -= 1
+                if per_address[address] <= 0:
+                    del per_address[address]
 
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as srv:
         srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -513,16 +616,21 @@ def serve(host: str = "127.0.0.1", port: int = 0, once: bool = False, cache_dir=
                     log.info("parent process %d is gone; exiting", parent)
                     return
                 continue
+            remote = None if P.is_loopback(str(addr[0])) else str(addr[0])
             with count_lock:
                 full = open_count[0] >= max_connections
-                if not full:
+                crowded = remote is not None and per_address.get(remote, 0) >= max_per_address
+                if not (full or crowded):
                     open_count[0] += 1
-            if full:
-                log.warning("refusing %s:%d: %d connections open (the limit)", addr[0], addr[1], max_connections)
+                    if remote is not None:
+                        per_address[remote] = per_address.get(remote, 0) + 1
+            if full or crowded:
+                why = (f"the server has {max_connections} connections open (its limit)" if full else
+                       f"the server serves at most {max_per_address} connections from one address ({addr[0]})")
+                log.warning("refusing %s:%d: %s", addr[0], addr[1], why)
                 try:
                     conn.settimeout(1.0)
-                    P.send_message(conn, P.error("busy", f"the server has {max_connections} connections open (its limit); "
-                                                 "try again later"))
+                    P.send_message(conn, P.error("busy", f"{why}; try again later"))
                 except OSError:
                     pass
                 conn.close()
@@ -530,12 +638,13 @@ def serve(host: str = "127.0.0.1", port: int = 0, once: bool = False, cache_dir=
             conn.settimeout(None)
             finished = threading.Event()
 
-            def release(finished=finished):
-                done()
+            def release(finished=finished, remote=remote):
+                done(remote)
                 finished.set()
 
             session = Session(cache_dir, operators, token)
-            th = threading.Thread(target=_client_thread, args=(conn, addr, session, idle_timeout, frame_timeout, release), daemon=True)
+            th = threading.Thread(target=_client_thread, args=(conn, addr, session, idle_timeout, frame_timeout, release,
+                                                               hello_timeout), daemon=True)
             th.start()
             if once:
                 th.join()
@@ -601,11 +710,15 @@ def main(argv=None) -> None:
     ap.add_argument("--once", action="store_true", help="exit after the first client disconnects")
     ap.add_argument("--cache-dir", default=None, help="initial-flow cache (default $AERORL_CFD_CACHE or ~/.cache/aerorl/cfd)")
     ap.add_argument("--idle-timeout", type=_positive, default=SERVER_LIMITS["idle_timeout"],
-                    help="close a connection silent for this long [s] (default %(default)s)")
+                    help="close a connection that sends no request but 'ping' for this long [s] (default %(default)s)")
     ap.add_argument("--frame-timeout", type=_positive, default=SERVER_LIMITS["frame_timeout"],
                     help="close a connection whose started frame is not complete after this long [s] (default %(default)s)")
     ap.add_argument("--max-connections", type=_count, default=SERVER_LIMITS["connections"],
                     help="clients served at a time; one more is answered 'busy' (default %(default)s)")
+    ap.add_argument("--max-per-address", type=_count, default=SERVER_LIMITS["per_address"],
+                    help="clients served at a time from one address other than loopback (default %(default)s)")
+    ap.add_argument("--hello-timeout", type=_positive, default=SERVER_LIMITS["hello_timeout"],
+                    help="close a connection that sends no valid 'hello' within this long [s] (default %(default)s)")
     ap.add_argument("--token", default=None, help=f"shared secret required in 'hello' (default ${TOKEN_ENV}; none if unset)")
     ap.add_argument("--exit-with-parent", action="store_true", help="exit when the parent process dies")
     ap.add_argument("--threads", type=_threads, default=1, help=f"threads for numpy/scipy, 1 to {THREADS_MAX} (default 1)")
@@ -616,7 +729,8 @@ def main(argv=None) -> None:
     logging.basicConfig(level=a.log_level, stream=sys.stderr, format="%(asctime)s cfd-server %(levelname)s %(message)s")
     token = a.token if a.token is not None else (os.environ.get(TOKEN_ENV) or None)
     try:
-        serve(a.host, a.port, a.once, a.cache_dir, a.idle_timeout, a.exit_with_parent, a.max_connections, a.frame_timeout, token)
+        serve(a.host, a.port, a.once, a.cache_dir, a.idle_timeout, a.exit_with_parent, a.max_connections, a.frame_timeout, token,
+              a.hello_timeout, a.max_per_address)
     except KeyboardInterrupt:
         pass
     except OSError as err:  # the address cannot be bound (in use, not this machine's)
