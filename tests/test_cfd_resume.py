@@ -50,6 +50,8 @@ def uninterrupted(tmp_path_factory):
     run = tmp / "whole"
     p = train(overrides(run), tmp / "cache")
     assert p.returncode == 0, p.stderr[-3000:]
+    assert "CFD grid custom: not a named grid (no validated accuracy or cost); training plates on one solver server, " \
+           "evaluation plates on another (3 + 3); the first reset on a grid computes" in p.stdout + p.stderr  # what it runs on, said at the start
     return tmp, outputs(run)
 
 
@@ -103,3 +105,17 @@ def test_a_cfd_run_keeps_its_checkpoint_spacing_on_resume(uninterrupted, train_s
     run = stopped(tmp, "respaced", 36, train_signalled_at_tick, monkeypatch)
     p = train([f"resume={run}", "checkpoint_every=3"], tmp / "cache")
     assert p.returncode == 2 and "checkpoint_every=3 is not allowed with resume=" in p.stderr, p.stderr[-2000:]
+
+
+def test_a_cfd_run_shows_its_progress_inside_episodes(tmp_path, compose_cfg, monkeypatch, capsys):
+    """The bar of a CFD run says the control step of the episode, the time per tick and the time left."""
+    from aerorl.training.loop import TickMeter
+    from aerorl.trainer import Trainer
+
+    monkeypatch.setattr(TickMeter, "EVERY", 0.0)
+    monkeypatch.setenv("AERORL_CFD_CACHE", str(tmp_path / "cache"))
+    over = [o for o in overrides(tmp_path / "run") if not o.startswith(("hydra.", "progress=", "members=", "episodes="))]
+    cfg = compose_cfg(*over, "members=1", "episodes=2", "warmup_episodes=1", "progress=true")
+    Trainer(cfg, tmp_path / "run").run()
+    err = capsys.readouterr().err
+    assert "step=" in err and "s/tick=" in err and "left=~0:" in err

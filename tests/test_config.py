@@ -286,6 +286,17 @@ def test_the_study_trains_the_cfd_row_on_the_training_grid(tmp_path, capsys):
         assert grid_name(OmegaConf.to_container(cfg.env.cfd.solver)) == "c50", over
 
 
+def test_each_named_grid_says_what_it_is_its_accuracy_and_cost():
+    from aerorl.cfd.grids import describe
+
+    assert describe("c50") == ("CFD grid c50 (training grid: c/50 finest, 200 x 128 x 6 levels): mean forces within "
+                               "-7.8% (10 deg cL; 3-8% at most angles) of h -> 0, added mass +12.9%, about 20 ms of a core "
+                               "per plate control step (20 plates batched)")
+    assert describe("c50_in200").startswith("CFD grid c50_in200 (reference grid: c/200 finest, 288 x 144 x 8 levels): mean "
+                                            "forces within 1.9% of h -> 0, added mass +3.6%, about 168 ms")
+    assert "not a named grid" in describe("custom")
+
+
 def test_an_unknown_cfd_grid_is_refused_with_the_known_names(compose_cfg):
     from hydra.errors import MissingConfigException
 

@@ -55,6 +55,36 @@ class Episode:
     length: int = 0
 
 
+class TickMeter:
+    """A CFD run's progress inside its episodes, on the progress bar (every 2 s): the control step of
+    member 0's training episode, the measured time per tick (every plate's control step, the gradient
+    steps), and the time left at that cost (the episodes left at the mean length so far, or the
+    task's max_steps before any)."""
+
+    EVERY = 2.0  # seconds between updates
+
+    def __init__(self, bar, trainer):
+        self.bar, self.tr = bar, trainer
+        self.t0 = self.last = time.perf_counter()
+        self.n = 0
+
+    def tick(self) -> None:
+        self.n += 1
+        now = time.perf_counter()
+        if now - self.last < self.EVERY:
+            return
+        self.last = now
+        tr = self.tr
+        per = (now - self.t0) / self.n
+        lengths = [row[3] for h in tr.history for row in h]
+        mean_len = float(np.mean(lengths)) if lengths else float(tr.task.cfg.max_steps)
+        left = max(int(tr.cfg.episodes) - int(tr.episode.min()), 0) * mean_len * per
+        h, m = divmod(int(left) // 60, 60)
+        last = {"eval_return": f"{tr.last_eval[0]:.1f}"} if tr.E == 1 and np.isfinite(tr.last_eval[0]) else {}
+        self.bar.set_postfix({**(tr.ensemble_postfix() if tr.E > 1 else last), "step": tr.cur[0].length,
+                              "s/tick": f"{per:.2f}", "left": f"~{h}:{m:02d}"})
+
+
 class Trainer:
     """Trains ``cfg.members`` members of ``cfg.agent`` on ``cfg.env`` and writes every output.
 
@@ -92,6 +122,15 @@ class Trainer:
         self.rng_test = [np.random.default_rng(q) for e in range(E) for q in np.random.SeedSequence([seed, e, 1]).spawn(
             max(len(t) for t in self.test_sets.values()))]
         noise = float(cfg.env.action_noise)
+        if cfg.env.get("physics_model", "low_order") == "cfd":  # which grid, its accuracy and cost: one line, first
+            from omegaconf import OmegaConf
+
+            from aerorl.cfd.grids import describe, grid_name
+
+            log.info(describe(grid_name(OmegaConf.to_container(cfg.env.cfd.solver, resolve=True)))
+                     + f"; training plates on one solver server, evaluation plates on another ({E} + {E * K}); the "
+                       "first reset on a grid computes its initial flow (about 30 s of a core on c50, 3.5 min on "
+                       "c50_in200) and caches it")
         self.train_env = GliderBatch(self.task, make_physics(cfg.env, E), E, noise, rng_train)
         eval_env = GliderBatch(self.task, make_physics(cfg.env, E * K), E * K, noise, rng_eval)
         self.agent = AGENTS[cfg.agent.name](self.task.obs_dim, self.task.act_dim, seed=seed, **agent_kwargs(cfg))
@@ -194,8 +233,11 @@ class Trainer:
         warmup = int(cfg.warmup_episodes)
         ckpt_every = int(cfg.checkpoint_every)
         ev = self.evaluator
+        ticks = TickMeter(bar, self) if bar is not None and self.barrier else None  # CFD: progress inside episodes
         with CheckpointOnSignal(enabled=ckpt_every > 0) as stop:
             while np.any(self.phase != DONE):
+                if ticks is not None:
+                    ticks.tick()
                 self._checkpoint_due = False
                 training = (self.phase == TRAIN) & ~self.held
                 if training.any() or E > 1:  # E > 1: every tick draws the same random numbers (see _train_tick)
