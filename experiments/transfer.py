@@ -67,6 +67,34 @@ SOLVERS = {**{name: dict(keys) for name, keys in GRIDS.items()},
            "gen1": {**GRIDS[TRAINING], **GEN1, "levels": 4}, "gen1_box6": {**GRIDS[TRAINING], **GEN1}}
 
 
+# the test trajectories a source keeps (what the transfer figures read: B, the 4 evaluation points,
+# Table B1's points); random100's and eval11's (80% of a Task 2 cell's archive) stay in results.json
+# as verdicts and returns only
+SOURCE_TRAJECTORY_SETS = ("fixed", "eval4", "ood")
+
+
+def compact_source(dest: Path, keep=SOURCE_TRAJECTORY_SETS) -> bool:
+    """Rewrite the archived source ``dest`` with only the ``keep`` sets' rows in each trial's
+    test_trajectory.csv (every other file as it is); whether anything was dropped."""
+    import tarfile
+
+    from experiments.archive import _write_tar
+
+    entries, dropped = [], False
+    with tarfile.open(dest, "r:xz") as tar:
+        for m in tar.getmembers():
+            data = tar.extractfile(m).read()
+            if m.name.endswith(rf.TEST_TRAJECTORY):
+                lines = data.decode().splitlines(keepends=True)
+                kept = lines[:1] + [x for x in lines[1:] if x.split(",", 1)[0] in keep]
+                dropped |= len(kept) < len(lines)
+                data = "".join(kept).encode()
+            entries.append((m.name, data))
+    if dropped:
+        _write_tar(entries, dest)
+    return dropped
+
+
 def archive_source(run_dir: Path, cell: str, commit: str | None = None, archive: Path = ARCHIVE) -> Path:
     """Pack the finished ensemble run ``run_dir`` as the transfer source ``cell`` (PRESET/AGENT)."""
     from omegaconf import OmegaConf
@@ -86,6 +114,7 @@ def archive_source(run_dir: Path, cell: str, commit: str | None = None, archive:
     dest = cell_archive(archive, preset, agent)
     dest.parent.mkdir(parents=True, exist_ok=True)
     pack(run_dir, results, dest)
+    compact_source(dest)
     machine = machine_provenance()
     if commit:
         machine["commit"] = commit
@@ -644,6 +673,7 @@ def reproduce(argv=None) -> int:
         failed += execute(source_commands(root, agents, labels, a.episodes, archive=out / "source"), a.dry_run)
         if not a.dry_run:
             for f in archive_finished(out / "source", srcs):
+                compact_source(f)
                 print(f"archived {f}")
     if "zero-shot" in stages and not a.dry_run:
         for lb in ZERO_SHOT_CELLS:

@@ -317,3 +317,31 @@ def test_the_task2_zero_shot_report_counts_in_the_papers_metrics(tmp_path):
     assert rows["won_ood_y=+0.4c"][3:5] == ["3/3", "2/3 [{:.2f}, {:.2f}]".format(*stats.wilson(2, 3))]
     assert rows["won_ood_y=-0.4c"][3] == "0/3" and rows["won_ood_y=+0.6c"][4].startswith("0/3")
     assert (tmp_path / "zero_shot_task2.md").read_text().count("| bvar_lo/sac |") == 7
+
+
+def test_a_source_archive_keeps_only_the_trajectories_a_figure_reads(tmp_path):
+    import tarfile
+
+    from experiments.archive import _write_tar
+    from experiments.transfer import compact_source
+
+    traj = ("set,target,target_x,target_y,step,x,y,u,v,beta,action\n"
+            + "".join(f"{s},0,-0.02,0.002,{k},0,0,-10,0,0,0.5\n" for s in ("eval4", "random100", "eval11", "fixed", "ood")
+                      for k in range(2)))
+    dest = _write_tar([("member_00/test_trajectory.csv", traj.encode()), ("member_00/results.json", b'{"won": true}')],
+                      tmp_path / "sac.tar.xz")
+    assert compact_source(dest) is True
+    with tarfile.open(dest) as tar:
+        rows = tar.extractfile("member_00/test_trajectory.csv").read().decode().splitlines()
+        assert tar.extractfile("member_00/results.json").read() == b'{"won": true}'
+    assert rows[0].startswith("set,target") and [r.split(",")[0] for r in rows[1:]] == ["eval4"] * 2 + ["fixed"] * 2 + ["ood"] * 2
+    assert compact_source(dest) is False  # nothing left to drop: the file is not rewritten
+
+
+def test_the_results_folder_keeps_its_size_rule():
+    """docs/study.md: everything under docs/results stays under 60 MB."""
+    from pathlib import Path
+
+    results = Path(__file__).resolve().parent.parent / "docs" / "results"
+    total = sum(f.stat().st_size for f in results.rglob("*") if f.is_file())
+    assert total < 60 * 2 ** 20, f"docs/results holds {total / 2 ** 20:.1f} MB"
