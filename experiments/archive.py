@@ -52,7 +52,8 @@ DEFAULT_ARCHIVE = ROOT / "docs" / "results" / "study" / "archive"
 UNFINISHED = "unfinished"
 CHECKPOINT = rf.CHECKPOINT
 CARRY_LIMIT_MB = 16.0
-UNPACK_LIMIT_BYTES = 1 << 30  # what one archive may unpack to (a cell of 20 trials: a few MB)
+UNPACK_LIMIT_BYTES = 1 << 28  # what one archive may unpack to (a cell of 20 trials: a few MB; a carried checkpoint: tens)
+UNPACK_LIMIT_MEMBER_BYTES = 1 << 27  # one file of it (a carried checkpoint's buffer.npz: tens of MB)
 UNPACK_LIMIT_MEMBERS = 20000
 TOP_FILES = (rf.CONFIG, ".hydra/overrides.yaml")
 TRIAL_FILES = (rf.RESULTS, rf.EVAL, rf.TEST_TRAJECTORY, rf.POLICY, rf.NETWORKS)
@@ -213,39 +214,84 @@ def _up_to_date(dest: Path, files) -> bool:
     return dest.exists() and dest.stat().st_mtime >= max(Path(f).stat().st_mtime for f in files)
 
 
+def _target(cell: Path, rel: Path, src) -> Path:
+    """Where member ``rel`` goes under ``cell``: refused (FileFormatError naming the archive) where a
+    folder on the way is a link or a file, or the member's own path is a link or a folder, so that
+    no write follows a link out of the cell."""
+    cur = cell
+    for part in rel.parts[:-1]:
+        cur = cur / part
+        if cur.is_symlink():
+            raise FileFormatError(src, f"refusing archive member {rel.as_posix()!r}: {cur} is a link (nothing is written through one)")
+        if cur.exists() and not cur.is_dir():
+            raise FileFormatError(src, f"refusing archive member {rel.as_posix()!r}: {cur} is a file, not a folder")
+    out = cur / rel.name
+    if out.is_symlink():
+        raise FileFormatError(src, f"refusing archive member {rel.as_posix()!r}: {out} is a link (nothing is written through one)")
+    if out.is_dir():
+        raise FileFormatError(src, f"refusing archive member {rel.as_posix()!r}: {out} is a folder")
+    return out
+
+
+def _write_member(tar, m, out: Path, src) -> None:
+    """Member ``m``'s bytes into ``out`` (created or truncated, never through a link), in chunks."""
+    fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    n = 0
+    with os.fdopen(fd, "wb") as f, tar.extractfile(m) as data:
+        while chunk := data.read(1 << 20):
+            n += len(chunk)
+            if n > m.size:
+                break
+            f.write(chunk)
+    if n != m.size:
+        raise FileFormatError(src, f"member {m.name!r} holds {n} bytes, its header says {m.size}")
+
+
 def unpack(src: Path, cell: Path, replace=(), max_bytes: int = UNPACK_LIMIT_BYTES) -> list[Path]:
     """Unpack an archived cell into ``cell`` (only regular files with relative paths inside the
-    cell are accepted, at most ``max_bytes`` unpacked in all and UNPACK_LIMIT_MEMBERS files);
-    returns the files written. Files already there are kept, except under the directories
+    cell are accepted, each at most UNPACK_LIMIT_MEMBER_BYTES and ``max_bytes`` unpacked in all,
+    at most UNPACK_LIMIT_MEMBERS files, none of them also a folder of another, none written through
+    a link); returns the files written. Files already there are kept, except under the directories
     ``replace`` (relative to the cell): there the archive's copies win. An archive that breaks a
-    rule is refused (FileFormatError naming it) before anything is written."""
+    rule is refused (FileFormatError naming it) before anything is written: each header is checked
+    as it is read, before the data it announces is unpacked."""
     cell, replace = Path(cell), {Path(r) for r in replace}
     written = []
     stamp = Path(src).stat().st_mtime  # restored files are as old as their archive: not repacked
     try:
         with tarfile.open(src, "r:*") as tar:
-            members = []
-            while (m := tar.next()) is not None:  # headers one by one: a flood of members stops at the limit
+            members, names, total = [], set(), 0
+            while (m := tar.next()) is not None:  # headers one by one: each is checked before its data is read past
+                p = Path(m.name)
+                if not m.isfile() or not p.parts or p.is_absolute() or ".." in p.parts:
+                    raise FileFormatError(src, f"refusing archive member {m.name!r} (only relative regular files)")
+                if m.size > UNPACK_LIMIT_MEMBER_BYTES:
+                    raise FileFormatError(src, f"member {m.name!r} unpacks to {m.size} bytes, more than the limit of "
+                                               f"{UNPACK_LIMIT_MEMBER_BYTES} per file")
+                total += m.size
+                if total > max_bytes:
+                    raise FileFormatError(src, f"unpacks to {total} bytes or more, more than the limit of {max_bytes}")
+                if p.as_posix() in names:
+                    raise FileFormatError(src, f"refusing archive member {m.name!r}: it appears twice")
+                names.add(p.as_posix())
                 members.append(m)
                 if len(members) > UNPACK_LIMIT_MEMBERS:
                     raise FileFormatError(src, f"more than {UNPACK_LIMIT_MEMBERS} members")
+            folders = {q.as_posix() for n in names for q in Path(n).parents}
+            both = sorted(names & folders)
+            if both:
+                raise FileFormatError(src, f"refusing archive member {both[0]!r}: it is a file and also the folder of "
+                                           "other members")
+            plan = []
             for m in members:
                 p = Path(m.name)
-                if not m.isfile() or p.is_absolute() or ".." in p.parts:
-                    raise FileFormatError(src, f"refusing archive member {m.name!r} (only relative regular files)")
-            total = sum(m.size for m in members)
-            if total > max_bytes:
-                raise FileFormatError(src, f"unpacks to {total} bytes, more than the limit of {max_bytes}")
-            for m in members:
-                p = Path(m.name)
-                out = cell / p
+                out = _target(cell, p, src)
                 if out.exists() and p.parent not in replace:
                     continue
-                data = tar.extractfile(m).read(m.size + 1)
-                if len(data) != m.size:
-                    raise FileFormatError(src, f"member {m.name!r} holds {len(data)} bytes, its header says {m.size}")
+                plan.append((m, out))
+            for m, out in plan:
                 out.parent.mkdir(parents=True, exist_ok=True)
-                out.write_bytes(data)
+                _write_member(tar, m, out, src)
                 os.utime(out, (stamp, stamp))
                 written.append(out)
     except (tarfile.TarError, EOFError, OSError, ValueError) as err:

@@ -383,3 +383,81 @@ def test_a_float16_or_another_flows_file_is_refused(flow_cache_dir, caplog):
     shutil.copy(other, f)  # a valid flow, of another motion
     _refused_then_recomputed(s, folder, f, caplog)
     assert "not of its name's" in caplog.text
+
+
+def _tar(path, members, mode="w:xz"):
+    import io
+    import tarfile
+
+    with tarfile.open(path, mode) as tar:
+        for name, data in members:
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    return path
+
+
+def test_an_archive_whose_member_is_also_a_folder_writes_nothing(tmp_path):
+    from experiments import archive as AR
+
+    src = _tar(tmp_path / "a.tar.xz", [("seed_0/results.json", b"{}"), ("seed_0/results.json/x", b"1")])
+    with pytest.raises(FileFormatError, match="also the folder") as err:
+        AR.unpack(src, tmp_path / "cell")
+    assert err.value.path == str(src) and not (tmp_path / "cell").exists()
+
+
+def test_an_archive_never_writes_through_a_link_in_the_cell(tmp_path):
+    from experiments import archive as AR
+
+    outside, cell = tmp_path / "outside", tmp_path / "cell"
+    outside.mkdir()
+    cell.mkdir()
+    (cell / "seed_0").symlink_to(outside)
+    src = _tar(tmp_path / "a.tar.xz", [("config.yaml", b"a: 1\n"), ("seed_0/results.json", b"{}")])
+    with pytest.raises(FileFormatError, match="is a link"):
+        AR.unpack(src, cell)
+    assert list(outside.iterdir()) == [] and not (cell / "config.yaml").exists()
+    (cell / "seed_0").unlink()
+    (cell / "seed_0").mkdir()
+    (cell / "seed_0" / "results.json").symlink_to(outside / "r.json")
+    with pytest.raises(FileFormatError, match="is a link"):
+        AR.unpack(src, cell, replace=["seed_0"])
+    assert list(outside.iterdir()) == []
+
+
+def _gzip_of_zeros(path, header: bytes, megabytes: int):
+    """A gzip file of ``header`` then ``megabytes`` MB of zeros, built from one compressed MB repeated
+    (deflate blocks after a full flush do not depend on what came before): seconds faster than gzip."""
+    import struct
+    import zlib
+
+    zeros = bytes(1 << 20)
+    co = zlib.compressobj(9, zlib.DEFLATED, -15)
+    head = co.compress(header) + co.flush(zlib.Z_FULL_FLUSH)
+    co.compress(zeros)
+    co.flush(zlib.Z_FULL_FLUSH)
+    block = co.compress(zeros) + co.flush(zlib.Z_FULL_FLUSH)
+    crc, tail = zlib.crc32(header), co.flush()
+    for _ in range(megabytes):
+        crc = zlib.crc32(zeros, crc)
+    with open(path, "wb") as f:
+        f.write(b"\x1f\x8b\x08\x00\x00\x00\x00\x00\x00\xff" + head)
+        for _ in range(megabytes):
+            f.write(block)
+        f.write(tail + struct.pack("<II", crc, (len(header) + (megabytes << 20)) & 0xFFFFFFFF))
+    return path
+
+
+def test_a_huge_archive_member_is_refused_at_its_header(tmp_path):
+    import tarfile
+
+    from experiments import archive as AR
+
+    info = tarfile.TarInfo("seed_0/eval.csv")
+    info.size = 600 << 20  # 600 MB of zeros: the tar's data (its end blocks are zeros too)
+    src = _gzip_of_zeros(tmp_path / "big.tar.gz", info.tobuf(format=tarfile.GNU_FORMAT), 601)
+    assert src.stat().st_size < 1 << 20
+    t0 = time.process_time()
+    with pytest.raises(FileFormatError, match="more than the limit"):
+        AR.unpack(src, tmp_path / "cell")
+    assert time.process_time() - t0 < 0.5 and not (tmp_path / "cell").exists()
