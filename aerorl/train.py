@@ -52,7 +52,8 @@ def summary(results: list[dict]) -> str:
         verdict = "WON" if r["won"] else "LOST"
         tests = ", ".join(f"{k}: {v['won']}/{v['total']}" for k, v in r["tests"].items())
         lines.append(f"{verdict}  {r['agent']} seed {r['member_seed']}: test return {r['test_return']:.2f} "
-                     f"({tests}); {r['steps']} steps, {r['episodes']} episodes, {r['wall_time']:.0f} s")
+                     f"({tests}); {r['steps']} steps, {r['episodes']} episode{'s' if r['episodes'] != 1 else ''}, "
+                     f"{r['wall_time']:.0f} s")
     return "\n".join(lines)
 
 

@@ -62,6 +62,8 @@ def stopped(tmp: Path, name: str, tick: int, train_signalled_at_tick, monkeypatc
     p = train_signalled_at_tick(tick, "os.kill(os.getpid(), signal.SIGTERM)", overrides(run))
     assert p.returncode != 0 and not (rf.member_dir(run, 0, 3) / rf.RESULTS).exists(), p.stderr[-3000:]
     assert (run / rf.CHECKPOINT).is_dir(), "no checkpoint before the stop"
+    assert "stopped by SIGTERM: it resumes from its last checkpoint" in p.stderr and "taken where no plate was mid-episode" \
+        in p.stderr, p.stderr[-2000:]
     return run
 
 
@@ -76,6 +78,8 @@ def test_a_cfd_run_stopped_mid_episode_resumes_to_the_same_bytes(uninterrupted, 
     p = train([f"resume={run}"], tmp / "cache")
     assert p.returncode == 0, p.stderr[-3000:]
     assert outputs(run) == whole
+    again = train([f"resume={run}"], tmp / "cache")  # a finished run: said, not trained again
+    assert again.returncode == 0 and f"{run} is finished (results.json of every member): skipped" in again.stderr
 
 
 def test_a_stopped_cfd_run_resumes_exactly_on_a_fresh_machine_from_the_carried_checkpoint(

@@ -97,6 +97,7 @@ def test_sigterm_checkpoints_the_tick_then_dies_and_the_resume_matches(compose_c
     run = tmp_path / "run"
     p = train_signalled_at_tick(500, "os.kill(os.getpid(), signal.SIGTERM)", [*overrides, f"hydra.run.dir={run}"])
     assert p.returncode == -15, p.stderr[-3000:]  # killed by the signal, as without the handler
+    assert "stopped by SIGTERM: its checkpoint of " in p.stderr and f"(continue: aerorl-train resume={run})" in p.stderr
     meta = json.loads((run / "checkpoint" / "trainer.json").read_text())
     assert 0 < min(len(h) for h in meta["history"]) < 6 and not (run / "member_00" / "results.json").exists()
     resumed = Trainer(compose_cfg(*overrides), run).run()

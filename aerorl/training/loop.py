@@ -18,6 +18,7 @@ independent learners batched in the same tensors (see :mod:`aerorl.agents`).
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -210,6 +211,7 @@ class Trainer:
 
         done = [self.member_dir(e) / rf.RESULTS for e in range(self.E)]
         if all(p.exists() for p in done):
+            print(f"{self.run_dir} is finished (results.json of every member): skipped, nothing trained", file=sys.stderr)
             return [rf.read_results(p) for p in done]
         resumed = self.load_checkpoint()  # before anything is written: a refused checkpoint changes nothing
         if not resumed and self.cfg.get(initialization.KEY):
@@ -256,6 +258,7 @@ class Trainer:
                     if on_checkpoint is not None:
                         on_checkpoint(self)
                 if killed:
+                    self._say_stopped(stop.received)
                     stop.pass_on()
         self.elapsed = time.perf_counter() - t0
         if bar is not None:
@@ -265,6 +268,17 @@ class Trainer:
         results = self.finish()
         self._log_summary(results)
         return results
+
+    def _say_stopped(self, signum) -> None:
+        """Where a stopped run's checkpoint is (a held CFD run: its last one, taken where no plate was mid-episode)."""
+        import signal
+
+        name = signal.Signals(signum).name if signum else "a signal"
+        ck = self.run_dir / rf.CHECKPOINT
+        where = (f"its checkpoint of {min(len(h) for h in self.history)} episodes per member is {ck}" if not self.barrier
+                 else f"it resumes from its last checkpoint, {ck}, taken where no plate was mid-episode" if ck.is_dir()
+                 else "it has no checkpoint yet: a resume starts it again")
+        print(f"stopped by {name}: {where} (continue: aerorl-train resume={self.run_dir})", file=sys.stderr, flush=True)
 
     def _log_summary(self, results: list[dict]) -> None:
         """The summary that ``python -m aerorl.train`` prints, also into the job's log file."""
