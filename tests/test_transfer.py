@@ -2,6 +2,8 @@
 finished run's final networks (by member seed), its refusals, and the zero-shot experiment's CFD
 configuration (the cell's task kept, the physics replaced)."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -223,7 +225,7 @@ def test_budget_statistics_read_each_members_evaluations(tmp_path):
     assert rec["won_fraction"] == pytest.approx([1 / 3, 1 / 3, 2 / 3, 2 / 3, 1 / 3, 2 / 3], abs=1e-4)
 
 
-def test_reproduce_transfer_tiny_end_to_end_and_restart(tmp_path, capsys):
+def test_reproduce_transfer_tiny_end_to_end_and_restart(tmp_path, capsys, monkeypatch):
     """The real entry point: the tuning seeds' source (2 episodes, one agent) and its tuning run on a
     tiny CFD grid, archived and reported; a rerun trains nothing."""
     from experiments import reproduce as R
@@ -252,6 +254,16 @@ def test_reproduce_transfer_tiny_end_to_end_and_restart(tmp_path, capsys):
     assert "fine-tune tune/sac: archived" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         R.main(["transfer", "--stages", "everything"])
+    # the fine-tuned policies re-tested on another grid (here the same tiny one, under a name of its own)
+    from experiments import transfer as TR
+
+    monkeypatch.setitem(TR.SOLVERS, "tiny", tiny)
+    monkeypatch.setenv("AERORL_CFD_CACHE", str(tmp_path / "cache"))
+    assert TR.main(["retest", "tune/sac", "--solver", "tiny", "--archive", str(out / "fine_tune"), "--out", str(out)]) == 0
+    got = json.loads((out / "retest" / "tune.sac.tiny.json").read_text())
+    assert [t["member_seed"] for t in got["trials"]] == [100, 101, 102, 103, 104] and got["solver_settings"]["nx"] == 64
+    assert [t["low_order_won"] for t in got["trials"]] == [r["won"] for r in res]  # their own final test, where they trained
+    assert "| tune/sac | tiny |" in (out / "retest.md").read_text()
 
 
 def test_the_cfd_task2_test_sets_are_the_low_order_ones_point_by_point(compose_cfg):
