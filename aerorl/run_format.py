@@ -209,6 +209,24 @@ def _yaml_loader():
     return Loader
 
 
+def _yaml_events(text: str, loader) -> None:
+    """Refuse (ValueError) a YAML text nested deeper than MAX_NESTING or of more than CONFIG_MAX_NODES
+    values, from its parse events (a stream, without recursion: libyaml's composer would recurse)."""
+    import yaml
+
+    depth = count = 0
+    for event in yaml.parse(text, Loader=loader):
+        count += 1
+        if count > 2 * CONFIG_MAX_NODES:
+            raise ValueError(f"it holds more than {CONFIG_MAX_NODES} values")
+        if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+            depth += 1
+            if depth > MAX_NESTING:
+                raise ValueError(f"it nests deeper than {MAX_NESTING} levels")
+        elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+            depth -= 1
+
+
 def read_config(path):
     """A run's ``config.yaml`` as an OmegaConf DictConfig; FileFormatError naming the file if it is
     not a readable configuration (not YAML, not a mapping, too large, nested or aliased beyond
@@ -218,7 +236,9 @@ def read_config(path):
     path = Path(path)
     data = read_regular(path, CONFIG_MAX_BYTES)
     try:
-        loader = _yaml_loader()(data.decode("utf-8"))
+        text = data.decode("utf-8")
+        _yaml_events(text, _yaml_loader())  # streamed first: nothing deep or huge reaches the composer
+        loader = _yaml_loader()(text)
         try:
             node = loader.get_single_node()
             _yaml_nodes(node, CONFIG_MAX_NODES, MAX_NESTING)  # before anything is built from it

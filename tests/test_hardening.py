@@ -137,12 +137,13 @@ def test_a_checkpoint_with_an_infinite_elapsed_time_is_refused(run_copy, compose
     assert not (run_copy / rf.RESULTS).exists()
 
 
-BAD_YAML = ["agent: [", "- a\n- b\n", "\xff\xfe", "a: " + "[" * 5000 + "]" * 5000,
+BAD_YAML = ["agent: [", "- a\n- b\n", "\xff\xfe", "a: " + "[" * 5000 + "]" * 5000, "a: " + "[" * 100000 + "]" * 100000,
+            "a: [" + ",".join(["1"] * 300000) + "]",
             'a: &a ["x","x","x","x","x","x","x","x","x"]\n' + "".join(
                 f"{chr(98 + i)}: &{chr(98 + i)} [" + ",".join([f"*{chr(97 + i)}"] * 9) + "]\n" for i in range(8))]
 
 
-@pytest.mark.parametrize("text", BAD_YAML, ids=["unclosed", "list", "bytes", "deep", "aliases"])
+@pytest.mark.parametrize("text", BAD_YAML, ids=["unclosed", "list", "bytes", "deep", "deeper", "wide", "aliases"])
 def test_a_malformed_config_yaml_is_refused_naming_it(tmp_path, text):
     f = tmp_path / rf.CONFIG
     f.write_bytes(text.encode("latin-1"))
