@@ -3,7 +3,7 @@
     taskset -c 1 env OMP_NUM_THREADS=1 python benchmarks/cfd_grids.py [--grids c50_L4 c50_L6 c50_in200]
         [--plates 20] [--steps 150] [--repeats 3] [--json out.json]
 
-``--grids``: case names of experiments/cfd_validation.py (c50_L4: the 4-level box of the first series
+``--grids``: grids of aerorl/cfd/grids.py's validation families (c50_L4: the 4-level box of the first series
 and of benchmarks/cfd_step.py; c50_L6: its 6-level box, the training grid c50; c50_in200: c/200 over the plate, the
 reference grid; any other of its grids). Each arm steps ``--plates`` plates batched from its own
 converged initial flow (the solver's cache), each plate replaying a different recorded pitch-rate
@@ -31,9 +31,9 @@ from aerorl.cfd.flow_cache import initial_flow  # noqa: E402
 from aerorl.cfd.solver import CfdParams, PlateSolver  # noqa: E402
 from benchmarks.cfd_step import recorded_sequences, run_batched  # noqa: E402
 from experiments.archive import machine_provenance  # noqa: E402
-from experiments.cfd_validation import GRIDS, GRIDS_L6, GRIDS_LOCAL  # noqa: E402
+from aerorl.cfd.grids import FIRST_SERIES, LOCAL, UNIFORM_L6  # noqa: E402
 
-KNOWN = {**GRIDS, **GRIDS_L6, **GRIDS_LOCAL}
+KNOWN = {**FIRST_SERIES, **UNIFORM_L6, **LOCAL}
 
 
 def main():

@@ -51,6 +51,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from aerorl.cfd.flow_cache import initial_flow  # noqa: E402
+from aerorl.cfd.grids import FIRST_SERIES, LOCAL, UNIFORM_L6  # noqa: E402
 from aerorl.cfd.grids import uniform as finest  # noqa: E402
 from aerorl.cfd.solver import SOLVER_VERSION, CfdParams, PlateSolver  # noqa: E402
 from aerorl.quasi_steady import PlateParams, QuasiSteadyPhysics  # noqa: E402
@@ -64,36 +65,10 @@ T_FORCES, T_START = 35.0, 15.0  # run length and start of the averaging window, 
 TARGET = (-0.02, 0.002)
 
 
-# The first series, on the 4-level box (the default until the box study below showed it too small;
-# the variants are this c/50 grid with one setting changed).
-GRIDS = {"c32": finest(32), "c50_L4": finest(50), "c80": finest(80)}
-# The same grids, and c/128, on the 6-level box (32x the finest level: ~128c x 82c; the default box).
-# c/128 is computed in parts (run --alphas; 10, 20, 40, 50 and 60 deg so far, 23-71 min of a core per
-# part: docs/cfd.md, study 1), with Crank-Nicolson diffusion, which moves every mean by less than
-# 0.01% at c/50 (case c50_cn).
+# The grids of the study (FIRST_SERIES, UNIFORM_L6, LOCAL) are declared with the library's named
+# grids, in aerorl/cfd/grids.py; the cases below are grids with one setting changed.
+GRIDS, GRIDS_L6, GRIDS_LOCAL = FIRST_SERIES, UNIFORM_L6, LOCAL
 UNIFORM = ("c32_L6", "c50_L6", "c80_L6")  # the uniform 6-level series whose h -> 0 is the reference (with c/128)
-GRIDS_L6 = {"c32_L6": finest(32, levels=6), "c50_L6": finest(50, levels=6), "c80_L6": finest(80, levels=6),
-            "c128_L6": {**finest(128, levels=6), "diffusion": "crank_nicolson"}}
-# Local refinement (the multi-domain idea of Colonius & Taira 2008): the 6-level c/50 box with
-# finer levels over the plate only, the same outermost level (spacing 0.64c). c50_in100: one level
-# of c/100 (2.4c x 1.28c from 0.6c behind mid-chord: 0.1c ahead of the leading edge; its c/50 level
-# covers the default's finest level and more), 7 levels; c50_in200: c/200 (1.44c x 0.72c, centred on
-# the plate: 0.22c beyond each edge) and c/100, 8 levels. c50_in200_edge is c/200 over 1.4c x 0.64c
-# from 0.18c behind mid-chord, its finest level ending 0.02c ahead of the leading edge (a placement
-# that spoils the forces: kept to show it). Does refining near the plate alone remove the
-# first-order error the uniform series shows? Crank-Nicolson, as c/128 (explicit diffusion would
-# need 12 and 48 steps per control step); up to 96 substeps (the Courant limit of an impulsive
-# start at c/200 exceeds the default cap of 24).
-GRIDS_LOCAL = {"c50_in100": {"cells_per_chord": 100, "nx": 240, "ny": 128, "levels": 7, "center_x": 0.6, "max_substeps": 24,
-                             "diffusion": "crank_nicolson"},
-               "c50_in200": {"cells_per_chord": 200, "nx": 288, "ny": 144, "levels": 8, "center_x": 0.0, "max_substeps": 96,
-                             "diffusion": "crank_nicolson"},
-               "c50_in200_edge": {"cells_per_chord": 200, "nx": 280, "ny": 128, "levels": 8, "center_x": 0.18, "max_substeps": 96,
-                                  "diffusion": "crank_nicolson"},
-               # a grid 2x finer than the default at the plate: c/400 over 1.24c x 0.6c (0.12c beyond each edge),
-               # then c/200 over 2.48c x 1.2c, ..., 9 levels (the coarsest 0.64c); about 1 h of a core per angle (60 min at 10 deg)
-               "c50_in400": {"cells_per_chord": 400, "nx": 496, "ny": 240, "levels": 9, "center_x": 0.0, "max_substeps": 192,
-                             "diffusion": "crank_nicolson"}}
 LOCAL_FAMILY = ["c50_in100", "c50_in200"]  # with c/50: the finest spacing halved twice
 LOCAL_H = [1 / 50, 1 / 100, 1 / 200]  # the finest spacing of c50_L6 and LOCAL_FAMILY
 # The 2-point (hat) delta instead of the 3-point one (aerorl/cfd/body.py): on the flight grid (the

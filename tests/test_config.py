@@ -252,10 +252,9 @@ def test_every_cfd_entry_point_trains_on_the_training_grid(compose_cfg, entry):
     """env=cfd, env=cfd_variable and the CFD presets run on c50 (aerorl/cfd/grids.py: the uniform
     c/50 grid on the 6-level box, the validation's c50_L6); cfd_grid=c50_in200 puts the reference
     grid (the validation's c50_in200) in its place and changes the grid's keys only."""
-    from aerorl.cfd.grids import GRID_KEYS, GRIDS, grid_name
-    from experiments.cfd_validation import GRIDS_L6, GRIDS_LOCAL
+    from aerorl.cfd.grids import GRID_KEYS, GRIDS, LOCAL, UNIFORM_L6, grid_name
 
-    assert grid_name(GRIDS_L6["c50_L6"]) == "c50" and grid_name(GRIDS_LOCAL["c50_in200"]) == "c50_in200"
+    assert grid_name(UNIFORM_L6["c50_L6"]) == "c50" and grid_name(LOCAL["c50_in200"]) == "c50_in200"
     cfg = compose_cfg(*entry)
     validate(cfg)
     train = OmegaConf.to_container(cfg.env.cfd.solver)

@@ -14,8 +14,8 @@ the study's, and every CFD entry point names one of them:
 
 ``ACCURACY`` holds each grid's validated figures (docs/cfd.md, docs/results/cfd/tables.md;
 benchmarks/results/cfd_grids.md for the cost), the one line a run prints about its grid. The
-validation study's other grids (docs/results/cfd/) are built with :func:`uniform` and the keys
-of these two.
+validation study's grids (docs/results/cfd/) are declared here too: FIRST_SERIES, UNIFORM_L6 and
+LOCAL (the two named grids among them).
 
 In Hydra, ``cfd_grid=NAME`` selects a grid over ``env.cfd.solver`` (registered by
 :func:`register_configs`, which :mod:`aerorl.train` calls).
@@ -42,6 +42,29 @@ GRIDS = {
     REFERENCE: {"cells_per_chord": 200, "nx": 288, "ny": 144, "levels": 8, "center_x": 0.0, "center_y": 0.0,
                 "diffusion": "crank_nicolson", "max_substeps": 96},
 }
+
+# ------------------------------------------------------------------ the validation study's grids
+# (docs/cfd.md; experiments/cfd_validation.py runs its cases on these, some with one setting changed)
+# The first series: c/32, c/50, c/80 on the 4-level box (finest level about 4c x 2.56c).
+FIRST_SERIES = {"c32": uniform(32), "c50_L4": uniform(50), "c80": uniform(80)}
+# The same on the 6-level box (the coarsest level 0.64c over about 128c x 82c), and c/128 with
+# Crank-Nicolson diffusion (which moves every mean by less than 0.01% at c/50); c50_L6 is the
+# training grid.
+UNIFORM_L6 = {"c32_L6": uniform(32, levels=6), "c50_L6": GRIDS[TRAINING], "c80_L6": uniform(80, levels=6),
+              "c128_L6": {**uniform(128, levels=6), "diffusion": "crank_nicolson"}}
+# Local refinement (the multi-domain idea of Colonius & Taira 2008): the 6-level c/50 box with finer
+# levels over the plate only, the same coarsest level (0.64c), Crank-Nicolson. c50_in100: one c/100
+# level (2.4c x 1.28c from 0.6c behind mid-chord), 7 levels; c50_in200: the reference grid;
+# c50_in200_edge: c/200 over 1.4c x 0.64c from 0.18c behind mid-chord, its finest level ending 0.02c
+# ahead of the leading edge (a placement that spoils the forces); c50_in400: c/400 over 1.24c x 0.6c
+# (0.12c beyond each edge), then c/200 and so on, 9 levels: 2x finer than the reference at the plate.
+LOCAL = {"c50_in100": {"cells_per_chord": 100, "nx": 240, "ny": 128, "levels": 7, "center_x": 0.6, "max_substeps": 24,
+                       "diffusion": "crank_nicolson"},
+         "c50_in200": GRIDS[REFERENCE],
+         "c50_in200_edge": {"cells_per_chord": 200, "nx": 280, "ny": 128, "levels": 8, "center_x": 0.18, "max_substeps": 96,
+                            "diffusion": "crank_nicolson"},
+         "c50_in400": {"cells_per_chord": 400, "nx": 496, "ny": 240, "levels": 9, "center_x": 0.0, "max_substeps": 192,
+                       "diffusion": "crank_nicolson"}}
 
 # (worst mean vs h -> 0 at 10-60 deg, added mass vs (pi/4) rho c^2, force histories' RMS against
 # c/400's over the five replayed episodes, ms per plate control step with 20 plates batched on one
