@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from aerorl import run_format as rf
@@ -123,3 +124,45 @@ def test_a_cfd_run_shows_its_progress_inside_episodes(tmp_path, compose_cfg, mon
     Trainer(cfg, tmp_path / "run").run()
     err = capsys.readouterr().err
     assert "step=" in err and "s/tick=" in err and "left=~0:" in err
+
+
+class RecordingPhysics:
+    """A Physics that records the states it is reset to (and moves nothing)."""
+
+    control_dt, last_forces = 2e-5, None
+
+    def __init__(self, n: int, restores: bool):
+        self.restores_mid_episode = restores
+        self.state, self.resets = np.zeros((n, 5)), []
+
+    def reset(self, state, idx=None):
+        idx = range(len(self.state)) if idx is None else idx
+        self.state[list(idx)] = state
+        self.resets.append(np.array(state))
+        return self.state.copy()
+
+    def advance(self, beta_dot, mask=None):
+        return self.state.copy()
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("restores", [True, False])
+def test_a_restored_batch_resets_its_plates_where_its_physics_can_restore_them(restores):
+    """The low-order model is reset to every plate's recorded state; a CFD-like physics (a reset
+    restarts the flow) to A for every plate, one initial motion for the server, whatever states the
+    idle plates were left in; the batch's recorded states are kept either way."""
+    from aerorl.envs.batch import GliderBatch
+    from aerorl.envs.task import GliderTask, TaskConfig
+
+    task = GliderTask(TaskConfig())
+    saved = GliderBatch(task, RecordingPhysics(6, restores), 6).state_dict()
+    saved["state"] = saved["state"] + np.arange(6)[:, None] * [0.001, 0.0, 0.1, 0.05, 0.01]  # six distinct motions
+    phys = RecordingPhysics(6, restores)
+    batch = GliderBatch(task, phys, 6)
+    phys.resets.clear()
+    batch.load_state_dict(saved)
+    assert np.array_equal(batch.state, saved["state"])
+    expect = saved["state"] if restores else task.initial_state(6)
+    assert len(phys.resets) == 1 and np.array_equal(phys.resets[0], expect)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from aerorl.envs.physics import Physics
+from aerorl.envs.physics import Physics, restores_mid_episode
 from aerorl.envs.task import RUNNING, GliderTask
 from aerorl.errors import require
 
@@ -100,9 +100,17 @@ class GliderBatch:
         return {"state": self.state.copy(), "targets": self.targets.copy(), "rho0": self.rho0.copy(), "steps": self.steps.copy()}
 
     def set_state(self, d: dict) -> None:
-        """Restore plate states (exact for the low-order model; a CFD solver restarts its flow)."""
+        """Restore plate states: exactly, on a physics whose reset restores a plate mid-episode (the
+        low-order model). On one that does not (the CFD solver's flow), a plate is only restored
+        where its episode starts (where the trainer checkpoints it): every plate is reset to A (one
+        initial flow for all; a plate elsewhere is reset again before it is stepped) and the
+        recorded states are kept."""
         self.targets, self.rho0, self.steps = d["targets"].copy(), d["rho0"].copy(), d["steps"].copy()
-        self.state = self.physics.reset(d["state"].copy())
+        if restores_mid_episode(self.physics):
+            self.state = self.physics.reset(d["state"].copy())
+        else:
+            self.physics.reset(self.task.initial_state(self.n))
+            self.state = np.asarray(d["state"], dtype=float).copy()
 
     def state_dict(self) -> dict:
         """:meth:`get_state` and the states of the random generators (JSON-able dicts)."""
