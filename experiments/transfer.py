@@ -36,6 +36,7 @@ fine-tuning cells (``docs/results/transfer/fine_tune/LABEL/AGENT.tar.xz``, writt
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -160,12 +161,11 @@ def load_members(cfg, trials: list[Path]):
     return task, agent
 
 
-def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dict:
-    """Test every trial of archived cell ``cell`` on CFD Task 1 (see the module's doc)."""
+@contextlib.contextmanager
+def unpacked_cell(cell: str, archive: Path):
+    """(its configuration, its trial directories) of the archived cell ``cell`` (PRESET/AGENT),
+    unpacked in a temporary directory for the ``with`` block."""
     from omegaconf import OmegaConf
-
-    from aerorl.envs.task import eval_set
-    from aerorl.training import test_policy
 
     preset, agent_name = cell.split("/")
     src = cell_archive(archive, preset, agent_name)
@@ -176,7 +176,19 @@ def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dic
         unpack(src, d)
         cell_cfg = OmegaConf.load(d / rf.CONFIG)
         members = int(cell_cfg.members)
-        trials = [rf.member_dir(d, e, members) for e in range(members)]
+        yield cell_cfg, [rf.member_dir(d, e, members) for e in range(members)]
+
+
+def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dict:
+    """Test every trial of archived cell ``cell`` on CFD Task 1 (see the module's doc)."""
+    from omegaconf import OmegaConf
+
+    from aerorl.envs.task import eval_set
+    from aerorl.training import test_policy
+
+    src = cell_archive(archive, *cell.split("/"))
+    with unpacked_cell(cell, archive) as (cell_cfg, trials):
+        members = len(trials)
         missing = [t for t in trials if not (t / rf.POLICY).is_file()]
         if missing:
             raise FileNotFoundError(f"{src}: {len(missing)} of {members} trials hold no {rf.POLICY} (archived before "
@@ -230,18 +242,10 @@ def zero_shot_task2(cell: str, solver: str, test_set: str, archive: Path = ARCHI
 
     if test_set not in TASK2_SETS:
         raise ConfigError(f"test set {test_set!r} is not allowed: one of {', '.join(TASK2_SETS)}")
-    preset, agent_name = cell.split("/")
-    src = cell_archive(archive, preset, agent_name)
-    if not src.is_file():
-        raise FileNotFoundError(f"no archived cell {cell}: {src} does not exist")
-    with tempfile.TemporaryDirectory() as tmp:
-        d = Path(tmp)
-        unpack(src, d)
-        cell_cfg = OmegaConf.load(d / rf.CONFIG)
+    with unpacked_cell(cell, archive) as (cell_cfg, trials):
         if str(cell_cfg.env.task.target) != "variable":
             raise ConfigError(f"{cell} is not a Task 2 cell (env.task.target={cell_cfg.env.task.target})")
-        members = int(cell_cfg.members)
-        trials = [rf.member_dir(d, e, members) for e in range(members)]
+        members = len(trials)
         lo = [rf.read_results(t / rf.RESULTS) for t in trials]
         cfg = cfd_config(cell_cfg, solver)
         task, agent = load_members(cfg, trials)
