@@ -127,7 +127,7 @@ def write_provenance(archive, preset: str, agent: str, results: list[Path], mach
     import datetime
     import json
 
-    records = [json.loads(Path(p).read_text()) for p in results]  # only their wall_time is needed
+    records = [rf.read_json_object(p, "a run record") for p in results]  # only their wall_time is needed
     walls = [float(r["wall_time"]) for r in records if isinstance(r, dict) and r.get("wall_time") is not None]
     last = max(Path(p).stat().st_mtime for p in results)
     prov = {**(machine or machine_provenance()),
@@ -141,10 +141,8 @@ def write_provenance(archive, preset: str, agent: str, results: list[Path], mach
 def read_provenance(archive, preset: str, agent: str) -> dict:
     """A cell's recorded provenance; UNKNOWN for every field its archive does not record (cells
     archived before provenance was recorded: nothing is reconstructed)."""
-    import json
-
     f = provenance_file(archive, preset, agent)
-    got = json.loads(f.read_text()) if f.exists() else {}
+    got = rf.read_json_object(f, "a cell's provenance") if f.exists() else {}  # bounded nesting, a mapping
     return {k: got.get(k, UNKNOWN) for k in PROVENANCE_KEYS}
 
 
