@@ -398,16 +398,16 @@ def test_hydra_env_configs_build_cfd_physics(compose_cfg, cache, env_name, targe
 
 def test_sigterm_to_the_process_group_lets_a_cfd_run_checkpoint(cache, tmp_path, train_signalled_at_tick, running):
     """A kill of the trainer's whole process group (Ctrl-C, a scheduler) does not reach the solver
-    server it started (a session of its own): the tick ends, the checkpoint is written, the trainer
-    dies of the signal, and the server exits with its parent."""
+    server it started (a session of its own): the tick ends, the trainer dies of the signal, and the
+    server exits with its parent. A CFD run is checkpointed only where no plate is mid-episode
+    (aerorl.training.loop, the hold of 37df3b7): a signal inside the first episode writes none."""
     run, mine = tmp_path / "run", tmp_path / "cache"  # a cache of its own: its server is the only one using it
     shutil.copytree(cache, mine)
     over = ["env=cfd", *(f"env.cfd.solver.{k}={v}" for k, v in TINY.items()), f"env.cfd.cache_dir={mine}",
             "episodes=3", "warmup_episodes=1", "checkpoint_every=50", "progress=false", f"hydra.run.dir={run}"]
     p = train_signalled_at_tick(40, "os.killpg(0, signal.SIGTERM)", over)
     assert p.returncode == -15, p.stderr[-3000:]
-    meta = json.loads((run / "checkpoint" / "trainer.json").read_text())
-    assert len(meta["history"]) == 1 and not (run / "results.json").exists()
+    assert not (run / "checkpoint").exists() and not (run / "results.json").exists()
     deadline = time.monotonic() + 30
     while running(f"--cache-dir {mine}"):
         assert time.monotonic() < deadline, "the solver server outlived its trainer"
