@@ -12,5 +12,5 @@ from setuptools import find_packages, setup
 setup(
     packages=[*find_packages(include=["aerorl", "aerorl.*"]), "aerorl.conf"],
     package_dir={"aerorl.conf": "conf"},
-    package_data={"aerorl": ["py.typed"], "aerorl.conf": ["*.yaml", "*/*.yaml", "*/*/*.yaml"]},
+    package_data={"aerorl": ["py.typed"], "aerorl.cfd": ["flows/*.npz"], "aerorl.conf": ["*.yaml", "*/*.yaml", "*/*/*.yaml"]},
 )

@@ -779,3 +779,20 @@ def test_validation_start_table_compares_the_resolved_start_with_the_default_at_
     rows = [r.split(" | ") for r in V.start_table() if r.startswith("| 40 ")]
     assert [r[:2] for r in rows] == [["| 40", "cL"], ["| 40", "cD"]]
     assert rows[0][2:] == ["1.0100", "1.0050", "-0.50%", "-3.5 |"]
+
+
+def test_the_training_grids_initial_flow_ships_with_the_package(tmp_path, monkeypatch):
+    """The c50 initial flow of the default physics is in aerorl/cfd/flows under its key (a change of
+    the solver's version or of those parameters fails here: regenerate the file), and an empty
+    cache takes it without computing anything."""
+    from aerorl.cfd import flow_cache
+    from aerorl.cfd.grids import GRIDS
+
+    p = CfdParams(**GRIDS["c50"])
+    key = p.key({"vel": [-p.speed0, 0.0], "beta": 0.0})
+    assert (flow_cache.SHIPPED / f"{flow_cache.PREFIX}{key}.npz").is_file(), "regenerate aerorl/cfd/flows (see its key)"
+    solver = PlateSolver(p)
+    monkeypatch.setattr(PlateSolver, "advance", lambda *a, **k: pytest.fail("computed a flow that ships"))
+    flow = flow_cache.initial_flow(solver, cache=tmp_path)
+    assert flow["omega"].shape[0] == p.levels and np.isfinite(flow["omega"]).all() and flow["t"] > 0
+    assert list(tmp_path.iterdir()) == []  # read from the package, not copied

@@ -13,7 +13,8 @@ sizes in its directory fit this grid (checked before anything is unpacked, see
 equal to that of its name. A file that fails is reported in the log naming the file and the
 problem, and recomputed in its place (files written before the key was stored are recomputed
 once); one that cannot be written (a folder in its place) is reported and not cached. The folder is
-bounded: at most ``MAX_ENTRIES`` flows, the least recently used removed first.
+bounded: at most ``MAX_ENTRIES`` flows, the least recently used removed first. The training
+grid's initial flow ships with the package (``SHIPPED``), read where the cache has none.
 """
 
 from __future__ import annotations
@@ -30,6 +31,10 @@ import numpy as np
 log = logging.getLogger("aerorl.cfd.flow_cache")
 MAX_ENTRIES = 32
 PREFIX = "ibpm_"
+# flows shipped with the package (read only, validated like any other): the training grid's initial
+# flow, so that the first reset on c50 starts at once (the file is named by its key: a change of the
+# solver or of the grid's parameters makes it unused, and tests/test_cfd_solver.py says so)
+SHIPPED = Path(__file__).resolve().parent / "flows"
 
 
 def cache_dir(path: str | os.PathLike | None = None) -> Path:
@@ -152,6 +157,12 @@ def initial_flow(solver, vel=None, beta: float = 0.0, cache: str | os.PathLike |
             return flow
         except Exception as err:  # noqa: BLE001 - any unreadable file is reported and recomputed
             log.warning("initial-flow cache file %s refused (%s: %s); recomputing it", path, type(err).__name__, err)
+    shipped = SHIPPED / path.name
+    if use_cache and shipped.is_file():
+        try:
+            return read_flow(shipped, solver, key)
+        except Exception as err:  # noqa: BLE001 - a damaged installation: computed instead
+            log.warning("shipped initial flow %s refused (%s: %s); computing it", shipped, type(err).__name__, err)
     one = PlateSolver(p, 1, solver.ops)
     one.timers = timers
     one.set_body([0.0, 0.0], vel, beta)
