@@ -227,6 +227,20 @@ def _yaml_events(text: str, loader) -> None:
             depth -= 1
 
 
+def _interpolation(obj, where: str = "") -> str | None:
+    """The dotted key of the first string of ``obj`` (a plain YAML document) holding ``${``, or None."""
+    if isinstance(obj, str):
+        return where or "the top" if "${" in obj else None
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list) else ()
+    for k, v in items:
+        if isinstance(k, str) and "${" in k:
+            return f"{where}.{k}".lstrip(".")
+        found = _interpolation(v, f"{where}.{k}".lstrip(".") if isinstance(obj, dict) else f"{where}[{k}]")
+        if found is not None:
+            return found
+    return None
+
+
 def read_config(path):
     """A run's ``config.yaml`` as an OmegaConf DictConfig; FileFormatError naming the file if it is
     not a readable configuration (not YAML, not a mapping, too large, nested or aliased beyond
@@ -248,6 +262,10 @@ def read_config(path):
         if not isinstance(obj, dict):
             raise FileFormatError(path, f"holds {'nothing' if obj is None else 'a ' + type(obj).__name__}, "
                                         "expected a mapping of configuration keys")
+        where = _interpolation(obj)
+        if where is not None:  # a run saves its configuration resolved: none of ours holds one
+            raise FileFormatError(path, f"holds an interpolation at {where} (e.g. ${{oc.env:...}}, which would read "
+                                        "this machine's environment); a run's config.yaml is saved resolved")
         cfg = OmegaConf.create(obj)
     except FileFormatError:
         raise

@@ -165,8 +165,6 @@ def load_members(cfg, trials: list[Path]):
 def unpacked_cell(cell: str, archive: Path):
     """(its configuration, its trial directories) of the archived cell ``cell`` (PRESET/AGENT),
     unpacked in a temporary directory for the ``with`` block."""
-    from omegaconf import OmegaConf
-
     preset, agent_name = cell.split("/")
     src = cell_archive(archive, preset, agent_name)
     if not src.is_file():
@@ -174,7 +172,7 @@ def unpacked_cell(cell: str, archive: Path):
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         unpack(src, d)
-        cell_cfg = OmegaConf.load(d / rf.CONFIG)
+        cell_cfg = rf.read_config(d / rf.CONFIG)
         members = int(cell_cfg.members)
         yield cell_cfg, [rf.member_dir(d, e, members) for e in range(members)]
 

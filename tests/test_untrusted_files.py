@@ -261,3 +261,22 @@ def test_a_client_warns_before_it_speaks_to_a_server_off_loopback(capsys, monkey
         fake.close()
     err = capsys.readouterr().err
     assert f"WARNING: connecting to the CFD server at 0.0.0.0:{fake.port}, not on loopback" in err and "AERORL_CFD_TOKEN" in err
+
+
+def test_a_received_config_with_an_interpolation_is_refused_before_it_reads_the_environment(tmp_path, monkeypatch):
+    """A run folder whose config.yaml holds ${oc.env:AERORL_CFD_TOKEN} could make the token appear in
+    a message, TensorBoard or a file: resume, evaluate and init_from read it through read_config,
+    which refuses any interpolation (a run saves its configuration resolved), naming the key."""
+    from aerorl.run_format import read_config
+
+    monkeypatch.setenv("AERORL_CFD_TOKEN", TOKEN)
+    f = tmp_path / "config.yaml"
+    f.write_text("seed: 0\nenv:\n  cfd:\n    solver:\n      markers: ${oc.env:AERORL_CFD_TOKEN}\n")
+    with pytest.raises(FileFormatError, match=r"interpolation at env\.cfd\.solver\.markers") as err:
+        read_config(f)
+    assert TOKEN not in str(err.value)
+    f.write_text("tags: [a, '${oc.env:HOME}']\n")
+    with pytest.raises(FileFormatError, match=r"interpolation at tags\[1\]"):
+        read_config(f)
+    f.write_text("seed: 0\nagent: {name: sac}\n")
+    assert read_config(f).agent.name == "sac"
