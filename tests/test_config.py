@@ -303,10 +303,29 @@ def test_an_unknown_cfd_grid_is_refused_with_the_known_names(compose_cfg):
         compose_cfg("env=cfd", "cfd_grid=c/50")
 
 
-def test_the_gymnasium_cfd_env_takes_a_named_grid(tmp_path):
+def test_the_gymnasium_cfd_env_takes_a_named_grid(tmp_path, monkeypatch):
+    """gymnasium.make's CFD ids train on c50 unless grid= names another; solver keys override it."""
     import gymnasium as gym
 
+    from aerorl.cfd.grids import grid_name
+    from aerorl.envs import cfd as cfd_env
     from aerorl.errors import ConfigError
+
+    asked = []
+
+    class Caught(Exception):
+        pass
+
+    def physics(solver, **kw):  # what the env would ask its server for
+        asked.append(solver)
+        raise Caught
+
+    monkeypatch.setattr(cfd_env, "CfdClientPhysics", physics)
+    for kw, name in (({}, "c50"), ({"grid": "c50_in200"}, "c50_in200"), ({"cfd": {"solver": {"nx": 240}}}, "custom")):
+        with pytest.raises(Caught):
+            gym.make("aerorl/GliderFixedTargetCFD-v0", **kw)
+        assert grid_name(asked[-1]) == name, kw
+    assert asked[-1]["nx"] == 240 and asked[-1]["cells_per_chord"] == 50
 
     with pytest.raises(ConfigError, match=r"grid='c100' is not allowed: a named CFD grid: one of \['c50', 'c50_in200'\]"):
         gym.make("aerorl/GliderFixedTargetCFD-v0", grid="c100")
