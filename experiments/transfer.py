@@ -68,10 +68,10 @@ SOLVERS = {**{name: dict(keys) for name, keys in GRIDS.items()},
            "gen1": {**GRIDS[TRAINING], **GEN1, "levels": 4}, "gen1_box6": {**GRIDS[TRAINING], **GEN1}}
 
 
-# the test trajectories a source keeps (what the transfer figures read: B, the 4 evaluation points,
-# Table B1's points); random100's and eval11's (80% of a Task 2 cell's archive) stay in results.json
-# as verdicts and returns only
-SOURCE_TRAJECTORY_SETS = ("fixed", "eval4", "ood")
+# the test trajectories a source keeps (B, read by the zero-shot figures, and the 4 evaluation
+# points); random100's, eval11's and ood's (90% of a Task 2 cell's archive) stay in results.json as
+# verdicts and returns only
+SOURCE_TRAJECTORY_SETS = ("fixed", "eval4")
 
 
 def compact_source(dest: Path, keep=SOURCE_TRAJECTORY_SETS) -> bool:

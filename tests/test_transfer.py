@@ -346,7 +346,7 @@ def test_a_source_archive_keeps_only_the_trajectories_a_figure_reads(tmp_path):
     with tarfile.open(dest) as tar:
         rows = tar.extractfile("member_00/test_trajectory.csv").read().decode().splitlines()
         assert tar.extractfile("member_00/results.json").read() == b'{"won": true}'
-    assert rows[0].startswith("set,target") and [r.split(",")[0] for r in rows[1:]] == ["eval4"] * 2 + ["fixed"] * 2 + ["ood"] * 2
+    assert rows[0].startswith("set,target") and [r.split(",")[0] for r in rows[1:]] == ["eval4"] * 2 + ["fixed"] * 2
     assert compact_source(dest) is False  # nothing left to drop: the file is not rewritten
 
 
