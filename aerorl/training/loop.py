@@ -247,7 +247,7 @@ class Trainer:
                 if ev.busy.any():
                     for e in ev.tick():
                         self._finish_eval(e, time.perf_counter() - t0, bar, ckpt_every)
-                if self.held.any() and self.held.all() and not ev.busy.any():  # no plate is mid-episode
+                if self.held.all() and not ev.busy.any():  # every member held, no evaluation: no plate is mid-episode
                     self.held[:] = False
                     self._checkpoint_due = True
                 killed = stop.received is not None

@@ -76,10 +76,7 @@ def take_user_keys(loaded, mine) -> str | None:
 def free_on_resume(cfg) -> tuple:
     """The keys of FREE_ON_RESUME that a resume of ``cfg`` may change: on the CFD, checkpoint_every
     sets where the members are held for a checkpoint (aerorl.training.loop), so it stays."""
-    from omegaconf import OmegaConf
-
-    cfd = OmegaConf.select(cfg, "env.physics_model", default="low_order") == "cfd" if OmegaConf.is_config(cfg) else \
-        (cfg.get("env") or {}).get("physics_model", "low_order") == "cfd"
+    cfd = (cfg.get("env") or {}).get("physics_model", "low_order") == "cfd"  # a DictConfig or a plain dict
     return tuple(k for k in FREE_ON_RESUME if not (cfd and k == "checkpoint_every"))
 
 
