@@ -3,6 +3,8 @@
 - ``wilson(k, n)``: 95% Wilson score interval of a win rate k/n, without continuity correction
   (scipy's ``binomtest(k, n).proportion_ci(method="wilson")``).
 - ``fisher_p(k1, n1, k2, n2)``: two-sided Fisher exact test of two win rates (scipy's ``fisher_exact``).
+- ``mann_whitney(x, y)``: two-sided Mann-Whitney U test of two samples (scipy's ``mannwhitneyu``),
+  with the method it used and P(X < Y).
 - ``iqm(x)``: interquartile mean (mean of the middle 50%).
 - ``stratified_bootstrap(groups, stat)``: percentile CI of a statistic of the pooled trials, with
   trials resampled with replacement within each setting (stratum).
@@ -39,6 +41,26 @@ def wilson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
 def fisher_p(k1: int, n1: int, k2: int, n2: int) -> float:
     """Two-sided Fisher exact test p-value of the 2x2 table (k1, n1-k1; k2, n2-k2)."""
     return float(fisher_exact([[k1, n1 - k1], [k2, n2 - k2]], alternative="two-sided").pvalue)
+
+
+def mann_whitney(x, y) -> dict:
+    """Two-sided Mann-Whitney U test of samples ``x`` and ``y`` (scipy's ``mannwhitneyu``, its default
+    method, named in the result: ``exact`` where a sample has at most 8 values and there are no
+    ties, else ``asymptotic``, the normal approximation with tie and continuity corrections).
+    Returns n, m, U (of x), p, the method, and ``p_less``: P(X < Y) + P(X = Y)/2 = 1 - U / (n m);
+    p and the rest nan where a sample is empty."""
+    from scipy.stats import mannwhitneyu
+
+    x, y = np.asarray(x, dtype=float).ravel(), np.asarray(y, dtype=float).ravel()
+    n, m = len(x), len(y)
+    if not n or not m:
+        return {"n": n, "m": m, "U": float("nan"), "p": float("nan"), "method": None, "p_less": float("nan")}
+    both = np.concatenate([x, y])
+    ties = len(np.unique(both)) < len(both)
+    method = "asymptotic" if (n > 8 and m > 8) or ties else "exact"
+    r = mannwhitneyu(x, y, alternative="two-sided", method=method)
+    return {"n": n, "m": m, "U": float(r.statistic), "p": float(r.pvalue), "method": method,
+            "p_less": 1.0 - float(r.statistic) / (n * m)}
 
 
 def iqm(x) -> float:
