@@ -39,6 +39,7 @@ import argparse
 import contextlib
 import json
 import os
+import re
 import sys
 import tempfile
 import time
@@ -130,19 +131,28 @@ def result_path(cell: str, solver: str, out: Path = OUT, folder: str = "zero_sho
 
 def cfd_config(cell_cfg, solver: str):
     """The cell's configuration with the CFD physics of conf/env/cfd.yaml (solver settings of
-    ``solver``) in place of its low-order physics; the cell's task (and its test on B) kept."""
-    from omegaconf import OmegaConf
+    ``solver``) in place of its low-order physics; the cell's task (and its test on B) kept. A cell
+    trained on the CFD keeps its own environment (its physics, its task) but the solver settings
+    ``solver`` names (its grid, for a re-test on another grid) and the server: this machine's
+    (aerorl.training.settings.take_user_keys, as ``python -m aerorl.evaluate`` does), never the cell's."""
+    from omegaconf import OmegaConf, open_dict
 
-    from aerorl.train import CONF_DIR
-
-    env = OmegaConf.load(Path(CONF_DIR) / "env" / "cfd.yaml")
-    env.task = cell_cfg.env.task
-    env.test_sets = ["fixed"]
-    for k, v in SOLVERS[solver].items():
-        env.cfd.solver[k] = v
     cfg = OmegaConf.merge(cell_cfg, {})
-    cfg.env = env
-    cfg.device = "cpu"
+    if cell_cfg.env.get("physics_model", "low_order") == "cfd":
+        from aerorl.training.settings import take_user_keys
+
+        take_user_keys(cfg, {})
+    else:
+        from aerorl.train import CONF_DIR
+
+        env = OmegaConf.load(Path(CONF_DIR) / "env" / "cfd.yaml")
+        env.task = cell_cfg.env.task
+        cfg.env = env
+    with open_dict(cfg):  # a composed configuration is a struct
+        cfg.env.test_sets = ["fixed"]
+        for k, v in SOLVERS[solver].items():
+            cfg.env.cfd.solver[k] = v
+        cfg.device = "cpu"
     return cfg
 
 
@@ -161,20 +171,106 @@ def load_members(cfg, trials: list[Path]):
     return task, agent
 
 
+JOB_DIR = re.compile(r"seeds_(\d+)-(\d+)")  # a CFD row's job: ROOT/PRESET/AGENT/seeds_A-B (experiments.reproduce.job_dir)
+
+
+def job_seeds(name: str) -> tuple[int, int] | None:
+    """(A, B) of a job directory's name ``seeds_A-B``, else None."""
+    m = JOB_DIR.fullmatch(name)
+    return (int(m[1]), int(m[2])) if m and int(m[1]) <= int(m[2]) else None
+
+
+def _archive_names(src: Path) -> set[str]:
+    import tarfile
+
+    try:
+        with tarfile.open(src, "r:*") as tar:
+            return set(tar.getnames())
+    except (tarfile.TarError, EOFError, OSError) as err:
+        raise FileFormatError(src, f"not a readable archive ({type(err).__name__}: {err})") from None
+
+
+def archived_cell_files(archive: Path, preset: str, agent: str) -> list[tuple[Path, str]]:
+    """The archive files of a cell's finished trials, each with the folder under the cell it unpacks
+    into: the cell's own archive (every trial finished), else, for a CFD row still being trained in
+    jobs of a few seeds, the finished jobs carried in ARCHIVE/unfinished/PRESET/AGENT/seeds_A-B.tar.xz
+    (those holding every member's results.json, not a carried checkpoint), in seed order."""
+    from experiments.archive import UNFINISHED
+
+    whole = cell_archive(archive, preset, agent)
+    if whole.is_file():
+        return [(whole, "")]
+    folder = Path(archive) / UNFINISHED / preset / agent
+    jobs = []
+    for f in sorted(folder.glob("seeds_*.tar.xz")):
+        seeds = job_seeds(f.name.removesuffix(".tar.xz"))
+        if seeds is None:
+            continue
+        k = seeds[1] - seeds[0] + 1
+        names = _archive_names(f)
+        if all((rf.member_dir(Path(""), e, k) / rf.RESULTS).as_posix() in names for e in range(k)):
+            jobs.append((seeds, f))
+    return [(f, f.name.removesuffix(".tar.xz")) for _, f in sorted(jobs)]
+
+
+def cell_trials(cell: Path):
+    """(configuration, trial directories) of an unpacked cell: an ensemble's (config.yaml at the top,
+    member_XX/ below) or a CFD row's jobs' (seeds_A-B/config.yaml each, the finished members below,
+    jobs in seed order: the configuration is the first job's with members = all of them; every job's
+    must be the same but for seed and members, for its policies to fly as one batch)."""
+    from omegaconf import OmegaConf
+
+    cell = Path(cell)
+    if (cell / rf.CONFIG).is_file():
+        cfg = rf.read_config(cell / rf.CONFIG)
+        members = int(cfg.members)
+        return cfg, [rf.member_dir(cell, e, members) for e in range(members)]
+    jobs = sorted((d for d in cell.iterdir() if d.is_dir() and job_seeds(d.name)), key=lambda d: job_seeds(d.name))
+    if not jobs:
+        raise FileNotFoundError(f"{cell} holds neither {rf.CONFIG} nor jobs seeds_A-B/{rf.CONFIG}")
+
+    def run_of(c):
+        return {k: v for k, v in OmegaConf.to_container(c, resolve=False).items() if k not in ("seed", "members")}
+
+    first, trials = None, []
+    for job in jobs:
+        cfg = rf.read_config(job / rf.CONFIG)
+        if first is None:
+            first = cfg
+        elif run_of(cfg) != run_of(first):
+            raise ConfigError(f"{job / rf.CONFIG}: its configuration differs from {jobs[0].name}'s in more than seed and "
+                              "members; one batch of policies needs one configuration")
+        k = int(cfg.members)
+        trials += [d for d in (rf.member_dir(job, e, k) for e in range(k)) if (d / rf.RESULTS).is_file()]
+    cfg = OmegaConf.merge(first, {"members": len(trials)})
+    return cfg, trials
+
+
+@contextlib.contextmanager
+def unpacked(cell: str, archive: Path):
+    """The archived cell ``cell`` (PRESET/AGENT: its archive, or a CFD row's finished jobs, see
+    archived_cell_files) unpacked in a temporary directory for the ``with`` block: (that directory,
+    the archive files it came from)."""
+    from experiments.archive import UNFINISHED
+
+    preset, agent_name = cell.split("/")
+    files = archived_cell_files(archive, preset, agent_name)
+    if not files:
+        raise FileNotFoundError(f"no archived cell {cell}: {cell_archive(archive, preset, agent_name)} does not exist, "
+                                f"nor a finished job of it in {Path(archive) / UNFINISHED / preset / agent_name}")
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        for f, sub in files:
+            unpack(f, d / sub)
+        yield d, [f for f, _ in files]
+
+
 @contextlib.contextmanager
 def unpacked_cell(cell: str, archive: Path):
     """(its configuration, its trial directories) of the archived cell ``cell`` (PRESET/AGENT),
-    unpacked in a temporary directory for the ``with`` block."""
-    preset, agent_name = cell.split("/")
-    src = cell_archive(archive, preset, agent_name)
-    if not src.is_file():
-        raise FileNotFoundError(f"no archived cell {cell}: {src} does not exist")
-    with tempfile.TemporaryDirectory() as tmp:
-        d = Path(tmp)
-        unpack(src, d)
-        cell_cfg = rf.read_config(d / rf.CONFIG)
-        members = int(cell_cfg.members)
-        yield cell_cfg, [rf.member_dir(d, e, members) for e in range(members)]
+    unpacked in a temporary directory for the ``with`` block (unpacked, cell_trials)."""
+    with unpacked(cell, archive) as (d, _):
+        yield cell_trials(d)
 
 
 def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dict:
@@ -184,13 +280,13 @@ def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dic
     from aerorl.envs.task import eval_set
     from aerorl.training import test_policy
 
-    src = cell_archive(archive, *cell.split("/"))
-    with unpacked_cell(cell, archive) as (cell_cfg, trials):
+    with unpacked(cell, archive) as (d, files):
+        cell_cfg, trials = cell_trials(d)
         members = len(trials)
         missing = [t for t in trials if not (t / rf.POLICY).is_file()]
         if missing:
-            raise FileNotFoundError(f"{src}: {len(missing)} of {members} trials hold no {rf.POLICY} (archived before "
-                                    "policies were; retrain the cell to test it)")
+            raise FileNotFoundError(f"{', '.join(map(str, files))}: {len(missing)} of {members} trials hold no {rf.POLICY} "
+                                    "(archived before policies were; retrain the cell to test it)")
         lo = [rf.read_results(t / rf.RESULTS) for t in trials]
         cfg = cfd_config(cell_cfg, solver)
         task, agent = load_members(cfg, trials)
@@ -540,17 +636,20 @@ def fine_tune_commands(root: Path, label: str, agents=AGENT_NAMES, episodes: int
 def budget_record(run_dirs: list, budgets=BUDGETS) -> dict:
     """The fine-tuning statistics of one cell from its members' eval.csv: won after each budget (the
     deterministic evaluation on B after exactly that many CFD training episodes, the final test's
-    episode), CFD training steps to the first winning evaluation, and the per-episode won fraction."""
+    episode), CFD training steps to the first winning evaluation and its training episodes (1 for
+    the evaluation after the first episode), and the per-episode won fraction."""
     evals = [rf.read_eval(Path(d) / rf.EVAL) for d in run_dirs]
     n_ep = min(len(ev["episode"]) for ev in evals)
     won = np.array([ev["eval_won"][:n_ep] > 0.5 for ev in evals])
-    first = []
+    first, first_ep = [], []
     for ev in evals:
         hit = np.flatnonzero(ev["eval_won"] > 0.5)
         first.append(int(ev["steps"][hit[0]]) if hit.size else None)
+        first_ep.append(int(hit[0]) + 1 if hit.size else None)
     return {"members": len(evals), "episodes": int(n_ep),
             "won_after": {str(b): int(won[:, b - 1].sum()) for b in budgets if b <= n_ep},
-            "steps_to_first_win": first, "won_fraction": won.mean(axis=0).round(4).tolist()}
+            "steps_to_first_win": first, "episodes_to_first_win": first_ep,
+            "won_fraction": won.mean(axis=0).round(4).tolist()}
 
 
 def fine_tune_report(out: Path = OUT, budgets=BUDGETS) -> str:
