@@ -5,6 +5,9 @@
 - ``history``: the evaluation return of one trial after each episode, coloured by episode (Fig. 8a).
 - ``policies``: test trajectories, actions and pitch angles of a setting's policies (Figs. 10, 14a-b).
 - ``action_pdfs``: density of the actions along the test trajectories per agent (Fig. 14c).
+- ``beside``: two rows' test trajectories, actions and action PDFs over each other, per agent
+  (Fig. 14 for the CFD row and the Baseline).
+- ``vorticity``: vorticity snapshots of one CFD test episode (Fig. A1).
 - ``task_comparison``: the policies of Task 1 and Task 2 flown to Task 1's target (Fig. 19).
 - ``wins_heatmap``: won/20 per setting and agent, ours beside the paper's (Fig. 15).
 - ``targets``: the Task 2 domain, evaluation, random and out-of-domain B positions, coloured by the
@@ -150,15 +153,23 @@ def _episodes(trials, test_set: str | None = None, target: int = 0) -> list:
     return eps
 
 
-def _draw_episodes(eps, ax_xy, ax_action, ax_beta=None) -> None:
-    """Trajectories (dashed: lost), actions and (optionally) pitch angles of test episodes."""
-    for _, won, e in eps:
+def _draw_episodes(eps, ax_xy, ax_action, ax_beta=None, color=None, label=None, decorate: bool = True) -> None:
+    """Trajectories (dashed: lost), actions and (optionally) pitch angles of test episodes; each in
+    a colour of its own, or all in ``color`` (``label`` names them in a legend). ``decorate``: A, B,
+    the axes' labels and titles (once per axes: it inverts the x axis)."""
+    for i, (_, won, e) in enumerate(eps):
         style = dict(lw=0.9, alpha=0.8) if won else dict(lw=0.8, ls="--", color="0.6")
+        if color is not None:
+            style = {**style, "color": color, "alpha": 0.8 if won else 0.5}
+        if label is not None and i == 0:
+            style["label"] = label
         ln, = ax_xy.plot(e["xy"][:, 0] / CHORD, e["xy"][:, 1] / CHORD, **style)
         col, ls = ln.get_color(), style.get("ls", "-")
-        ax_action.plot(np.arange(len(e["action"])), e["action"], color=col, lw=0.7, alpha=0.8, ls=ls)
+        ax_action.plot(np.arange(len(e["action"])), e["action"], color=col, lw=0.7, alpha=style.get("alpha", 0.8), ls=ls)
         if ax_beta is not None:
             ax_beta.plot(np.arange(len(e["beta"])), np.degrees(e["beta"]), color=col, lw=0.8, alpha=0.8, ls=ls)
+    if not decorate:
+        return
     b = eps[0][2]["target"]
     ax_xy.plot([0], [0], "ko")
     ax_xy.plot([b[0] / CHORD], [b[1] / CHORD], "r*", ms=12)
@@ -246,6 +257,84 @@ def task_comparison(trials, presets, stem, agent: str = "sac", test_set: str = "
         _draw_pdfs(ax[2], ts, test_set)
         ax[2].set_title(f"{case_label(p)}: action PDFs (winners)")
     fig.tight_layout()
+    return _save(fig, stem)
+
+
+def beside(groups: dict, stem, test_set: str = "fixed", bins: int = 41) -> Path | None:
+    """The paper's Figure 14 for two (or more) rows of trials drawn over each other, one line per
+    agent: the test trajectories on one test set (dashed: lost), the actions along them, and the
+    action PDFs over each row's winning trials. ``groups``: {label: trials}; the first row in the
+    agent's colour, the others in greys (their PDFs dashed)."""
+    rows = [a for a in AGENTS if any(_episodes([t for t in ts if t.agent == a], test_set) for ts in groups.values())]
+    if not rows:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(len(rows), 3, figsize=(14, 3.4 * len(rows)), squeeze=False)
+    greys = ("0.45", "0.7", "0.85")
+    for ax, a in zip(axes, rows):
+        counts = []
+        for j, (label, ts) in reversed(list(enumerate(groups.items()))):  # the first row drawn last, on top
+            eps = _episodes([t for t in ts if t.agent == a], test_set)
+            if not eps:
+                continue
+            col = COLORS[a] if j == 0 else greys[(j - 1) % len(greys)]
+            won = sum(w for _, w, _ in eps)
+            _draw_episodes(eps, ax[0], ax[1], color=col, label=f"{label} ({won}/{len(eps)} won)", decorate=False)
+            for b, (mid, dens, n) in action_densities(ts, test_set, True, bins).items():
+                if b == a:
+                    ax[2].plot(mid, dens, color=col, ls="-" if j == 0 else "--", label=f"{label} ({n})")
+            counts.insert(0, f"{label} {won}/{len(eps)}")
+            tgt = eps[0][2]["target"]
+        ax[0].plot([0], [0], "ko")
+        ax[0].plot([tgt[0] / CHORD], [tgt[1] / CHORD], "r*", ms=12)
+        ax[0].invert_xaxis()
+        ax[0].set(xlabel="x / c", ylabel="y / c", title=f"{a}: test trajectories (dashed: lost)")
+        ax[0].legend(fontsize=7)
+        ax[1].set(xlabel="control step", ylabel="normalised pitch rate", ylim=(-1.05, 1.05), title=f"{a}: actions")
+        ax[2].set(xlabel="normalised action", ylabel="PDF", title=f"{a}: action PDFs (winners); " + ", ".join(counts))
+        if ax[2].get_legend_handles_labels()[0]:
+            ax[2].legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, stem)
+
+
+def vorticity(snap: dict, stem, window=(-2.6, 1.6, -0.9, 0.9), vmax: float = 10.0) -> Path | None:
+    """The paper's Figure A1: the vorticity omega c / U0 around the plate at the instants of ``snap``
+    (experiments.cfd_fields.replay_fields), in the inertial frame, every grid level drawn (the
+    coarsest first), the plate as a black line, the episode's path dashed, A and B marked.
+    ``window``: (x0, x1, y0, y1) in chords; colours clipped at +-vmax (blue: counter-clockwise)."""
+    shots = snap.get("snapshots", [])
+    if not shots:
+        return None
+    plt = _plt()
+    c, u0 = snap["chord"], snap["speed0"]
+    r, cols = (len(shots) + 1) // 2, min(2, len(shots))
+    fig, axes = plt.subplots(r, cols, figsize=(6.2 * cols, 3.0 * r), squeeze=False)
+    for ax in list(axes.flat)[len(shots):]:
+        ax.axis("off")
+    path = np.asarray(snap["path"])
+    im = None
+    for ax, s in zip(axes.flat, shots):
+        th = s["beta"] - snap["plate_angle"]
+        cs, sn = np.cos(th), np.sin(th)
+        for k in reversed(range(len(snap["x"]))):
+            xg, yg = np.meshgrid(np.asarray(snap["x"][k]), np.asarray(snap["y"][k]), indexing="ij")
+            X = (s["xy"][0] + cs * xg - sn * yg) / c
+            Y = (s["xy"][1] + sn * xg + cs * yg) / c
+            im = ax.pcolormesh(X, Y, np.asarray(s["omega"][k]) * c / u0, cmap="RdBu", vmin=-vmax, vmax=vmax,
+                               shading="gouraud", rasterized=True)
+        e1 = 0.5 * c * np.array([np.cos(s["beta"]), np.sin(s["beta"])])
+        ends = np.array([s["xy"] - e1, s["xy"] + e1]) / c
+        ax.plot(ends[:, 0], ends[:, 1], "k-", lw=2.2)
+        ax.plot(path[:, 0] / c, path[:, 1] / c, "k--", lw=0.6, alpha=0.6)
+        ax.plot([0], [0], "ko", ms=4)
+        ax.plot([snap["target"][0] / c], [snap["target"][1] / c], "k*", ms=8)
+        ax.set_xlim(window[1], window[0])  # inverted, as the trajectories: the plate flies to -x
+        ax.set_ylim(window[2], window[3])
+        ax.set_aspect("equal")
+        ax.set(xlabel="x / c", ylabel="y / c", title=f"t = {s['time']:.5f} s (control step {s['step']})")
+    fig.colorbar(im, ax=list(axes.flat), label="vorticity  omega c / U0", shrink=0.8)
+    fig.suptitle(snap.get("title", ""), fontsize=9)
     return _save(fig, stem)
 
 
