@@ -1,19 +1,24 @@
-"""The schema of the training configuration (``conf/``), and the one check it drives.
+"""The schema of the training configuration (``conf/``), its defaults, and the one check it drives.
 
-Every key that ``conf/`` defines (``conf/config.yaml``, ``conf/agent/*.yaml``, ``conf/env/*.yaml``
-and the presets of ``conf/experiment/``, which only set those keys) has an entry in :data:`SCHEMA`:
-a *kind* of key (:class:`Integer`, :class:`Number`, :class:`Probability`, :class:`Sizes`,
-:class:`Choice`, ...). :func:`validate` walks the composed configuration against it and raises a
-:class:`~aerorl.errors.ConfigError` for the first bad value, naming the key by its full path as it
-is typed on the command line (``env.cfd.solver.nx``, ``env.test_sets[1]``) and what is allowed.
-Unknown keys are refused the same way, with the keys that are known.
+Every key of the training configuration is a field of one configuration dataclass, declared once
+with its default and its kind (:func:`aerorl.kinds.setting`): the top level
+:class:`~aerorl.training.settings.TrainConfig` (``buffer``:
+:class:`~aerorl.buffers.replay.BufferConfig`), ``agent`` the agent's config class
+(:data:`aerorl.agents.AGENTS`), ``env`` :class:`~aerorl.envs.env_config.EnvConfig` with
+``env.task`` :class:`~aerorl.envs.task.TaskConfig`, ``env.physics``
+:class:`~aerorl.quasi_steady.PlateParams`, ``env.cfd`` :class:`~aerorl.cfd.client.CfdConnection`
+and ``env.cfd.solver`` :class:`~aerorl.cfd.solver.CfdParams`.
 
-The ``agent`` node follows ``agent.name``; the ``env`` node follows ``env.physics_model``
-(``physics`` for the low-order model, ``cfd`` for the Navier-Stokes solver). Fields of the
-dataclasses behind a node (:class:`~aerorl.envs.task.TaskConfig`,
-:class:`~aerorl.quasi_steady.PlateParams`, :class:`~aerorl.cfd.solver.CfdParams`, the agents'
-configs) that the schema does not list are accepted and checked by the kind of their default, so
-a new field does not need a schema entry to be usable (it gets one to get a precise range).
+:func:`register_configs` stores those defaults in Hydra's ConfigStore (group ``base``, and the
+agents as the options of ``agent``); ``conf/`` selects among them (``conf/config.yaml``'s defaults
+list, ``conf/env/*.yaml``) and sets only what an environment or a preset changes.
+
+:data:`SCHEMA` is built from the same fields. :func:`validate` walks the composed configuration
+against it and raises a :class:`~aerorl.errors.ConfigError` for the first bad value, naming the
+key by its full path as it is typed on the command line (``env.cfd.solver.nx``,
+``env.test_sets[1]``) and what is allowed; unknown keys are refused the same way, with the keys
+that are known. The ``agent`` node follows ``agent.name``; the ``env`` node follows
+``env.physics_model`` (``physics`` for the low-order model, ``cfd`` for the Navier-Stokes solver).
 
 After the per-key checks, :func:`validate` checks what involves several keys (``warmup_episodes``
 against ``episodes``, ``agent.batch_size`` against ``buffer.capacity``, the memory the replay
@@ -24,446 +29,138 @@ reports those errors under the keys as typed too.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
-from typing import Callable
 
 from aerorl.errors import ConfigError
+from aerorl.kinds import (  # noqa: F401  (the kinds, re-exported: where they were first defined)
+    CPUS,
+    Boolean,
+    Check,
+    Choice,
+    Device,
+    Integer,
+    ListOf,
+    Node,
+    Number,
+    Optional,
+    Pair,
+    Positive,
+    Probability,
+    Sizes,
+    Switch,
+    Text,
+    defaults_of,
+    fail,
+    kinds_of,
+)
 
 __all__ = ["SCHEMA", "Boolean", "Check", "Choice", "Device", "ListOf", "Node", "Integer", "Number", "Optional",
            "Pair", "Probability", "Sizes", "Text", "available_memory", "buffer_bytes", "check_memory", "clamp_warmup",
-           "network_bytes", "unlisted", "validate"]
-
-_MAX_EXACT = 2 ** 53  # larger floats do not hold every integer
-
-
-def _given(value) -> str:
-    return {str: "a string", bool: "a boolean", list: "a list", dict: "a mapping", type(None): "null"}.get(
-        type(value), type(value).__name__)
-
-
-def fail(key: str, value, allowed: str, note: str = "") -> None:
-    """Raise the ConfigError of ``key``: its value, what is allowed (and what was given, for a wrong type)."""
-    raise ConfigError(f"{key}={value!r} is not allowed: {allowed}{note}")
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-class Check:
-    """One kind of key: ``check(value, key)`` returns the value (ints for integer keys) or raises."""
-
-    allowed = "a value"
-
-    def __call__(self, value, key: str):
-        raise NotImplementedError
-
-
-class Integer(Check):
-    """An integer in [lo, hi] (either bound optional), a multiple of ``multiple``. A float that holds
-    an integer exactly (``1e3`` on the command line) is accepted and returned as an int."""
-
-    def __init__(self, lo: int | None = None, hi: int | None = None, multiple: int = 1, what: str = ""):
-        self.lo, self.hi, self.multiple = lo, hi, multiple
-        if lo is not None and hi is not None:
-            rng = f"an integer in [{lo}, {hi}]"
-        elif lo is not None:
-            rng = f"an integer >= {lo}"
-        else:
-            rng = "an integer"
-        if multiple != 1:
-            rng += f", a multiple of {multiple}"
-        self.allowed = rng + (f" ({what})" if what else "")
-
-    def __call__(self, value, key):
-        if not _is_number(value) or (isinstance(value, float) and not (math.isfinite(value) and value.is_integer())):
-            fail(key, value, self.allowed, "" if _is_number(value) else f"; {_given(value)} was given")
-        if isinstance(value, float) and abs(value) > _MAX_EXACT and (self.hi is None or value <= self.hi):
-            fail(key, value, self.allowed, "; a float this large is not an exact integer: write it in digits")
-        v = int(value)
-        if (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi) or v % self.multiple:
-            fail(key, value, self.allowed)
-        return v
-
-
-class Number(Check):
-    """A finite real number with optional bounds (``lo_open``/``hi_open``: the bound itself excluded)."""
-
-    def __init__(self, lo: float | None = None, hi: float | None = None, lo_open: bool = False, hi_open: bool = False,
-                 what: str = "", allowed: str | None = None):
-        self.lo, self.hi, self.lo_open, self.hi_open = lo, hi, lo_open, hi_open
-        if allowed is None:
-            if lo == 0 and lo_open and hi is None:
-                allowed = "a positive number"
-            elif lo is not None and hi is None:
-                allowed = f"a number {'>' if lo_open else '>='} {lo}"
-            elif lo is not None and hi is not None:
-                allowed = f"a number in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
-            elif hi is not None:
-                allowed = f"a number {'<' if hi_open else '<='} {hi}"
-            else:
-                allowed = "a finite number"
-        self.allowed = allowed + (f" ({what})" if what else "")
-
-    def __call__(self, value, key):
-        if not _is_number(value):
-            fail(key, value, self.allowed, f"; {_given(value)} was given" + (
-                " (quotes make a string: write the number bare)" if isinstance(value, str) else ""))
-        if not math.isfinite(value):
-            fail(key, value, self.allowed)
-        lo_bad = self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo)
-        hi_bad = self.hi is not None and (value >= self.hi if self.hi_open else value > self.hi)
-        if lo_bad or hi_bad:
-            fail(key, value, self.allowed)
-        return value
-
-
-def Probability(what: str = "") -> Number:  # noqa: N802  (a kind of key, like the classes)
-    """A number in [0, 1]."""
-    return Number(0.0, 1.0, what=what, allowed="a probability in [0, 1]")
-
-
-def Positive(what: str = "") -> Number:  # noqa: N802
-    """A number > 0."""
-    return Number(0.0, lo_open=True, what=what)
-
-
-class Boolean(Check):
-    allowed = "true or false"
-
-    def __call__(self, value, key):
-        if not isinstance(value, bool):
-            fail(key, value, self.allowed, f"; {_given(value)} was given")
-        return value
-
-
-class Choice(Check):
-    """One of the given strings."""
-
-    def __init__(self, *options: str, what: str = ""):
-        self.options = tuple(options)
-        self.allowed = "one of " + ", ".join(self.options) + (f" ({what})" if what else "")
-
-    def __call__(self, value, key):
-        if not isinstance(value, str) or value not in self.options:
-            fail(key, value, self.allowed)
-        return value
-
-
-class Text(Check):
-    """A non-empty string."""
-
-    def __init__(self, what: str = ""):
-        self.allowed = "a non-empty string" + (f" ({what})" if what else "")
-
-    def __call__(self, value, key):
-        if not isinstance(value, str) or not value:
-            fail(key, value, self.allowed)
-        return value
-
-
-class Optional(Check):
-    """null, or a value of the given kind."""
-
-    def __init__(self, inner: Check, null_means: str = ""):
-        self.inner = inner
-        self.allowed = f"null{' (' + null_means + ')' if null_means else ''} or {inner.allowed}"
-
-    def __call__(self, value, key):
-        if value is None:
-            return None
-        try:
-            return self.inner(value, key)
-        except ConfigError:
-            fail(key, value, self.allowed)
-
-
-class ListOf(Check):
-    """A list of values of one kind; at least ``min_len`` of them (1: not empty), at most ``max_len``."""
-
-    def __init__(self, item: Check, min_len: int = 1, max_len: int | None = None, what: str = ""):
-        self.item, self.min_len, self.max_len = item, min_len, max_len
-        n = "a non-empty list" if min_len == 1 and max_len is None else (
-            f"a list of {min_len}" if min_len == max_len else f"a list of at least {min_len}")
-        self.allowed = what or f"{n} of {item.allowed.replace('a ', '', 1).replace('an ', '', 1)}"
-
-    def __call__(self, value, key):
-        if not isinstance(value, (list, tuple)):
-            fail(key, value, self.allowed, f"; {_given(value)} was given")
-        if len(value) < self.min_len or (self.max_len is not None and len(value) > self.max_len):
-            fail(key, list(value), self.allowed)
-        return [self.item(v, f"{key}[{i}]") for i, v in enumerate(value)]
-
-
-def Sizes(what: str = "layer widths, e.g. [32, 32]") -> ListOf:  # noqa: N802
-    """A non-empty list of positive integers."""
-    return ListOf(Integer(1), what=f"a non-empty list of positive integer {what}")
-
-
-def Pair(what: str) -> ListOf:  # noqa: N802
-    """A list of two finite numbers."""
-    return ListOf(Number(), 2, 2, what=f"a pair [x, y] of finite numbers ({what})")
-
-
-class Device(Check):
-    allowed = "a torch device such as 'cpu' or 'cuda'"
-
-    def __call__(self, value, key):
-        import torch
-
-        if not isinstance(value, str):
-            fail(key, value, self.allowed, f"; {_given(value)} was given")
-        try:
-            torch.device(value)
-        except (RuntimeError, ValueError):
-            fail(key, value, self.allowed)
-        if value.startswith("cuda") and not torch.cuda.is_available():
-            fail(key, value, "'cpu' on this machine (CUDA is not available)")
-        return value
-
-
-class Node:
-    """A mapping of keys to kinds (or nested Nodes). ``required``: keys that must be present;
-    ``fields``: a dataclass whose other fields are accepted too, checked by the kind of their default;
-    ``ignored``: fields of that dataclass that are not configuration keys here."""
-
-    def __init__(self, keys: dict, required: tuple = (), fields=None, ignored: tuple = ()):
-        self.keys, self.required, self.fields, self.ignored = dict(keys), tuple(required), fields, tuple(ignored)
-
-    def known(self) -> dict:
-        out = dict(self.keys)
-        if self.fields is not None:
-            for f in dataclasses.fields(self.fields):
-                if f.name not in out and f.name not in self.ignored:
-                    out[f.name] = _kind_of_default(f.default)
-        return out
-
-    def __call__(self, value, key):
-        if not isinstance(value, dict):
-            fail(key, value, "a mapping of " + ", ".join(sorted(self.known())), f"; {_given(value)} was given")
-        known = self.known()
-        unknown = sorted(set(value) - set(known))
-        if unknown:
-            k = f"{key}.{unknown[0]}" if key else unknown[0]
-            raise ConfigError(f"{k} is not a configuration key: the keys {'of ' + key if key else 'at the top level'} "
-                              f"are {', '.join(sorted(known))}")
-        for r in self.required:
-            if r not in value:
-                raise ConfigError(f"{key + '.' if key else ''}{r} is missing: {_allowed_of(known[r])}")
-        return {k: known[k](v, f"{key}.{k}" if key else k) for k, v in value.items()}
-
-
-def _allowed_of(kind) -> str:
-    return getattr(kind, "allowed", "a mapping")
-
-
-class _Any(Check):
-    allowed = "any value"
-
-    def __call__(self, value, key):
-        return value
-
-
-def _kind_of_default(default) -> Check:
-    if isinstance(default, bool):
-        return Boolean()
-    if isinstance(default, int):
-        return Integer()
-    if isinstance(default, float):
-        return Number()
-    if isinstance(default, str):
-        return Text()
-    return _Any()
-
-
-class Switch(Check):
-    """A node whose schema depends on one of its keys (``agent.name``, ``env.physics_model``)."""
-
-    def __init__(self, on: str, kind: Choice, nodes: Callable[[str], Node], default: str | None = None):
-        self.on, self.kind, self.nodes, self.default = on, kind, nodes, default
-        self.allowed = "a mapping"
-
-    def __call__(self, value, key):
-        if not isinstance(value, dict):
-            fail(key, value, f"a mapping with {self.on}", f"; {_given(value)} was given")
-        if self.on not in value and self.default is None:
-            raise ConfigError(f"{key}.{self.on} is missing: {self.kind.allowed}")
-        which = self.kind(value.get(self.on, self.default), f"{key}.{self.on}")
-        return self.nodes(which)(value, key)
+           "network_bytes", "register_configs", "unlisted", "validate"]
 
 
 # ---------------------------------------------------------------------------------------- the schema
-SEED_MAX = 2 ** 32 - 1
-# upper bounds of keys that otherwise ask for unbounded work in one step (docs/configuration.md, Bounds)
-THREADS_MAX = max(os.cpu_count() or 1, 1)  # threads, env.cfd.threads: more than the CPUs only slow down (and
-# thousands of threads exhaust the process)
-MAX_STEPS = 100_000  # env.task.max_steps (the paper's episodes: 150 control steps)
-PHYSICS_SUBSTEPS_MAX = 1000  # env.physics.substeps (the paper: 1, 2, 5); one control step is one uninterruptible call
-
-AGENT_COMMON = {
-    "name": Choice("ddpg", "sac", "td3"),
-    "hidden_sizes": Sizes(),
-    "actor_lr": Positive("a learning rate"),
-    "critic_lr": Positive("a learning rate"),
-    "gamma": Number(0.0, 1.0, hi_open=True, what="a discount factor"),
-    "tau": Number(0.0, 1.0, lo_open=True, what="a Polyak coefficient"),
-    "batch_size": Integer(1, what="transitions per gradient step"),
-}
-AGENT_EXTRA = {
-    "ddpg": {"exploration_noise": Number(0.0, what="a standard deviation on the normalised action")},
-    "td3": {"exploration_noise": Number(0.0, what="a standard deviation on the normalised action"),
-            "target_noise": Number(0.0, what="a standard deviation"),
-            "target_noise_clip": Number(0.0, what="a bound on the smoothing noise"),
-            "policy_delay": Integer(1, what="critic updates per actor update")},
-    "sac": {"alpha_lr": Positive("a learning rate"),
-            "init_alpha": Positive("a temperature"),
-            "target_entropy": Optional(Number(), "-dim(A)"),
-            "learn_alpha": Boolean()},
-}
-
-
 def _agent_node(name: str) -> Node:
     from aerorl.agents import AGENTS
 
-    return Node({**AGENT_COMMON, **AGENT_EXTRA.get(name, {})}, required=("name",),
-                fields=AGENTS[name].config_class, ignored=("members", "device"))
-
-
-def _task_node() -> Node:
-    from aerorl.envs.task import TaskConfig
-
-    return Node({
-        "chord": Positive("metres"), "speed0": Positive("m/s"),
-        "target": Choice("fixed", "variable"),
-        "target_xy": Pair("metres"),
-        "ring_r_min": Positive("chords"), "ring_r_max": Positive("chords"),
-        "ring_half_angle_deg": Number(0.0, 90.0, hi_open=True, what="degrees"),
-        "pitch_rate_max": Positive("rad/s"), "k3": Positive("m/s"),
-        "obs_beta": Choice("beta", "sin"),
-        "c1": Number(0.0, what="a reward weight"), "c2": Number(0.0, what="a reward weight"),
-        "dense_reward": Choice("progress", "constant"),
-        "won_tolerance": Number(0.0, 1.0, lo_open=True, hi_open=True, what="a fraction of rho0"),
-        "max_steps": Integer(1, MAX_STEPS, what="control steps"),
-        "lose_if_backwards": Boolean(),
-    }, fields=TaskConfig)
-
-
-def _physics_node() -> Node:
-    from aerorl.quasi_steady import PlateParams
-
-    return Node({
-        "chord": Positive("metres"), "span": Positive("metres"), "thickness": Positive("metres"),
-        "fluid_density": Positive("kg/m^3"), "density_ratio": Positive(), "gravity": Number(0.0, what="m/s^2"),
-        "dt": Positive("seconds"), "substeps": Integer(1, PHYSICS_SUBSTEPS_MAX, what="physical steps per control step"),
-        "cl_amp": Number(), "cd_mean": Number(), "cd_amp": Number(),
-    }, fields=PlateParams)
-
-
-def _solver_fields():
-    try:  # the CFD solver is optional at this level: its module may be rewritten independently
-        from aerorl.cfd.solver import CfdParams
-
-        return CfdParams
-    except ImportError:  # pragma: no cover
-        return None
-
-
-SOLVER = {
-    "chord": Positive("metres; equal to env.task.chord"), "speed0": Positive("m/s; equal to env.task.speed0"),
-    "reynolds": Positive("U0 c / nu"), "fluid_density": Positive("kg/m^3"), "span": Positive("metres"),
-    "thickness_ratio": Positive("t/c"), "density_ratio": Positive(), "gravity": Number(0.0, what="m/s^2"),
-    "control_dt": Positive("seconds"), "substeps": Integer(1, what="solver time steps per control step"),
-    "cells_per_chord": Integer(4, what="c/h on the finest grid"),
-    "nx": Integer(8, multiple=4, what="cells per grid level"), "ny": Integer(8, multiple=4, what="cells per grid level"),
-    "levels": Integer(1, what="nested grids"),
-    "center_x": Number(what="chords"), "center_y": Number(what="chords"), "plate_angle_deg": Number(what="degrees"),
-    "ib_retraction": Number(0.0, what="cells"), "max_cfl": Number(0.0, 1.5, what="a Courant number; 0 disables"),
-    "max_substeps": Integer(1), "warmup_convective": Number(0.0, what="c/U0"),
-    "markers": Choice("midpoint", "ends"), "kernel": Choice("roma3", "hat"), "jump_correction": Choice("none", "shear"), "diffusion": Choice("explicit", "crank_nicolson"),
-    "precision": Choice("float32", "float64"),
-}
-
-
-def _cfd_node() -> Node:
-    seconds = Positive("seconds")
-    return Node({
-        "solver": Node(SOLVER, fields=_solver_fields()),
-        "host": Optional(Text("a host name or address"), "start a local server"),
-        "port": Optional(Integer(1, 65535, what="a TCP port"), "any free port"),
-        "cache_dir": Optional(Text("a directory"), "$AERORL_CFD_CACHE or ~/.cache/aerorl/cfd"),
-        "threads": Integer(1, THREADS_MAX, what="numpy threads of a started server; at most this machine's CPUs"),
-        "start_timeout": seconds, "connect_timeout": seconds, "step_timeout": seconds, "reset_timeout": seconds,
-    })
-
-
-def _eval_sets() -> tuple:
-    from aerorl.envs.task import EVAL_SETS
-
-    return ("fixed", "random100", *sorted(EVAL_SETS))
+    cls = AGENTS[name].config_class
+    return Node({"name": _AGENT_NAME}, required=("name",), fields=cls, ignored=cls.run_level)
 
 
 def _env_node(model: str) -> Node:
-    sets = Choice(*_eval_sets())
-    keys = {
-        "name": Text("a label"),
-        "physics_model": Choice("low_order", "cfd"),
-        "task": _task_node(),
-        **({"physics": _physics_node()} if model == "low_order" else {"cfd": _cfd_node()}),
-        "action_noise": Number(0.0, what="a standard deviation, fraction of pitch_rate_max"),
-        "eval_set": Choice(*sets.options, what="the eval set of the evaluation after each episode"),
-        "test_sets": ListOf(sets, what=f"a non-empty list of target sets among {', '.join(sets.options)} "
-                                       "(the first decides won/lost)"),
-        "test_best_policy": Boolean(),
-    }
-    return Node(keys, required=("task", "physics") if model == "low_order" else ("task", "cfd"))
+    from aerorl.cfd.client import CfdConnection
+    from aerorl.cfd.solver import CfdParams
+    from aerorl.envs.env_config import EnvConfig
+    from aerorl.envs.task import TaskConfig
+    from aerorl.quasi_steady import PlateParams
+
+    physics = ({"physics": Node({}, fields=PlateParams)} if model == "low_order" else
+               {"cfd": Node({"solver": Node({}, fields=CfdParams)}, fields=CfdConnection)})
+    return Node({"task": Node({}, fields=TaskConfig), **physics}, fields=EnvConfig,
+                required=("task", "physics") if model == "low_order" else ("task", "cfd"))
 
 
-SCHEMA = Node({
-    "seed": Integer(0, SEED_MAX),
-    "members": Integer(1, what="independent members of an ensemble"),
-    "device": Device(),
-    "threads": Integer(0, THREADS_MAX, what="torch threads; 0 keeps torch's default; at most this machine's CPUs"),
-    "episodes": Integer(1, what="training episodes per member"),
-    "warmup_episodes": Integer(0, what="episodes of random actions before learning"),
-    "buffer": Node({"capacity": Integer(1, what="transitions per member")}, required=("capacity",)),
-    "checkpoint_every": Integer(0, what="episodes; 0 disables checkpoints"),
-    "progress": Boolean(),
-    "tb_loss_every": Integer(0, what="gradient steps per TensorBoard point of the losses (updates/*); 0: none"),
-    "record_training": Boolean(),
-    "resume": Optional(Text("a run directory"), "a new run"),
-    "init_from": Optional(Text("a finished run's directory"), "networks drawn from the seed"),
-    "agent": Switch("name", AGENT_COMMON["name"], _agent_node),
-    "env": Switch("physics_model", Choice("low_order", "cfd"), _env_node, default="low_order"),
-}, required=("seed", "members", "device", "threads", "episodes", "warmup_episodes", "buffer", "checkpoint_every",
-             "agent", "env"))
+def _agent_names() -> Choice:
+    from aerorl.agents import AGENTS
+
+    return Choice(*sorted(AGENTS))
+
+
+def _physics_models() -> Choice:
+    from aerorl.envs.physics import PHYSICS_MODELS
+
+    return Choice(*PHYSICS_MODELS)
+
+
+def _schema() -> Node:
+    from aerorl.training.settings import TrainConfig
+
+    return Node({"agent": Switch("name", _AGENT_NAME, _agent_node),
+                 "env": Switch("physics_model", _physics_models(), _env_node, default="low_order")},
+                required=("seed", "members", "device", "threads", "episodes", "warmup_episodes", "buffer",
+                          "checkpoint_every", "agent", "env"), fields=TrainConfig)
+
+
+_AGENT_NAME = _agent_names()
+SCHEMA = _schema()
+
+
+def register_configs() -> None:
+    """Store the configuration dataclasses' defaults in Hydra's ConfigStore, where ``conf/`` selects them:
+    ``base/run`` (the top level, :class:`~aerorl.training.settings.TrainConfig`), ``agent/NAME`` (each
+    agent's options and its name), ``base/env``, ``base/task``, ``base/physics``, ``base/cfd`` (the
+    connection) and ``base/solver`` (the solver's physics and numerics; its grid keys come from the
+    named grid of ``cfd_grid``, :func:`aerorl.cfd.grids.register_configs`)."""
+    from hydra.core.config_store import ConfigStore
+
+    from aerorl.agents import AGENTS
+    from aerorl.cfd.client import CfdConnection
+    from aerorl.cfd.grids import GRID_KEYS
+    from aerorl.cfd.grids import register_configs as register_grids
+    from aerorl.cfd.solver import CfdParams
+    from aerorl.envs.env_config import EnvConfig
+    from aerorl.envs.task import TaskConfig
+    from aerorl.quasi_steady import PlateParams
+    from aerorl.training.settings import TrainConfig
+
+    cs = ConfigStore.instance()
+    cs.store(group="base", name="run", node=defaults_of(TrainConfig), package="_global_")
+    for name, agent in AGENTS.items():
+        cfg = agent.config_class
+        cs.store(group="agent", name=name, node={"name": name, **defaults_of(cfg, skip=cfg.run_level)})
+    for name, cls, skip in (("env", EnvConfig, ()), ("task", TaskConfig, ()), ("physics", PlateParams, ()),
+                            ("cfd", CfdConnection, ()), ("solver", CfdParams, ("chord", "speed0", *GRID_KEYS))):
+        cs.store(group="base", name=name, node=defaults_of(cls, skip=skip))
+    register_grids()
 
 
 def unlisted(plain: dict, node: Check = None, prefix: str = "") -> list:
-    """Paths of the leaves of a plain configuration that :data:`SCHEMA` does not list by name
-    (accepted through a dataclass field, or unknown): what a new key of conf/ needs added here."""
+    """Paths of the leaves of a plain configuration that :data:`SCHEMA` does not declare: unknown
+    keys, and dataclass fields declared without :func:`~aerorl.kinds.setting` (checked only by the
+    type of their default): what a new key needs to get its range."""
     node = SCHEMA if node is None else node
     if isinstance(node, Switch):
         node = node.nodes(plain.get(node.on, node.default))
     if not isinstance(node, Node) or not isinstance(plain, dict):
         return []
+    declared = node.declared()
     out = []
     for k, v in plain.items():
         path = f"{prefix}.{k}" if prefix else k
-        if k not in node.keys:
+        if k not in declared:
             out.append(path)
         else:
-            out += unlisted(v, node.keys[k], path)
+            out += unlisted(v, declared[k], path)
     return out
 
 
 # ---------------------------------------------------------------------------------------- memory
 def buffer_bytes(capacity: int, members: int) -> int:
     """Bytes of the replay buffer's storage: members x capacity rows of float32 transitions."""
+    from aerorl.buffers.replay import ROW_BYTES, row_width
     from aerorl.envs.task import GliderTask
 
-    row = 2 * GliderTask.obs_dim + GliderTask.act_dim + 2
-    return int(members) * int(capacity) * row * 4
+    return int(members) * int(capacity) * row_width(GliderTask.obs_dim, GliderTask.act_dim) * ROW_BYTES
 
 
 def available_memory(device: str = "cpu") -> int | None:
@@ -617,12 +314,12 @@ def validate(cfg, memory: int | None = -1, buffer: bool = True) -> dict:
             solver.setdefault(k, getattr(task, k))
             if solver[k] != getattr(task, k):
                 fail(f"env.cfd.solver.{k}", solver[k], f"equal to env.task.{k}={getattr(task, k)}")
-        params = _solver_fields()
-        if params is not None:
-            try:
-                params(**solver)
-            except ConfigError as err:
-                raise _rename_cfd(err) from None
+        from aerorl.cfd.solver import CfdParams
+
+        try:
+            CfdParams(**solver)
+        except ConfigError as err:
+            raise _rename_cfd(err) from None
     return out
 
 
@@ -648,11 +345,66 @@ def clamp_warmup(cfg, explicit: bool = False) -> str | None:
     """A short run in one override: when ``warmup_episodes`` (not set explicitly) leaves no episode
     to learn in (``warmup_episodes >= episodes``), lower it to ``episodes - 1`` in ``cfg`` and return
     the note to print (None: nothing changed). An explicit ``warmup_episodes`` is left to :func:`validate`."""
-    episodes = Integer(1)(cfg.get("episodes"), "episodes")
-    warmup = Integer(0)(cfg.get("warmup_episodes"), "warmup_episodes")
+    from aerorl.training.settings import TrainConfig
+
+    kinds = kinds_of(TrainConfig)
+    episodes = kinds["episodes"](cfg.get("episodes"), "episodes")
+    warmup = kinds["warmup_episodes"](cfg.get("warmup_episodes"), "warmup_episodes")
     if explicit or warmup < episodes:
         return None
     lowered = episodes - 1
     cfg.warmup_episodes = lowered
     return (f"note: warmup_episodes={warmup} lowered to {lowered} so that episodes={episodes} has an episode "
             f"that learns (set warmup_episodes explicitly to keep it)")
+
+
+# ---------------------------------------------------------------------------------------- the reference
+def _nodes() -> list:
+    """(key prefix, dataclass, fields left out, what selects it) of every node, in the order of docs/configuration.md."""
+    from aerorl.agents import AGENTS
+    from aerorl.agents.base import AgentConfig
+    from aerorl.buffers.replay import BufferConfig
+    from aerorl.cfd.client import CfdConnection
+    from aerorl.cfd.solver import CfdParams
+    from aerorl.envs.env_config import EnvConfig
+    from aerorl.envs.task import TaskConfig
+    from aerorl.quasi_steady import PlateParams
+    from aerorl.training.settings import TrainConfig
+
+    out = [("", TrainConfig, ("buffer",), ""), ("buffer.", BufferConfig, (), ""),
+           ("agent.", AgentConfig, AgentConfig.run_level, "every agent")]
+    seen = set(f.name for f in AgentConfig.__dataclass_fields__.values())
+    for name in ("ddpg", "td3", "sac"):
+        cls = AGENTS[name].config_class
+        extra = tuple(k for k in cls.__dataclass_fields__ if k in seen)
+        seen |= set(cls.__dataclass_fields__)
+        out.append(("agent.", cls, extra, "agent=ddpg and agent=td3" if name == "ddpg" else f"agent={name}"))
+    out += [("env.", EnvConfig, (), ""), ("env.task.", TaskConfig, (), ""),
+            ("env.physics.", PlateParams, (), "the low-order env"), ("env.cfd.", CfdConnection, (), "a CFD env"),
+            ("env.cfd.solver.", CfdParams, ("chord", "speed0"), "a CFD env; the grid keys: cfd_grid")]
+    return out
+
+
+def reference() -> str:
+    """The tables of every configuration key, its default and what it allows, generated from the
+    dataclasses (``python -m aerorl.config_schema``: docs/configuration.md holds them)."""
+    from aerorl.kinds import KIND
+
+    lines = []
+    for prefix, cls, skip, where in _nodes():
+        fields = [f for f in dataclasses.fields(cls) if f.name not in skip and f.metadata.get("in_conf", True)
+                  and KIND in f.metadata]
+        if not fields:
+            continue
+        lines += ["", f"`{cls.__module__}.{cls.__name__}`" + (f" ({where})" if where else "") + ":", "",
+                  "| key | default | allowed |", "|---|---|---|"]
+        for f in fields:
+            d = list(f.default) if isinstance(f.default, tuple) else f.default
+            shown = ("null" if d is None else str(d).lower() if isinstance(d, bool) else
+                     "[" + ", ".join(map(str, d)) + "]" if isinstance(d, list) else f"{d}")
+            lines.append(f"| `{prefix}{f.name}` | {shown} | {f.metadata[KIND].documented} |")
+    return "\n".join(lines[1:]) + "\n"
+
+
+if __name__ == "__main__":
+    print(reference(), end="")

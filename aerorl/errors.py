@@ -11,20 +11,6 @@ def require(condition: bool, key: str, allowed: str, value) -> None:
         raise ConfigError(f"{key}={value!r} is not allowed: {allowed}")
 
 
-def require_numbers(obj, prefix: str) -> None:
-    """Every field of dataclass ``obj`` whose default is a number must hold a (finite) number."""
-    import dataclasses
-    import math
-
-    for f in dataclasses.fields(obj):
-        default = f.default
-        if isinstance(default, bool) or not isinstance(default, (int, float)):
-            continue
-        value = getattr(obj, f.name)
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-        require(ok, prefix + f.name, f"a finite number (default {default})", value)
-
-
 class FileFormatError(ValueError):
     """A file given to aerorl (policy, checkpoint, buffer, cache) is refused; the message names the file."""
 

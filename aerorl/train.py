@@ -26,7 +26,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from aerorl.cfd.grids import register_configs
+from aerorl.config_schema import register_configs
 from aerorl.errors import ConfigError, FileFormatError
 from aerorl.training.settings import USER_KEYS, free_on_resume, take_user_keys
 
@@ -43,7 +43,19 @@ def config_dir() -> str:
 
 
 CONF_DIR = config_dir()
-register_configs()  # the named CFD grids: cfd_grid=NAME
+register_configs()  # the dataclasses' defaults and the named CFD grids, which conf/ selects
+
+
+def compose_config(overrides=()) -> DictConfig:
+    """The training configuration that ``python -m aerorl.train OVERRIDES`` composes (no run directory,
+    nothing checked): e.g. ``compose_config(["env=cfd"]).env``, the CFD environment's node."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose("config", overrides=list(overrides))
 
 
 def summary(results: list[dict]) -> str:

@@ -1,25 +1,13 @@
-# aerorl training configuration (python -m aerorl.train). Every key is documented in
-# docs/configuration.md; values are the paper's baseline (Berger et al. 2024, Tables 2-4).
+# aerorl training configuration (python -m aerorl.train). Every key, its default and what it allows
+# is declared once, in a configuration dataclass (aerorl/config_schema.py says which), and documented
+# in docs/configuration.md; the defaults are the paper's baseline (Berger et al. 2024, Tables 2-4).
+# This file and conf/env/ select among them; conf/experiment/ holds the presets of the paper's tables.
 defaults:
-  - agent: sac
+  - base/run           # the top-level keys: aerorl.training.settings.TrainConfig
+  - agent: sac         # ddpg | td3 | sac: the agent's config class (aerorl/agents/)
   - cfd_grid: null     # a named CFD grid over env.cfd.solver (aerorl/cfd/grids.py): env=cfd selects c50; cfd_grid=c50_in200
   - env: low_order
   - _self_
-
-seed: 0              # drives torch, numpy and the environment
-members: 1           # E independent members trained together in one process (ensemble)
-device: cpu          # torch device: cpu, cuda, cuda:1, ...
-threads: 1           # torch.set_num_threads (0: torch's default); 1 is fastest for these small nets
-episodes: 1000       # training episodes per member
-warmup_episodes: 8   # first episodes with uniform random actions and no gradient step
-buffer:
-  capacity: 500000   # FIFO replay buffer capacity per member (paper: 500000, 5000, 500)
-checkpoint_every: 50 # episodes between checkpoints (0: none; else also on SIGTERM/Ctrl-C); a killed run resumes from the last
-progress: true       # progress bar (turn off in batch jobs: progress=false)
-tb_loss_every: 100   # gradient steps per TensorBoard point of the losses (updates/*); 0: per-episode means only
-record_training: false # true: member 0's every training step to training_paths.npz, drawn in training.png (Figs. 8-9)
-resume: null         # a run directory: continue that killed run from its last checkpoint, with its own config.yaml
-init_from: null      # a finished run's directory: each member starts from that run's final networks of its member seed (transfer)
 
 hydra:
   help:
@@ -32,7 +20,7 @@ hydra:
       Usage: aerorl-train [-m] [group=option ...] [key=value ...]
 
       == Main options ==
-        agent=sac|td3|ddpg          the algorithm (conf/agent/)
+        agent=sac|td3|ddpg          the algorithm (aerorl/agents/)
         env=low_order|low_order_variable|cfd|cfd_variable   Task 1 or 2, low-order or CFD
         +experiment=NAME            a row of the paper's tables (conf/experiment/), e.g. rb_500, cfd
         cfd_grid=c50|c50_in200      a CFD run's grid: training (default) or reference

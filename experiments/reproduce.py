@@ -118,10 +118,12 @@ def pending(root, preset, agent, seeds, single) -> list[int]:
 
 
 def preset_value(preset: str, key: str) -> int:
-    """A top-level setting of a preset (conf/experiment/PRESET.yaml), else of conf/config.yaml."""
+    """A top-level setting of a preset (conf/experiment/PRESET.yaml), else its default (aerorl.training.settings.TrainConfig)."""
     from omegaconf import OmegaConf
 
-    base = int(OmegaConf.load(CONF_DIR / "config.yaml")[key])
+    from aerorl.training.settings import TrainConfig
+
+    base = int(getattr(TrainConfig, key))
     f = CONF_DIR / "experiment" / f"{preset}.yaml"
     if f.exists():
         return int(OmegaConf.load(f).get(key, base))

@@ -48,9 +48,9 @@ def preset_signatures() -> dict:
         from hydra import compose, initialize_config_dir
         from hydra.core.global_hydra import GlobalHydra
 
-        from aerorl.cfd.grids import register_configs
+        from aerorl.config_schema import register_configs
 
-        register_configs()  # the CFD presets select a named grid
+        register_configs()  # the defaults that conf/ selects, the named CFD grids
 
         if GlobalHydra.instance().is_initialized():
             GlobalHydra.instance().clear()
@@ -112,7 +112,7 @@ def identify_preset(res: dict, path: Path | str | None = None) -> str:
 
 
 def preset_episodes(preset: str) -> int:
-    """The training episodes of a preset (conf/experiment/PRESET.yaml, else conf/config.yaml)."""
+    """The training episodes of a preset (conf/experiment/PRESET.yaml, else the default of TrainConfig), as composed."""
     preset_signatures()
     return _EPISODES[preset]
 

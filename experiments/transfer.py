@@ -13,7 +13,7 @@ its cells (experiments/archive.py), policies and final networks included.
 CELL is an archived study cell ``PRESET/AGENT`` (``baseline/sac``, ``c2_1000/sac``, ...) whose
 trials hold ``policy.pt``. Every trial's tested policy (Task 1: the final one) flies Task 1 once,
 deterministically, on the CFD solver, all the cell's trials as the plates of one batched solver,
-with the cell's own task settings (reward weights, tolerance); the physics is ``conf/env/cfd.yaml``'s
+with the cell's own task settings (reward weights, tolerance); the physics is ``env=cfd``'s
 with the solver settings of ``--solver``:
 
 * ``c50``: the training grid, ``c50_in200``: the reference grid (:mod:`aerorl.cfd.grids`);
@@ -130,7 +130,7 @@ def result_path(cell: str, solver: str, out: Path = OUT, folder: str = "zero_sho
 
 
 def cfd_config(cell_cfg, solver: str):
-    """The cell's configuration with the CFD physics of conf/env/cfd.yaml (solver settings of
+    """The cell's configuration with the CFD physics of ``env=cfd`` (solver settings of
     ``solver``) in place of its low-order physics; the cell's task (and its test on B) kept. A cell
     trained on the CFD keeps its own environment (its physics, its task) but the solver settings
     ``solver`` names (its grid, for a re-test on another grid) and the server: this machine's
@@ -143,9 +143,9 @@ def cfd_config(cell_cfg, solver: str):
 
         take_user_keys(cfg, {})
     else:
-        from aerorl.train import CONF_DIR
+        from aerorl.train import compose_config
 
-        env = OmegaConf.load(Path(CONF_DIR) / "env" / "cfd.yaml")
+        env = compose_config(["env=cfd"]).env
         env.task = cell_cfg.env.task
         cfg.env = env
     with open_dict(cfg):  # a composed configuration is a struct

@@ -115,7 +115,7 @@ def test_every_preset_passes_the_schema(compose_cfg, preset):
 
 
 def test_unlisted_finds_a_key_the_schema_lacks(compose_cfg):
-    plain = OmegaConf.to_container(compose_cfg("+env.task.ring_r_min=1.6"), resolve=True)
+    plain = OmegaConf.to_container(compose_cfg("env.task.ring_r_min=1.6"), resolve=True)
     assert unlisted(plain) == []  # listed
     plain["env"]["task"]["brand_new"] = 1
     plain["agent"]["members"] = 1  # a dataclass field that is not a key of the agent node

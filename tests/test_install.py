@@ -85,7 +85,7 @@ def test_installed_package_is_the_wheel_not_the_checkout(venv):
     p = run([bin_dir / "python", "-c", "import aerorl, aerorl.train as t; print(aerorl.__file__); print(t.CONF_DIR)"], work)
     pkg, conf = p.stdout.split()
     assert Path(pkg).is_relative_to(bin_dir.parent) and Path(conf) == Path(pkg).parent / "conf"
-    assert sorted(f.name for f in (Path(conf) / "agent").glob("*.yaml")) == ["ddpg.yaml", "sac.yaml", "td3.yaml"]
+    assert sorted(f.name for f in (Path(conf) / "env").glob("*.yaml")) == sorted(f.name for f in (ROOT / "conf" / "env").glob("*.yaml"))
     shipped = sorted(f.name for f in (Path(pkg).parent / "cfd" / "flows").glob("*.npz"))  # the training grid's initial flow
     assert shipped == sorted(f.name for f in (ROOT / "aerorl" / "cfd" / "flows").glob("*.npz")) and shipped
     p = run([bin_dir / "python", "-m", "aerorl"], work)

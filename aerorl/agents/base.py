@@ -29,6 +29,7 @@ import torch
 from aerorl.agents.networks import Critics, EnsembleMLP, layer_params, mlp_backward, mlp_forward_saving
 from aerorl.agents.optim import MemberAdam
 from aerorl.errors import require
+from aerorl.kinds import Device, Integer, Number, Positive, Sizes, check_fields, setting
 
 if TYPE_CHECKING:
     import gymnasium as gym
@@ -110,25 +111,21 @@ class AgentConfig:
         device: torch device, e.g. "cpu" or "cuda".
     """
 
-    hidden_sizes: Sequence[int] = (32, 32)
-    actor_lr: float = 1e-3
-    critic_lr: float = 1e-3
-    gamma: float = 0.99
-    tau: float = 0.005
-    batch_size: int = 64
-    members: int = 1
-    device: str = "cpu"
+    hidden_sizes: Sequence[int] = setting((32, 32), Sizes())
+    actor_lr: float = setting(1e-3, Positive("a learning rate"))
+    critic_lr: float = setting(1e-3, Positive("a learning rate"))
+    gamma: float = setting(0.99, Number(0.0, 1.0, hi_open=True, what="a discount factor"))
+    tau: float = setting(0.005, Number(0.0, 1.0, lo_open=True, what="a Polyak coefficient"))
+    batch_size: int = setting(64, Integer(1, what="transitions per gradient step"))
+    members: int = setting(1, Integer(1, what="independent members of an ensemble"))
+    device: str = setting("cpu", Device())
+
+    # fields that the training configuration sets at its top level (members=, device=), not under agent.
+    run_level = ("members", "device")
 
     def validate(self, prefix: str = "agent.") -> None:
-        hs = list(self.hidden_sizes)
-        require(len(hs) >= 1, prefix + "hidden_sizes", "a non-empty list of positive layer widths, e.g. [32, 32]", hs)
-        require(all(int(h) == h and h >= 1 for h in hs), prefix + "hidden_sizes", "positive integer layer widths", hs)
-        require(self.actor_lr > 0, prefix + "actor_lr", "a positive learning rate", self.actor_lr)
-        require(self.critic_lr > 0, prefix + "critic_lr", "a positive learning rate", self.critic_lr)
-        require(0 <= self.gamma < 1, prefix + "gamma", "a discount in [0, 1)", self.gamma)
-        require(0 < self.tau <= 1, prefix + "tau", "a Polyak coefficient in (0, 1]", self.tau)
-        require(int(self.batch_size) == self.batch_size and self.batch_size >= 1, prefix + "batch_size", "an integer >= 1", self.batch_size)
-        require(int(self.members) == self.members and self.members >= 1, prefix + "members", "an integer >= 1", self.members)
+        """Check every field (ConfigError naming ``prefix + field``); subclasses add their rules across fields."""
+        check_fields(self, prefix)
 
 
 def _flat_params(module: torch.nn.Module, members: int | None = None):

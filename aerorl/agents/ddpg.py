@@ -10,18 +10,14 @@ import torch
 
 from aerorl.agents.base import AgentConfig, EnvLike, OffPolicyAgent, polyak_update
 from aerorl.agents.networks import layer_params, mlp_backward, mlp_forward_saving
-from aerorl.errors import require
+from aerorl.kinds import Number, setting
 
 
 @dataclass
 class DDPGConfig(AgentConfig):
     """DDPG defaults (paper): exploration noise N(0, 0.05) on the normalised action."""
 
-    exploration_noise: float = 0.05
-
-    def validate(self, prefix: str = "agent.") -> None:
-        super().validate(prefix)
-        require(self.exploration_noise >= 0, prefix + "exploration_noise", "a standard deviation >= 0", self.exploration_noise)
+    exploration_noise: float = setting(0.05, Number(0.0, what="a standard deviation on the normalised action"))
 
 
 class DDPG(OffPolicyAgent):

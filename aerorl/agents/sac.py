@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from aerorl.agents.base import AgentConfig, EnvLike, OffPolicyAgent, polyak_update
 from aerorl.agents.networks import layer_params, mlp_backward, mlp_forward_saving
 from aerorl.agents.optim import MemberAdam
-from aerorl.errors import require
+from aerorl.kinds import Boolean, Number, Optional, Positive, setting
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 _HALF_LOG_2PI, _LOG2 = 0.5 * math.log(2 * math.pi), math.log(2.0)
@@ -29,15 +29,10 @@ class SACConfig(AgentConfig):
         learn_alpha: False keeps alpha fixed at init_alpha.
     """
 
-    alpha_lr: float = 1e-3
-    init_alpha: float = 1.0
-    target_entropy: float | None = None
-    learn_alpha: bool = True
-
-    def validate(self, prefix: str = "agent.") -> None:
-        super().validate(prefix)
-        require(self.alpha_lr > 0, prefix + "alpha_lr", "a positive learning rate", self.alpha_lr)
-        require(self.init_alpha > 0, prefix + "init_alpha", "a positive temperature", self.init_alpha)
+    alpha_lr: float = setting(1e-3, Positive("a learning rate"))
+    init_alpha: float = setting(1.0, Positive("a temperature"))
+    target_entropy: float | None = setting(None, Optional(Number(), "-dim(A)"))
+    learn_alpha: bool = setting(True, Boolean())
 
 
 def squashed_gaussian_log_prob(u: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:

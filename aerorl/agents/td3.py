@@ -7,22 +7,16 @@ from dataclasses import dataclass
 import torch
 
 from aerorl.agents.ddpg import DDPG, DDPGConfig
-from aerorl.errors import require
+from aerorl.kinds import Integer, Number, setting
 
 
 @dataclass
 class TD3Config(DDPGConfig):
     """TD3 defaults (paper): smoothing noise 0.2 clipped at 0.5, actor every 2 critic updates."""
 
-    target_noise: float = 0.2
-    target_noise_clip: float = 0.5
-    policy_delay: int = 2
-
-    def validate(self, prefix: str = "agent.") -> None:
-        super().validate(prefix)
-        require(self.target_noise >= 0, prefix + "target_noise", "a standard deviation >= 0", self.target_noise)
-        require(self.target_noise_clip >= 0, prefix + "target_noise_clip", "a bound >= 0", self.target_noise_clip)
-        require(int(self.policy_delay) == self.policy_delay and self.policy_delay >= 1, prefix + "policy_delay", "an integer >= 1", self.policy_delay)
+    target_noise: float = setting(0.2, Number(0.0, what="a standard deviation"))
+    target_noise_clip: float = setting(0.5, Number(0.0, what="a bound on the smoothing noise"))
+    policy_delay: int = setting(2, Integer(1, what="critic updates per actor update"))
 
 
 class TD3(DDPG):

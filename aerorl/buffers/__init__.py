@@ -1,5 +1,5 @@
 """Replay buffers."""
 
-from aerorl.buffers.replay import ReplayBuffer
+from aerorl.buffers.replay import BufferConfig, ReplayBuffer
 
-__all__ = ["ReplayBuffer"]
+__all__ = ["BufferConfig", "ReplayBuffer"]

@@ -15,24 +15,46 @@ full ring is at ``pos``). A row is obs, action, reward, next_obs, terminated.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from aerorl.errors import FileFormatError, require
+from aerorl.kinds import Integer, check_fields, setting
 
 FORMAT_VERSION = 1
+ROW_BYTES = 4  # a row's values are float32
+
+
+@dataclass
+class BufferConfig:
+    """The ``buffer`` node of the training configuration.
+
+    Attributes:
+        capacity: transitions each member's FIFO ring holds (the paper: 500000; Table 2's RB^5000, RB^500).
+    """
+
+    capacity: int = setting(500_000, Integer(1, what="transitions per member"))
+
+    def __post_init__(self):
+        check_fields(self, "buffer.")
+
+
+def row_width(obs_dim: int, act_dim: int) -> int:
+    """Values in a row of the buffer: obs, action, reward, next_obs, terminated."""
+    return 2 * obs_dim + act_dim + 2
 
 
 class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, members: int = 1, device="cpu",
                  generator: torch.Generator | None = None):
-        require(int(capacity) == capacity and capacity >= 1, "buffer.capacity", "an integer >= 1", capacity)
+        capacity = BufferConfig(capacity).capacity
         require(int(members) == members and members >= 1, "members", "an integer >= 1", members)
         self.capacity, self.obs_dim, self.act_dim, self.members = int(capacity), obs_dim, act_dim, int(members)
         self.device = torch.device(device)
-        self.row = 2 * obs_dim + act_dim + 2
+        self.row = row_width(obs_dim, act_dim)
         self.data = torch.zeros(self.members, self.capacity, self.row, device=self.device)
         self.pos = np.zeros(self.members, dtype=np.int64)
         self.size = np.zeros(self.members, dtype=np.int64)

@@ -17,7 +17,6 @@ server, while garbage collection only drops the socket (no network I/O in ``__de
 
 from __future__ import annotations
 
-import math
 import os
 import selectors
 import socket
@@ -26,11 +25,13 @@ import sys
 import tempfile
 import time
 import weakref
+from dataclasses import dataclass
 
 import numpy as np
 
 from aerorl.cfd import protocol as P
 from aerorl.errors import require
+from aerorl.kinds import CPUS, Integer, Optional, Positive, Text, check_fields, setting
 
 
 class CfdServerError(RuntimeError):
@@ -54,6 +55,40 @@ def _terminate(proc) -> None:
         proc.terminate()
 
 
+@dataclass
+class CfdConnection:
+    """Where a CFD client finds its server and how long it waits: the ``env.cfd`` keys besides ``solver``.
+
+    Attributes:
+        host, port: a running server to connect to (None: start a local one on a free loopback port).
+        cache_dir: the initial-flow cache of a started server (None: ``$AERORL_CFD_CACHE`` or
+            ``~/.cache/aerorl/cfd``).
+        threads: numpy threads of a started server.
+        start_timeout [s]: for a started server to listen. connect_timeout [s]: the TCP connection
+            and the handshake together (which builds the solver's operators on a new grid).
+        step_timeout [s]: one control step of all plates (request and whole reply). reset_timeout
+            [s]: a reset (the first on a new grid computes and caches the initial flow).
+        token: the server's shared secret (None: ``$AERORL_CFD_TOKEN``, none if unset); never a key
+            of the training configuration, which a run folder records.
+    """
+
+    host: str | None = setting(None, Optional(Text("a host name or address"), "start a local server"))
+    port: int | None = setting(None, Optional(Integer(1, 65535, what="a TCP port"), "any free port"))
+    cache_dir: str | None = setting(None, Optional(Text("a directory"), "$AERORL_CFD_CACHE or ~/.cache/aerorl/cfd"))
+    threads: int = setting(1, Integer(1, CPUS, what="numpy threads of a started server; at most this machine's CPUs",
+                                         hi_doc="CPUs"))
+    start_timeout: float = setting(60.0, Positive("seconds"))
+    connect_timeout: float = setting(120.0, Positive("seconds"))
+    step_timeout: float = setting(300.0, Positive("seconds"))
+    reset_timeout: float = setting(1800.0, Positive("seconds"))
+    token: str | None = setting(None, Optional(Text("the server's shared secret")), in_conf=False)
+
+    def __post_init__(self):
+        check_fields(self, "env.cfd.")
+        require(self.host is None or self.port is not None, "env.cfd.port", "a TCP port in 1..65535 when env.cfd.host is set",
+                self.port)
+
+
 class ServerProcess:
     """A CFD server started as a subprocess on a free loopback port (``--port 0``).
 
@@ -61,8 +96,9 @@ class ServerProcess:
     (or on ``stop``). Its stderr goes to a temporary file whose tail is quoted in error messages.
     """
 
-    def __init__(self, cache_dir=None, start_timeout: float = 60.0, threads: int = 1, server_cmd=None, once: bool = False):
-        require(isinstance(start_timeout, (int, float)) and start_timeout > 0, "env.cfd.start_timeout", "a positive number of seconds", start_timeout)
+    def __init__(self, cache_dir=None, start_timeout: float = CfdConnection.start_timeout, threads: int = CfdConnection.threads,
+                 server_cmd=None, once: bool = False):
+        CfdConnection(start_timeout=start_timeout, threads=threads)  # checked, named env.cfd.*
         self.cmd = (list(server_cmd) if server_cmd else [sys.executable, "-m", "aerorl.cfd.server"])
         self.cmd += ["--host", "127.0.0.1", "--port", "0", "--exit-with-parent"] + (["--once"] if once else [])
         if cache_dir is not None:
@@ -189,22 +225,20 @@ class CfdBatchPhysics:
     restores_mid_episode = False  # a reset restarts the flow: exact at an episode's start only
     VERSION = 2
 
-    def __init__(self, plates: int = 1, params: dict | None = None, host: str | None = None, port: int | None = None,
-                 server: ServerProcess | None = None, start_timeout: float = 60.0, connect_timeout: float = 120.0,
-                 step_timeout: float = 300.0, reset_timeout: float = 1800.0, cache_dir: str | None = None,
-                 server_cmd=None, threads: int = 1, token: str | None = None, plate=None):
+    def __init__(self, plates: int = 1, params: dict | None = None, host: str | None = CfdConnection.host,
+                 port: int | None = CfdConnection.port, server: ServerProcess | None = None,
+                 start_timeout: float = CfdConnection.start_timeout, connect_timeout: float = CfdConnection.connect_timeout,
+                 step_timeout: float = CfdConnection.step_timeout, reset_timeout: float = CfdConnection.reset_timeout,
+                 cache_dir: str | None = CfdConnection.cache_dir, server_cmd=None, threads: int = CfdConnection.threads,
+                 token: str | None = CfdConnection.token, plate=None):
         self.sock = None
         self.server = None
         require(isinstance(plates, (int, np.integer)) and not isinstance(plates, bool) and plates >= 1, "plates",
                 "a positive number of plates", plates)
-        for key, v in (("connect_timeout", connect_timeout), ("step_timeout", step_timeout), ("reset_timeout", reset_timeout)):
-            require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0, "env.cfd." + key,
-                    "a positive number of seconds", v)
-        if host is not None:
-            require(isinstance(port, int) and not isinstance(port, bool) and 0 < port < 65536, "env.cfd.port",
-                    "a TCP port in 1..65535 when env.cfd.host is set", port)
+        CfdConnection(host, port, None if cache_dir is None else str(cache_dir), threads, start_timeout, connect_timeout,
+                      step_timeout, reset_timeout, token)  # checked, named env.cfd.*
         token = os.environ.get(TOKEN_ENV) if token is None else token
-        require(token is None or isinstance(token, str), "env.cfd.token", "a string", token)
+        require(token is None or isinstance(token, str), "$" + TOKEN_ENV, "a string", token)
         self.n = int(plates)
         self.params = dict(params or {}) if plate is None else plate.fill(params or {}, "env.cfd.solver")
         self.token = token or None

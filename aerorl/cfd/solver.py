@@ -53,6 +53,7 @@ from aerorl.cfd.body import DELTAS, PlateMarkers, roma_delta  # noqa: F401  (rom
 from aerorl.cfd.grid import NestedGrid, dst2
 from aerorl.cfd.grids import GRIDS, REFERENCE
 from aerorl.errors import require
+from aerorl.kinds import Choice, Integer, Number, Positive, check_fields, setting
 
 SOLVER_VERSION = 2  # bump when the discretisation changes: invalidates cached initial flows
 
@@ -112,67 +113,42 @@ class CfdParams:
             when the Courant number of the flow at its start would exceed this; 0 disables.
     """
 
-    chord: float = 0.01
-    speed0: float = 10.0
-    reynolds: float = 300.0
-    fluid_density: float = 1.0
-    span: float = 0.01
-    thickness_ratio: float = 0.02
-    density_ratio: float = 30.0
-    gravity: float = 9.806
-    control_dt: float = 2e-5
-    substeps: int = 3
-    cells_per_chord: int = _REF["cells_per_chord"]
-    nx: int = _REF["nx"]
-    ny: int = _REF["ny"]
-    levels: int = _REF["levels"]
-    center_x: float = _REF["center_x"]
-    center_y: float = _REF["center_y"]
-    plate_angle_deg: float = 0.0
-    warmup_convective: float = 20.0
-    markers: str = "midpoint"
-    ib_retraction: float = 0.0
-    kernel: str = "roma3"
-    jump_correction: str = "none"
-    diffusion: str = _REF["diffusion"]
-    precision: str = "float32"
-    max_cfl: float = 0.75
-    max_substeps: int = _REF["max_substeps"]
+    chord: float = setting(0.01, Positive("metres; equal to env.task.chord"))
+    speed0: float = setting(10.0, Positive("m/s; equal to env.task.speed0"))
+    reynolds: float = setting(300.0, Positive("U0 c / nu"))
+    fluid_density: float = setting(1.0, Positive("kg/m^3"))
+    span: float = setting(0.01, Positive("metres"))
+    thickness_ratio: float = setting(0.02, Positive("t/c"))
+    density_ratio: float = setting(30.0, Positive())
+    gravity: float = setting(9.806, Number(0.0, what="m/s^2, towards -y"))
+    control_dt: float = setting(2e-5, Positive("seconds"))
+    substeps: int = setting(3, Integer(1, LIMITS["substeps"], what="solver time steps per control step"))
+    cells_per_chord: int = setting(_REF["cells_per_chord"], Integer(4, LIMITS["cells_per_chord"], what="c/h on the finest grid"))
+    nx: int = setting(_REF["nx"], Integer(8, LIMITS["nx"], multiple=4, what="cells per grid level"))
+    ny: int = setting(_REF["ny"], Integer(8, LIMITS["ny"], multiple=4, what="cells per grid level"))
+    levels: int = setting(_REF["levels"], Integer(1, LIMITS["levels"], what="nested grids"))
+    center_x: float = setting(_REF["center_x"], Number(what="chords"))
+    center_y: float = setting(_REF["center_y"], Number(what="chords"))
+    plate_angle_deg: float = setting(0.0, Number(what="degrees"))
+    warmup_convective: float = setting(20.0, Number(0.0, 1000.0, what="c/U0"))
+    markers: str = setting("midpoint", Choice("midpoint", "ends"))
+    ib_retraction: float = setting(0.0, Number(0.0, what="cells, less than c/4"))
+    kernel: str = setting("roma3", Choice(*DELTAS))
+    jump_correction: str = setting("none", Choice("none", "shear"))
+    diffusion: str = setting(_REF["diffusion"], Choice("explicit", "crank_nicolson"))
+    precision: str = setting("float32", Choice("float32", "float64"))
+    max_cfl: float = setting(0.75, Number(0.0, 1.5, what="a Courant number; 0: always `substeps` time steps per control step"))
+    max_substeps: int = setting(_REF["max_substeps"], Integer(1, LIMITS["max_substeps"], what="time steps per control step"))
 
     def __post_init__(self):
         p = "cfd."
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(f.default, str):
-                require(isinstance(v, str), p + f.name, "a string", v)
-            elif isinstance(f.default, int):
-                require(not isinstance(v, bool) and (isinstance(v, int) or (isinstance(v, float) and v.is_integer())),
-                        p + f.name, "an integer", v)
-                setattr(self, f.name, int(v))
-            else:
-                ok = not isinstance(v, bool) and isinstance(v, (int, float)) and abs(v) < 1e300 and math.isfinite(v)
-                require(ok, p + f.name, "a finite number", v)
-                setattr(self, f.name, float(v))
-        for key in ("chord", "speed0", "reynolds", "fluid_density", "span", "thickness_ratio", "density_ratio", "control_dt"):
-            require(getattr(self, key) > 0, p + key, "a positive number", getattr(self, key))
-        require(self.gravity >= 0, p + "gravity", "a number >= 0 (m/s^2, towards -y)", self.gravity)
-        require(0 <= self.max_cfl <= 1.5, p + "max_cfl",
-                "a Courant number in [0, 1.5] (0: always `substeps` time steps per control step)", self.max_cfl)
-        for key, lo in (("substeps", 1), ("cells_per_chord", 4), ("levels", 1), ("max_substeps", 1)):
-            v = getattr(self, key)
-            require(lo <= v <= LIMITS[key], p + key, f"an integer in [{lo}, {LIMITS[key]}]", v)
-        for key in ("nx", "ny"):
-            v = getattr(self, key)
-            require(8 <= v <= LIMITS[key] and v % 4 == 0, p + key, f"a multiple of 4 in [8, {LIMITS[key]}]", v)
+        check_fields(self, p)
+        for f in dataclasses.fields(self):  # numbers as floats: the hash of a flow (flow_dict) does not depend on 1 vs 1.0
+            if isinstance(f.default, float):
+                setattr(self, f.name, float(getattr(self, f.name)))
         cells = (self.nx + 1) * (self.ny + 1) * self.levels
         require(cells <= LIMITS["cells"], p + "nx/ny/levels", f"at most {LIMITS['cells']} grid nodes in all levels", cells)
-        require(self.markers in ("midpoint", "ends"), p + "markers", "'midpoint' or 'ends'", self.markers)
-        require(self.jump_correction in ("none", "shear"), p + "jump_correction", "'none' or 'shear'", self.jump_correction)
-        require(self.kernel in DELTAS, p + "kernel", "one of " + ", ".join(map(repr, DELTAS)), self.kernel)
-        require(self.diffusion in ("explicit", "crank_nicolson"), p + "diffusion", "'explicit' or 'crank_nicolson'", self.diffusion)
-        require(self.precision in ("float32", "float64"), p + "precision", "'float32' or 'float64'", self.precision)
-        require(0 <= self.ib_retraction < 0.25 * self.cells_per_chord, p + "ib_retraction", "a distance in [0, c/4) in cells", self.ib_retraction)
-        require(0 <= self.warmup_convective <= 1000, p + "warmup_convective", "a time in [0, 1000] c/U0", self.warmup_convective)
+        require(self.ib_retraction < 0.25 * self.cells_per_chord, p + "ib_retraction", "a distance in [0, c/4) in cells", self.ib_retraction)
         half_w = self.nx / (2 * self.cells_per_chord)
         half_h = self.ny / (2 * self.cells_per_chord)
         require(abs(self.center_x) + 0.5 + 2.0 / self.cells_per_chord < half_w, p + "nx/center_x",

@@ -33,7 +33,7 @@ __all__ = ["ENV_IDS", "PHYSICS_MODELS", "GliderEnv", "GliderTask", "LowOrderGlid
            "TaskConfig", "make_physics", "make_task", "register_envs"]
 
 
-MAX_EPISODE_STEPS = 150  # TaskConfig.max_steps: the paper's time limit
+MAX_EPISODE_STEPS = TaskConfig.max_steps  # the paper's time limit
 ENV_IDS = {
     "aerorl/GliderFixedTarget-v0": ("aerorl.envs.low_order:LowOrderGliderEnv", "fixed"),
     "aerorl/GliderVariableTarget-v0": ("aerorl.envs.low_order:LowOrderGliderEnv", "variable"),

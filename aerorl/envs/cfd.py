@@ -26,10 +26,10 @@ from aerorl.cfd.client import CfdClientPhysics
 from aerorl.cfd.grids import GRIDS, TRAINING
 from aerorl.errors import require
 from aerorl.envs.glider import GliderEnv
-from aerorl.envs.physics import CFD_KEYS, Plate, cfd_settings, make_physics
+from aerorl.envs.physics import Plate, cfd_keys, cfd_settings, make_physics
 from aerorl.envs.task import TaskConfig, config_dict, task_config
 
-__all__ = ["CFD_KEYS", "CfdGliderEnv", "make_cfd_physics"]
+__all__ = ["CfdGliderEnv", "cfd_keys", "make_cfd_physics"]
 
 
 def make_cfd_physics(env_cfg, n: int):

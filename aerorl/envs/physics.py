@@ -25,7 +25,7 @@ import numpy as np
 from aerorl.envs.task import GliderTask, TaskConfig, config_dict, task_config
 from aerorl.errors import require
 
-__all__ = ["CFD_KEYS", "PHYSICS_MODELS", "Physics", "Plate", "PlateList", "cfd_physics", "cfd_settings",
+__all__ = ["PHYSICS_MODELS", "Physics", "Plate", "PlateList", "cfd_keys", "cfd_physics", "cfd_settings",
            "low_order_physics", "make_physics", "restores_mid_episode"]
 
 
@@ -148,8 +148,11 @@ def low_order_physics(plate: Plate, physics=None, n: int = 1) -> Physics:
     return QuasiSteadyPhysics(phys, plate=plate)
 
 
-CFD_KEYS = ("solver", "host", "port", "start_timeout", "connect_timeout", "step_timeout", "reset_timeout", "cache_dir", "threads",
-            "token")
+def cfd_keys() -> tuple:
+    """The keys of an ``env.cfd`` node: ``solver`` and the fields of :class:`~aerorl.cfd.client.CfdConnection`."""
+    from aerorl.cfd.client import CfdConnection
+
+    return ("solver", *(f.name for f in dataclasses.fields(CfdConnection)))
 
 
 def cfd_settings(plate: Plate, cfd=None) -> tuple[dict, dict]:
@@ -158,8 +161,9 @@ def cfd_settings(plate: Plate, cfd=None) -> tuple[dict, dict]:
     from aerorl.cfd.solver import CfdParams
 
     cfd = config_dict(cfd, "env.cfd")
-    unknown = sorted(set(cfd) - set(CFD_KEYS))
-    require(not unknown, "env.cfd", f"keys among {list(CFD_KEYS)}", unknown)
+    keys = cfd_keys()
+    unknown = sorted(set(cfd) - set(keys))
+    require(not unknown, "env.cfd", f"keys among {list(keys)}", unknown)
     fields = sorted(f.name for f in dataclasses.fields(CfdParams))
     solver = config_dict(cfd.pop("solver", None), "env.cfd.solver")
     unknown = sorted(set(solver) - set(fields))

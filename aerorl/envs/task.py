@@ -21,13 +21,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aerorl.errors import ConfigError, require, require_numbers  # noqa: F401  (ConfigError re-exported)
+from aerorl.errors import ConfigError, require  # noqa: F401  (ConfigError re-exported)
+from aerorl.kinds import Boolean, Choice, Integer, Number, Pair, Positive, check_fields, setting
 
 X, Y, U, V, BETA = range(5)
 STATE_FIELDS = ("x", "y", "u", "v", "beta")
 
 # Outcome codes of a finished step.
 RUNNING, WON, LOST_PASSED, LOST_BACKWARDS = 0, 1, 2, 3
+
+MAX_STEPS = 100_000  # the most control steps of an episode (the paper's: 150): one episode is one uninterruptible call
 
 
 @dataclass
@@ -52,43 +55,29 @@ class TaskConfig:
         lose_if_backwards: terminate (lost) when the plate flies backwards (u > 0).
     """
 
-    chord: float = 0.01
-    speed0: float = 10.0
-    target: str = "fixed"
-    target_xy: Sequence[float] = (-0.02, 0.002)
-    ring_r_min: float = 1.5
-    ring_r_max: float = 2.1
-    ring_half_angle_deg: float = 8.0
-    pitch_rate_max: float = 500.0
-    k3: float = 5.0
-    obs_beta: str = "beta"
-    c1: float = 100.0
-    c2: float = 10.0
-    dense_reward: str = "progress"
-    won_tolerance: float = 0.01
-    max_steps: int = 150
-    lose_if_backwards: bool = True
+    chord: float = setting(0.01, Positive("metres"))
+    speed0: float = setting(10.0, Positive("m/s"))
+    target: str = setting("fixed", Choice("fixed", "variable"))
+    target_xy: Sequence[float] = setting((-0.02, 0.002), Pair("metres"))
+    ring_r_min: float = setting(1.5, Positive("chords"))
+    ring_r_max: float = setting(2.1, Positive("chords"))
+    ring_half_angle_deg: float = setting(8.0, Number(0.0, 90.0, hi_open=True, what="degrees"))
+    pitch_rate_max: float = setting(500.0, Positive("rad/s"))
+    k3: float = setting(5.0, Positive("m/s"))
+    obs_beta: str = setting("beta", Choice("beta", "sin"))
+    c1: float = setting(100.0, Number(0.0, what="a reward weight"))
+    c2: float = setting(10.0, Number(0.0, what="a reward weight"))
+    dense_reward: str = setting("progress", Choice("progress", "constant"))
+    won_tolerance: float = setting(0.01, Number(0.0, 1.0, lo_open=True, hi_open=True, what="a fraction of rho0"))
+    max_steps: int = setting(150, Integer(1, MAX_STEPS, what="control steps"))
+    lose_if_backwards: bool = setting(True, Boolean())
 
     def __post_init__(self):
         p = "env.task."
-        require_numbers(self, p)
-        require(all(isinstance(v, (int, float)) and math.isfinite(v) for v in self.target_xy), p + "target_xy",
-                "a pair [x, y] of finite coordinates in metres", self.target_xy)
+        check_fields(self, p)
         self.target_xy = tuple(float(v) for v in self.target_xy)
-        require(self.chord > 0, p + "chord", "a positive length in metres", self.chord)
-        require(self.speed0 > 0, p + "speed0", "a positive speed in m/s", self.speed0)
-        require(self.target in ("fixed", "variable"), p + "target", "'fixed' or 'variable'", self.target)
-        require(len(self.target_xy) == 2, p + "target_xy", "a pair [x, y] in metres", self.target_xy)
         require(self.target_xy[0] < 0, p + "target_xy", "a point ahead of A, i.e. x < 0 (the plate flies towards -x)", self.target_xy)
-        require(0 < self.ring_r_min <= self.ring_r_max, p + "ring_r_min/ring_r_max", "0 < ring_r_min <= ring_r_max (chords)", (self.ring_r_min, self.ring_r_max))
-        require(0 <= self.ring_half_angle_deg < 90, p + "ring_half_angle_deg", "an angle in [0, 90) degrees", self.ring_half_angle_deg)
-        require(self.pitch_rate_max > 0, p + "pitch_rate_max", "a positive pitch rate in rad/s", self.pitch_rate_max)
-        require(self.k3 > 0, p + "k3", "a positive speed in m/s", self.k3)
-        require(self.obs_beta in ("beta", "sin"), p + "obs_beta", "'beta' or 'sin'", self.obs_beta)
-        require(self.dense_reward in ("progress", "constant"), p + "dense_reward", "'progress' or 'constant'", self.dense_reward)
-        require(0 < self.won_tolerance < 1, p + "won_tolerance", "a fraction of rho0 in (0, 1)", self.won_tolerance)
-        require(int(self.max_steps) == self.max_steps and self.max_steps >= 1, p + "max_steps", "an integer >= 1", self.max_steps)
-        self.max_steps = int(self.max_steps)
+        require(self.ring_r_min <= self.ring_r_max, p + "ring_r_min/ring_r_max", "0 < ring_r_min <= ring_r_max (chords)", (self.ring_r_min, self.ring_r_max))
 
 
 def config_dict(node, key: str) -> dict:

@@ -27,7 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aerorl.errors import require, require_numbers
+from aerorl.kinds import Integer, Number, Positive, check_fields, setting
+
+SUBSTEPS_MAX = 1000  # physical steps per control step (the paper: 1, 2, 5); one control step is one uninterruptible call
 
 
 @dataclass
@@ -44,26 +46,20 @@ class PlateParams:
         cl_amp, cd_mean, cd_amp: the fit of Eq. 3.
     """
 
-    chord: float = 0.01
-    span: float = 0.01
-    thickness: float = 2e-4
-    fluid_density: float = 1.0
-    density_ratio: float = 30.0
-    gravity: float = 9.806
-    dt: float = 2e-5
-    substeps: int = 1
-    cl_amp: float = 1.3433
-    cd_mean: float = 1.5055
-    cd_amp: float = 1.3509
+    chord: float = setting(0.01, Positive("metres"))
+    span: float = setting(0.01, Positive("metres"))
+    thickness: float = setting(2e-4, Positive("metres"))
+    fluid_density: float = setting(1.0, Positive("kg/m^3"))
+    density_ratio: float = setting(30.0, Positive())
+    gravity: float = setting(9.806, Number(0.0, what="m/s^2, pointing to -y"))
+    dt: float = setting(2e-5, Positive("seconds"))
+    substeps: int = setting(1, Integer(1, SUBSTEPS_MAX, what="physical steps per control step"))
+    cl_amp: float = setting(1.3433, Number())
+    cd_mean: float = setting(1.5055, Number())
+    cd_amp: float = setting(1.3509, Number())
 
     def __post_init__(self):
-        p = "env.physics."
-        require_numbers(self, p)
-        for key in ("chord", "span", "thickness", "fluid_density", "density_ratio", "dt"):
-            require(getattr(self, key) > 0, p + key, "a positive number", getattr(self, key))
-        require(self.gravity >= 0, p + "gravity", "a number >= 0 (m/s^2, pointing to -y)", self.gravity)
-        require(int(self.substeps) == self.substeps and self.substeps >= 1, p + "substeps", "an integer >= 1", self.substeps)
-        self.substeps = int(self.substeps)
+        check_fields(self, "env.physics.")
 
     @property
     def mass(self) -> float:

@@ -41,11 +41,10 @@ from aerorl.training.metrics import EpisodeMetrics
 from aerorl.training.recorder import TrainingRecorder
 from aerorl.training.rollout import test_policy
 from aerorl.training.report import job_label, log, to_log_files
-from aerorl.training.settings import agent_kwargs, key_settings, run_config, without_user_keys
+from aerorl.training.settings import TrainConfig, agent_kwargs, key_settings, run_config, without_user_keys
 from aerorl.training.signals import CheckpointOnSignal
 from aerorl.training.tblog import StepMetrics, flat_hparams, log_config_text, log_hparams, log_updates
 
-TB_LOSS_EVERY = 100  # the default of the configuration key tb_loss_every (conf/config.yaml)
 
 
 @dataclass
@@ -155,7 +154,7 @@ class Trainer:
         self.barrier = 0 if restores_mid_episode(self.train_env.physics) else int(cfg.checkpoint_every)
         self.held = np.zeros(E, dtype=bool)
         self.metrics = EpisodeMetrics(E, self.agent.device)
-        every = int(cfg.get("tb_loss_every", TB_LOSS_EVERY))  # TensorBoard only: not in a checkpoint
+        every = int(cfg.get("tb_loss_every", TrainConfig.tb_loss_every))  # TensorBoard only: not in a checkpoint
         self.step_metrics = StepMetrics(E, every, self.agent.device) if every else None
         self.job = ""  # "job k/N" in a Hydra multirun (set when the run starts)
         self.last_eval = np.full(E, np.nan)  # each member's last evaluation return (the ensemble's bar)

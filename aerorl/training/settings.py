@@ -1,7 +1,62 @@
-"""What a run's configuration means to its parts: the agent's options, the settings recorded in
-results.json, and the part of the configuration that a resume must match."""
+"""A run's configuration: its top-level keys (:class:`TrainConfig`), and what the configuration
+means to the parts: the agent's options, the settings recorded in results.json, and the part of
+the configuration that a resume must match."""
 
 from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from aerorl.buffers.replay import BufferConfig
+from aerorl.kinds import CPUS, Boolean, Device, Integer, Optional, Text, check_fields, setting
+
+SEED_MAX = 2 ** 32 - 1
+
+
+@dataclass
+class TrainConfig:
+    """The top-level keys of the training configuration (``python -m aerorl.train KEY=VALUE``);
+    ``agent`` and ``env`` are the agents' and the environments' nodes. Defaults: the paper's baseline.
+
+    Attributes:
+        seed: drives torch, numpy and the environment; member e of an ensemble has seed ``seed + e``.
+        members: E independent members trained together in one process (an ensemble).
+        device: the torch device (``cpu``, ``cuda``, ``cuda:1``, ...).
+        threads: ``torch.set_num_threads`` (0: torch's default); 1 is fastest for these small networks.
+        episodes: training episodes per member.
+        warmup_episodes: first episodes with uniform random actions and no gradient step.
+        buffer: the replay buffer (:class:`~aerorl.buffers.replay.BufferConfig`).
+        checkpoint_every: episodes between checkpoints (0: none; else also on SIGTERM or Ctrl-C); a
+            stopped run resumes from the last.
+        progress: the progress bar (off in batch jobs: ``progress=false``).
+        tb_loss_every: gradient steps per TensorBoard point of the losses (``updates/*``); 0: the
+            per-episode means only.
+        record_training: member 0's every training step to ``training_paths.npz``, drawn in
+            ``training.png`` (the paper's Figures 8-9).
+        resume: a run directory: continue that stopped run from its last checkpoint, with its own config.yaml.
+        init_from: a finished run's directory: each member starts from that run's final networks of
+            its member seed (transfer).
+    """
+
+    seed: int = setting(0, Integer(0, SEED_MAX))
+    members: int = setting(1, Integer(1, what="independent members of an ensemble"))
+    device: str = setting("cpu", Device())
+    threads: int = setting(1, Integer(0, CPUS, what="torch threads; 0 keeps torch's default; at most this machine's CPUs",
+                                         hi_doc="CPUs"))
+    episodes: int = setting(1000, Integer(1, what="training episodes per member"))
+    warmup_episodes: int = setting(8, Integer(0, what="episodes of random actions before learning"))
+    buffer: BufferConfig = dataclasses.field(default_factory=BufferConfig)
+    checkpoint_every: int = setting(50, Integer(0, what="episodes; 0 disables checkpoints"))
+    progress: bool = setting(True, Boolean())
+    tb_loss_every: int = setting(100, Integer(0, what="gradient steps per TensorBoard point of the losses (updates/*); 0: none"))
+    record_training: bool = setting(False, Boolean())
+    resume: str | None = setting(None, Optional(Text("a run directory"), "a new run"))
+    init_from: str | None = setting(None, Optional(Text("a finished run's directory"), "networks drawn from the seed"))
+
+    def __post_init__(self):
+        if isinstance(self.buffer, dict):
+            self.buffer = BufferConfig(**self.buffer)
+        check_fields(self, "")
 
 
 def agent_kwargs(cfg) -> dict:
