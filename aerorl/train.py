@@ -28,6 +28,7 @@ from omegaconf import DictConfig
 
 from aerorl.config_schema import register_configs
 from aerorl.errors import ConfigError, FileFormatError
+from aerorl.training.report import summary  # noqa: F401  (printed at the end of a run; imported from here before)
 from aerorl.training.settings import USER_KEYS, free_on_resume, take_user_keys
 
 RESUME = "resume"
@@ -56,17 +57,6 @@ def compose_config(overrides=()) -> DictConfig:
         GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         return compose("config", overrides=list(overrides))
-
-
-def summary(results: list[dict]) -> str:
-    lines = []
-    for r in results:
-        verdict = "WON" if r["won"] else "LOST"
-        tests = ", ".join(f"{k}: {v['won']}/{v['total']}" for k, v in r["tests"].items())
-        lines.append(f"{verdict}  {r['agent']} seed {r['member_seed']}: test return {r['test_return']:.2f} "
-                     f"({tests}); {r['steps']} steps, {r['episodes']} episode{'s' if r['episodes'] != 1 else ''}, "
-                     f"{r['wall_time']:.0f} s")
-    return "\n".join(lines)
 
 
 def _override_keys(overrides) -> list[tuple[str, str]]:

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from aerorl.agents.base import OffPolicyAgent
 from aerorl.run_format import CHECKPOINT, TRAINING_PATHS
-from aerorl.training import (DONE, TRAIN, TRAINED, WAIT, CheckpointOnSignal, Episode, Trainer, TrainingRecorder,
-                             agent_kwargs, key_settings, load_training_paths, test_policy)
+from aerorl.training import (DONE, TRAIN, TRAINED, WAIT, CheckpointOnSignal, TrainingRecorder, agent_kwargs, key_settings,
+                             load_training_paths, test_policy)
+from aerorl.training.loop import Episode, Trainer
 
 member_seed = OffPolicyAgent.member_seed
 

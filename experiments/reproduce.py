@@ -30,18 +30,19 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shlex
 import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from aerorl import run_format as rf
 from experiments.archive import CARRY_LIMIT_MB, DEFAULT_ARCHIVE
+from experiments.jobs import (FORWARDED, GROUP_WAIT_S, Command, cfd_jobs, episodes_done, execute,  # noqa: F401
+                             expected_results, is_cfd, job_dir, preset_value, preset_warmup, run_dir,
+                             run_forwarding_signals, short_warmup)
 from experiments.paper import (AGENTS, ALL_TABLES, CFD_EPISODES, CFD_JOB_MEMBERS, CFD_OVERRIDES, CFD_TABLES,
-                               CFD_TRIAL_CORE_H, CONF_DIR, ROOT, table_presets)
+                               CFD_TRIAL_CORE_H, ROOT, table_presets)
 
 LAUNCHERS = {
     "local": [],                                       # Hydra's basic launcher: jobs one after another
@@ -52,101 +53,14 @@ LAUNCHERS = {
 DEFAULT_SEEDS = 20
 
 
-@dataclass
-class Command:
-    """One Hydra multirun: presets x agents (x seeds for single runs); or one job of a CFD row
-    (``job``: its run directory, an ensemble of ``seeds``)."""
-    presets: list
-    agents: list
-    seeds: list | None  # None: an ensemble of `members` seeds in each job
-    argv: list = field(default_factory=list)
-    job: Path | None = None
-    episodes: int = 0  # a job's training episodes
-
-    def shell(self) -> str:
-        return " ".join(shlex.quote(a) for a in self.argv)
-
-    @property
-    def jobs(self) -> int:
-        return len(self.presets) * len(self.agents) * (len(self.seeds) if self.seeds is not None else 1)
-
-
 def default_root(seeds: int, episodes: int | None) -> Path:
     if seeds == DEFAULT_SEEDS and episodes is None:
         return ROOT / "runs" / "study"
     return ROOT / "runs" / f"study_s{seeds}_e{episodes if episodes is not None else 'paper'}"
 
 
-def is_cfd(preset: str) -> bool:
-    return preset in CFD_OVERRIDES
-
-
-def run_dir(root, preset: str, agent: str, seed: int | None = None) -> Path:
-    d = Path(root) / preset / agent
-    return d if seed is None else d / f"seed_{seed}"
-
-
-def cfd_jobs(preset: str, seeds: int) -> list[tuple[int, int]]:
-    """The jobs of a CFD row: (first seed, last seed) of each, CFD_JOB_MEMBERS[preset] seeds a job."""
-    k = CFD_JOB_MEMBERS[preset]
-    return [(s, min(s + k, seeds) - 1) for s in range(0, seeds, k)]
-
-
-def job_dir(root, preset: str, agent: str, first: int, last: int) -> Path:
-    """ROOT/PRESET/AGENT/seeds_A-B: one job of a CFD row (an ensemble of seeds A..B, member_XX/ inside)."""
-    return run_dir(root, preset, agent) / f"seeds_{first}-{last}"
-
-
-def expected_results(root, preset: str, agent: str, seeds: int, single: bool) -> dict:
-    """{seed: path of its results.json} of one (preset, agent) in the study layout."""
-    if is_cfd(preset):
-        out = {}
-        for a, b in cfd_jobs(preset, seeds):
-            d = job_dir(root, preset, agent, a, b)
-            out.update({s: rf.member_dir(d, s - a, b - a + 1) / rf.RESULTS for s in range(a, b + 1)})
-        return out
-    if single:
-        return {s: run_dir(root, preset, agent, s) / rf.RESULTS for s in range(seeds)}
-    d = run_dir(root, preset, agent)
-    if seeds == 1:
-        return {0: d / rf.RESULTS}
-    return {s: rf.member_dir(d, s, seeds) / rf.RESULTS for s in range(seeds)}
-
-
 def pending(root, preset, agent, seeds, single) -> list[int]:
     return [s for s, p in expected_results(root, preset, agent, seeds, single).items() if not p.exists()]
-
-
-def preset_value(preset: str, key: str) -> int:
-    """A top-level setting of a preset (conf/experiment/PRESET.yaml), else its default (aerorl.training.settings.TrainConfig)."""
-    from omegaconf import OmegaConf
-
-    from aerorl.training.settings import TrainConfig
-
-    base = int(getattr(TrainConfig, key))
-    f = CONF_DIR / "experiment" / f"{preset}.yaml"
-    if f.exists():
-        return int(OmegaConf.load(f).get(key, base))
-    return base
-
-
-def preset_warmup(preset: str) -> int:
-    return preset_value(preset, "warmup_episodes")
-
-
-def short_warmup(warmup: int, episodes: int) -> int | None:
-    """The warm-up of a run shortened to ``episodes`` when the preset's ``warmup`` leaves no episode past
-    it (lowered to episodes - 1), else None (the preset's stands)."""
-    return min(warmup, max(episodes - 1, 0)) if warmup >= episodes else None
-
-
-def episodes_done(results: Path) -> int:
-    """Evaluated episodes of the run whose results.json would be ``results`` (lines of its eval.csv)."""
-    f = results.with_name(rf.EVAL)
-    if not f.exists():
-        return 0
-    with open(f, "rb") as fh:
-        return max(sum(1 for _ in fh) - 1, 0)
 
 
 def status(tables, root, seeds: int = DEFAULT_SEEDS, single: bool = False, episodes: int | None = None,
@@ -287,61 +201,6 @@ def cfd_plan(tables, root, seeds: int = DEFAULT_SEEDS, episodes: int | None = No
                          *extra]
                 cmds.append(Command([p], [agent], list(range(a, b + 1)), argv, job=d, episodes=n_ep))
     return cmds
-
-
-FORWARDED = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGINT", "SIGHUP") if hasattr(signal, n))
-GROUP_WAIT_S = 60.0  # after a forwarded signal, how long to wait for the group's processes to end
-
-
-def run_forwarding_signals(argv) -> tuple[int, int | None]:
-    """Run ``argv`` in a process group of its own and pass SIGTERM, SIGINT (Ctrl-C) or SIGHUP, should
-    this process get one, to that whole group once (every trainer in it, in local parallel workers
-    too, checkpoints and stops; see aerorl.trainer.CheckpointOnSignal). Returns (exit status, the
-    signal received or None)."""
-    proc = subprocess.Popen(argv, cwd=ROOT, start_new_session=True)
-    got = []
-
-    def forward(signum, frame):
-        got.append(signum)
-        try:
-            os.killpg(proc.pid, signum)
-        except ProcessLookupError:
-            pass
-
-    found = {s: signal.signal(s, forward) for s in FORWARDED}
-    try:
-        rc = proc.wait()
-        deadline = time.monotonic() + GROUP_WAIT_S
-        while got and time.monotonic() < deadline:  # the workers may still be writing their checkpoints
-            try:
-                os.killpg(proc.pid, 0)
-            except ProcessLookupError:
-                break
-            time.sleep(0.2)
-    finally:
-        for s, h in found.items():
-            signal.signal(s, h)
-    return rc, (got[0] if got else None)
-
-
-def execute(cmds, dry_run: bool = False, log=print) -> int:
-    """Run the commands one after another (each a multirun its launcher parallelises); returns
-    the number of failed commands. A signal (kill, Ctrl-C) stops every run at a checkpoint and
-    exits with 128 + its number: rerun the same command to resume."""
-    failed = 0
-    for i, c in enumerate(cmds):
-        log(f"[{i + 1}/{len(cmds)}] {c.jobs} job(s): {c.shell()}")
-        if dry_run:
-            continue
-        t0 = time.time()
-        rc, signum = run_forwarding_signals(c.argv)
-        log(f"[{i + 1}/{len(cmds)}] exit {rc} after {time.time() - t0:.0f} s")
-        if signum is not None:
-            log(f"stopped by {signal.Signals(signum).name}, passed on to the runs started here (local runs checkpoint and "
-                "stop; jobs already queued on a cluster go on); rerun the same command to resume")
-            raise SystemExit(128 + signum)
-        failed += rc != 0
-    return failed
 
 
 def parse_duration(text: str) -> float:

@@ -553,7 +553,7 @@ STAGE_LABEL = {"tune": "tune", "fine-tune": "baseline"}  # fine-tuning stage -> 
 
 def _cells(base: Path, labels, agents, members_of) -> dict:
     """{(label, agent): (base/label/agent, [results.json of each member])}: the study's ensemble layout."""
-    from experiments.reproduce import expected_results, run_dir
+    from experiments.jobs import expected_results, run_dir
 
     return {(lb, a): (run_dir(base, lb, a), list(expected_results(base, lb, a, members_of(lb), False).values()))
             for lb in labels for a in agents}
@@ -576,7 +576,7 @@ def fine_tune_cells(root: Path, label: str, agents=AGENT_NAMES, variant: str | N
 
 def _short_run(episodes: int | None, warmup: int) -> list[str]:
     """Overrides of a run shortened to ``episodes`` (the warm-up lowered to fit, as the study does)."""
-    from experiments.reproduce import short_warmup
+    from experiments.jobs import short_warmup
 
     if episodes is None:
         return []
@@ -592,7 +592,7 @@ def _done(cells: dict, key, archive: Path | None) -> bool:
 def source_commands(root: Path, agents=AGENT_NAMES, labels=tuple(SOURCES), episodes: int | None = None,
                     extra=(), archive: Path | None = None, python: str = sys.executable) -> list:
     """One Hydra multirun per source label, over its agents whose run is neither finished nor archived."""
-    from experiments.reproduce import Command, preset_warmup
+    from experiments.jobs import Command, preset_warmup
 
     cmds = []
     cells = source_cells(root, agents, labels)
@@ -613,7 +613,7 @@ def fine_tune_commands(root: Path, label: str, agents=AGENT_NAMES, episodes: int
                        python: str = sys.executable) -> list:
     """The multirun of fine-tuning setting ``label`` over its agents not finished (nor archived in
     out/fine_tune) whose source is finished (or archived in out/source)."""
-    from experiments.reproduce import Command
+    from experiments.jobs import Command
 
     src_label = FINE_TUNE[label]
     _, seed, members = SOURCES[src_label]
@@ -716,7 +716,7 @@ def _won_fraction_figure(records, dest: Path) -> None:
 
 def study_status(root: Path, out: Path, agents=AGENT_NAMES, variant: str | None = None) -> str:
     """What of the transfer study is finished under ``root`` and archived in ``out``."""
-    from experiments.reproduce import episodes_done
+    from experiments.jobs import episodes_done
 
     lines = [f"transfer study under {root} (results in {out}):"]
     for (lb, a), (_, res) in source_cells(root, agents).items():
@@ -742,7 +742,7 @@ def study_status(root: Path, out: Path, agents=AGENT_NAMES, variant: str | None 
 def reproduce(argv=None) -> int:
     """``python -m experiments.reproduce transfer``: every stage of the transfer study, restartable."""
     from experiments.archive import archive_finished, restore
-    from experiments.reproduce import execute
+    from experiments.jobs import execute
 
     ap = argparse.ArgumentParser(prog="python -m experiments.reproduce transfer", description=REPRODUCE_DOC,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -28,7 +28,7 @@ import torch
 
 from aerorl.agents.networks import Critics, EnsembleMLP, layer_params, mlp_backward, mlp_forward_saving
 from aerorl.agents.optim import MemberAdam
-from aerorl.errors import require
+from aerorl.errors import ConfigError, require
 from aerorl.kinds import Device, Integer, Number, Positive, Sizes, check_fields, setting
 
 if TYPE_CHECKING:
@@ -151,6 +151,18 @@ def polyak_update(online: torch.nn.Module, target: torch.nn.Module, tau: float, 
         else:
             w = tau * mask.to(tgt.dtype).reshape(-1)
             tgt.lerp_(src, w if index is None else index.expand(w.view(1, -1))[0])
+
+
+def _algorithms() -> dict:
+    """{class name: class} of the agents of this library (DDPG, TD3, SAC): the classes an agent file
+    may name. Found among OffPolicyAgent's subclasses, so that this module imports none of them."""
+    out, todo = {}, list(OffPolicyAgent.__subclasses__())
+    while todo:
+        c = todo.pop()
+        todo += c.__subclasses__()
+        if c.__module__.startswith("aerorl.agents."):
+            out[c.__name__] = c
+    return out
 
 
 class OffPolicyAgent:
@@ -376,10 +388,20 @@ class OffPolicyAgent:
         """
         from aerorl.agents.io import load_agent, load_into
 
-        if isinstance(self_or_cls, type):
-            return load_agent(path, cls=self_or_cls, env=env, device=device)
-        load_into(self_or_cls, path)
-        return self_or_cls
+        if not isinstance(self_or_cls, type):
+            load_into(self_or_cls, path)
+            return self_or_cls
+        agent = load_agent(path, _algorithms(), cls=None if self_or_cls is OffPolicyAgent else self_or_cls, device=device)
+        if env is not None:
+            import gymnasium as gym
+
+            probe = env if isinstance(env, gym.Env) else env()
+            obs_dim, act_dim, _, _ = box_spaces(probe)
+            if (obs_dim, act_dim) != (agent.obs_dim, agent.act_dim):
+                raise ConfigError(f"env={probe!r} is not allowed: its spaces give obs_dim={obs_dim}, act_dim={act_dim}; "
+                                  f"the agent of {path} has obs_dim={agent.obs_dim}, act_dim={agent.act_dim}")
+            agent.env, agent.env_factory = probe, (None if isinstance(env, gym.Env) else env)
+        return agent
 
     def learn(self, total_steps: int | None = None, *, callback: "Callback | Sequence[Callback] | None" = None,
               eval_env: Any = None, eval_freq: int = 0, n_eval_episodes: int = 5, learning_starts: int = 1000,

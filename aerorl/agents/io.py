@@ -169,19 +169,15 @@ def load_into(agent, path) -> None:
     agent.num_timesteps = int(meta.get("num_timesteps", 0))
 
 
-def load_agent(path, cls=None, env=None, device: str | None = None):
-    """The agent of agent file ``path``, built from the file alone. ``cls``: the class asked for
-    (None or the base class: the file's own); ``env``: kept for a later ``learn``."""
-    from aerorl.agents import AGENTS
-    from aerorl.agents.base import OffPolicyAgent
-
+def load_agent(path, classes: dict, cls=None, device: str | None = None):
+    """The agent of agent file ``path``, built from the file alone. ``classes``: {algorithm name: class}
+    of the agents a file may hold; ``cls``: the class asked for (None: the file's own)."""
     path = Path(path)
     meta, state = read_agent_file(path)
-    classes = {c.__name__: c for c in AGENTS.values()}
     algo = meta["algo"]
     if algo not in classes:
         raise FileFormatError(path, f"holds an agent of algorithm {algo!r}; known: {sorted(classes)}")
-    if cls is not None and cls is not OffPolicyAgent and cls.__name__ != algo:
+    if cls is not None and cls.__name__ != algo:
         raise FileFormatError(path, f"holds a {algo} agent, not a {cls.__name__}: load it with aerorl.agents.{algo}.load")
     cls = classes[algo]
     check_sizes(meta, state, cls, path)
@@ -198,15 +194,4 @@ def load_agent(path, cls=None, env=None, device: str | None = None):
         raise FileFormatError(path, f"its metadata does not describe a {algo} agent ({type(err).__name__}: {err})") from None
     _load_state(agent, state, path)
     agent.num_timesteps = int(meta.get("num_timesteps", 0))
-    if env is not None:
-        import gymnasium as gym
-
-        from aerorl.agents.base import box_spaces
-
-        probe = env if isinstance(env, gym.Env) else env()
-        obs_dim, act_dim, _, _ = box_spaces(probe)
-        if (obs_dim, act_dim) != (agent.obs_dim, agent.act_dim):
-            raise ConfigError(f"env={probe!r} is not allowed: its spaces give obs_dim={obs_dim}, act_dim={act_dim}; "
-                              f"the agent of {path} has obs_dim={agent.obs_dim}, act_dim={agent.act_dim}")
-        agent.env, agent.env_factory = probe, (None if isinstance(env, gym.Env) else env)
     return agent

@@ -85,11 +85,8 @@ def grid(name: str) -> dict:
 
 def grid_name(solver: dict) -> str:
     """The name of the grid that the solver parameters ``solver`` (a dict of CfdParams keys, missing
-    keys at CfdParams' defaults) run on, or ``custom`` if no named grid matches them."""
-    from aerorl.cfd.solver import CfdParams
-
-    default = CfdParams()
-    values = {k: solver.get(k, getattr(default, k)) for k in GRID_KEYS}
+    keys at CfdParams' defaults: the reference grid's) run on, or ``custom`` if no named grid matches them."""
+    values = {k: solver.get(k, GRIDS[REFERENCE][k]) for k in GRID_KEYS}
     for name, keys in GRIDS.items():
         if all(values[k] == v for k, v in keys.items()):
             return name

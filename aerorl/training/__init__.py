@@ -11,16 +11,18 @@
 ``settings``       what the configuration means to the agent, results.json and a resume
 =================  ===========================================================================
 
-The files a run writes are defined in :mod:`aerorl.run_format`.
+The files a run writes are defined in :mod:`aerorl.run_format`. The package imports the parts
+below the loop only (``aerorl.training.loop.Trainer``, re-exported by :mod:`aerorl.trainer`, is
+the top of the training stack): an agent's ``learn`` (:mod:`aerorl.training.learner`) uses
+these parts without importing the loop, so that the import graph has no cycle.
 """
 
 from aerorl.training.evaluator import DONE, TRAIN, TRAINED, WAIT, SnapshotEvaluator
-from aerorl.training.loop import Episode, Trainer
 from aerorl.training.recorder import TrainingRecorder, load_training_paths
 from aerorl.training.rollout import Rollout, deterministic_actions, test_policy
 from aerorl.training.settings import agent_kwargs, key_settings, run_config
 from aerorl.training.signals import CheckpointOnSignal
 
-__all__ = ["DONE", "TRAIN", "TRAINED", "WAIT", "CheckpointOnSignal", "Episode", "Rollout", "SnapshotEvaluator",
-           "Trainer", "TrainingRecorder", "agent_kwargs", "deterministic_actions", "key_settings",
-           "load_training_paths", "run_config", "test_policy"]
+__all__ = ["DONE", "TRAIN", "TRAINED", "WAIT", "CheckpointOnSignal", "Rollout", "SnapshotEvaluator",
+           "TrainingRecorder", "agent_kwargs", "deterministic_actions", "key_settings", "load_training_paths",
+           "run_config", "test_policy"]

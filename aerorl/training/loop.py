@@ -40,7 +40,7 @@ from aerorl.training.evaluator import DONE, TRAIN, SnapshotEvaluator
 from aerorl.training.metrics import EpisodeMetrics
 from aerorl.training.recorder import TrainingRecorder
 from aerorl.training.rollout import test_policy
-from aerorl.training.report import job_label, log, to_log_files
+from aerorl.training.report import job_label, log, summary, to_log_files
 from aerorl.training.settings import TrainConfig, agent_kwargs, key_settings, run_config, without_user_keys
 from aerorl.training.signals import CheckpointOnSignal
 from aerorl.training.tblog import StepMetrics, flat_hparams, log_config_text, log_hparams, log_updates
@@ -96,7 +96,7 @@ class Trainer:
     """
 
     def __init__(self, cfg, run_dir, progress: bool | None = None):
-        from aerorl.trainer import validate  # the configuration check (aerorl.trainer owns it)
+        from aerorl.config_schema import validate  # the one check of a configuration
 
         validate(cfg)
         self.cfg = cfg
@@ -284,8 +284,6 @@ class Trainer:
         import logging
 
         if any(isinstance(h, logging.FileHandler) for h in logging.getLogger().handlers):
-            from aerorl.train import summary
-
             to_log_files(summary(results) + f"\noutputs in {self.run_dir}")
 
     def _train_tick(self, training: np.ndarray, warmup: int, B: int) -> None:

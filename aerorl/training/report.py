@@ -55,3 +55,15 @@ def to_log_files(text: str) -> None:
         for h in handlers:
             if record.levelno >= h.level:
                 h.handle(record)
+
+
+def summary(results: list[dict]) -> str:
+    """One line per member: won or lost, its test return and tests, steps, episodes and wall time."""
+    lines = []
+    for r in results:
+        verdict = "WON" if r["won"] else "LOST"
+        tests = ", ".join(f"{k}: {v['won']}/{v['total']}" for k, v in r["tests"].items())
+        lines.append(f"{verdict}  {r['agent']} seed {r['member_seed']}: test return {r['test_return']:.2f} "
+                     f"({tests}); {r['steps']} steps, {r['episodes']} episode{'s' if r['episodes'] != 1 else ''}, "
+                     f"{r['wall_time']:.0f} s")
+    return "\n".join(lines)
