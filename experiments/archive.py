@@ -59,6 +59,9 @@ TOP_FILES = (rf.CONFIG, ".hydra/overrides.yaml")
 TRIAL_FILES = (rf.RESULTS, rf.EVAL, rf.TEST_TRAJECTORY, rf.POLICY, rf.NETWORKS)
 JOB_PROVENANCE = "provenance.json"  # a CFD job's: written by experiments.reproduce when it starts the job
 RUN_FILES = (rf.CONFIG, JOB_PROVENANCE)  # of each run directory below a cell (seed_S, seeds_A-B)
+# the test sets whose trajectories an archive keeps whole (the study's figures draw them: the first
+# test set of Task 2, and Task 1's B); of the others, one row per target (compact_trajectories)
+FIGURE_SETS = ("fixed", "eval4")
 
 
 def cell_archive(archive, preset: str, agent: str) -> Path:
@@ -183,9 +186,35 @@ def _write_tar(entries, dest: Path, preset: int = 9) -> Path:
     return dest
 
 
+def compact_trajectories(dest: Path, whole, targets: bool = True) -> bool:
+    """Rewrite the archive ``dest`` with each trial's test_trajectory.csv holding every row of the
+    sets in ``whole`` and, of every other set, the first row of each target (its position, which
+    the Task 2 target map reads; ``targets=False``: no row); every other file as it is. The
+    verdicts and returns of every set stay in results.json. Whether anything was dropped."""
+    entries, dropped = [], False
+    with tarfile.open(dest, "r:xz") as tar:
+        for m in tar.getmembers():
+            data = tar.extractfile(m).read()
+            if m.name.endswith(rf.TEST_TRAJECTORY):
+                lines = data.decode().splitlines(keepends=True)
+                seen, kept = set(), lines[:1]
+                for x in lines[1:]:
+                    name, target = x.split(",", 2)[:2]
+                    if name in whole or (targets and (name, target) not in seen):
+                        kept.append(x)
+                    seen.add((name, target))
+                dropped |= len(kept) < len(lines)
+                data = "".join(kept).encode()
+            entries.append((m.name, data))
+    if dropped:
+        _write_tar(entries, dest)
+    return dropped
+
+
 def pack(cell: Path, results: list[Path], dest: Path) -> Path:
     """Pack one finished cell (its directory and the results.json of each of its trials) into
-    ``dest``, written atomically; paths inside are relative to the cell directory."""
+    ``dest``, written atomically; paths inside are relative to the cell directory. Test
+    trajectories: those of FIGURE_SETS whole, of the other sets each target's first row."""
     cell = Path(cell)
     missing = [p for p in results if not Path(p).exists()]
     if missing:
@@ -195,7 +224,9 @@ def pack(cell: Path, results: list[Path], dest: Path) -> Path:
         files += [d / f for f in RUN_FILES if (d / f).exists()]
     for d in sorted({Path(p).parent for p in results}):
         files += _trial_files(d)
-    return _tar_files(files, cell, dest)
+    _tar_files(files, cell, dest)
+    compact_trajectories(dest, FIGURE_SETS)
+    return dest
 
 
 def _tar_files(files, base: Path, dest: Path) -> Path:

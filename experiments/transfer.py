@@ -78,23 +78,9 @@ SOURCE_TRAJECTORY_SETS = ("fixed", "eval4")
 def compact_source(dest: Path, keep=SOURCE_TRAJECTORY_SETS) -> bool:
     """Rewrite the archived source ``dest`` with only the ``keep`` sets' rows in each trial's
     test_trajectory.csv (every other file as it is); whether anything was dropped."""
-    import tarfile
+    from experiments.archive import compact_trajectories
 
-    from experiments.archive import _write_tar
-
-    entries, dropped = [], False
-    with tarfile.open(dest, "r:xz") as tar:
-        for m in tar.getmembers():
-            data = tar.extractfile(m).read()
-            if m.name.endswith(rf.TEST_TRAJECTORY):
-                lines = data.decode().splitlines(keepends=True)
-                kept = lines[:1] + [x for x in lines[1:] if x.split(",", 1)[0] in keep]
-                dropped |= len(kept) < len(lines)
-                data = "".join(kept).encode()
-            entries.append((m.name, data))
-    if dropped:
-        _write_tar(entries, dest)
-    return dropped
+    return compact_trajectories(dest, keep, targets=False)
 
 
 def archive_source(run_dir: Path, cell: str, commit: str | None = None, archive: Path = ARCHIVE) -> Path:

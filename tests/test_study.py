@@ -964,3 +964,32 @@ def test_archive_records_provenance_and_reports_unknown_where_absent(tmp_path):
     assert f"| Baseline | sac | 20 | {prov['commit']} |" in md
     assert "| Baseline | ddpg | 20 | unknown | unknown | unknown | unknown | 1 |" in md  # wall time from results.json
     assert "rb_500" not in md and "RB^{500}" not in md  # not archived
+
+
+def test_compacting_an_archive_keeps_whole_sets_and_each_targets_first_row(tmp_path):
+    """A Task 2 cell's archive keeps every row of the sets its figures draw and, of the others, one
+    row per target (the target map reads its position); the other files stay byte for byte."""
+    import io
+
+    from experiments.archive import compact_trajectories
+
+    header = "set,target,target_x,target_y,step,x,y,u,v,beta,action\n"
+    rows = [f"{s},{j},-0.015,0.001,{k},{-(k + 1)},0,-10,0,0,0.5\n" for s, n in (("eval4", 2), ("random100", 3))
+            for j in range(n) for k in range(3)]
+    dest = tmp_path / "sac.tar.xz"
+    with tarfile.open(dest, "w:xz") as tar:
+        for name, data in (("config.yaml", b"a: 1\n"), ("member_00/test_trajectory.csv", (header + "".join(rows)).encode())):
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    assert compact_trajectories(dest, whole=("eval4",))
+    with tarfile.open(dest, "r:xz") as tar:
+        text = tar.extractfile("member_00/test_trajectory.csv").read().decode()
+        assert tar.extractfile("config.yaml").read() == b"a: 1\n"
+    lines = text.splitlines(keepends=True)
+    assert lines[0] == header and lines[1:7] == rows[:6]  # eval4: both targets, every step
+    assert [x.split(",")[:2] + [x.split(",")[4]] for x in lines[7:]] == [["random100", str(j), "0"] for j in range(3)]
+    assert not compact_trajectories(dest, whole=("eval4",))  # nothing left to drop: the archive is not rewritten
+    assert compact_trajectories(dest, whole=("eval4",), targets=False)  # a transfer source: the other sets dropped
+    with tarfile.open(dest, "r:xz") as tar:
+        assert tar.extractfile("member_00/test_trajectory.csv").read().decode().splitlines(keepends=True) == [header] + rows[:6]
