@@ -359,8 +359,19 @@ def wins_grid(rows, metric: str | None = None):
         if r["paper_won"] is not None:
             paper[i, j] = r["paper_won"] / r["paper_of"]
             txt_p[i][j] = f"{r['paper_won']}/{r['paper_of']}"
-    labels = [case_label(p) + (" " + re.sub(r"^won_(ood_)?", "", m) if multi else "") for p, m in lines]
+    labels = [case_label(p) + (" " + re.sub(r"^won_(ood_)?", "", m) if multi else "") + _physics_label(rows, p, m)
+              for p, m in lines]
     return labels, ours, paper, txt_o, txt_p
+
+
+def _physics_label(rows, preset: str, metric: str) -> str:
+    """`` (solver 2, grid c50)``: the solvers and grids of a CFD line's trials (tables.physics_of,
+    counts left out); empty for a low-order line."""
+    found = [r["cfd_physics"] for r in rows if r["preset"] == preset and r["metric"] == metric
+             and r.get("cfd_physics") not in (None, "-")]
+    kinds = dict.fromkeys(part.rsplit(": ", 1)[0] if part.rsplit(": ", 1)[-1].isdigit() else part
+                          for f in found for part in f.split("; "))
+    return f" ({' / '.join(kinds)})" if kinds else ""
 
 
 def wins_heatmap(rows, stem, metric: str | None = None) -> Path | None:

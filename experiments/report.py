@@ -89,7 +89,8 @@ def markdown(rows, table: str, rel: dict | None = None, roots=(), figures=(), ea
         pap = f"{r['paper_won']}/{r['paper_of']}" if r["paper_won"] is not None else "-"
         if r.get("kept"):
             ours += " †"
-        cells = [r["case"], r["agent"]] + ([r["metric"]] if multi else []) + [
+        case = r["case"] + (f" ({r['cfd_physics']})" if r.get("cfd_physics") not in (None, "-") else "")
+        cells = [case, r["agent"]] + ([r["metric"]] if multi else []) + [
             ours, ci, pap, "**!**" if r["flag"] else "", _num(r["fisher_p"], "{:.3f}"),
             _num(r.get("boschloo_p"), "{:.3f}"),
             f"{_num(r['return_mean'])} / {_num(r['return_iqm'])}" if r["n"] else "-",
@@ -101,8 +102,9 @@ def markdown(rows, table: str, rel: dict | None = None, roots=(), figures=(), ea
         lines += ["", f"Rows run: {len(ran)} of {len(rows)}; flagged (Fisher p < 0.05): {sum(bool(r['flag']) for r in ran)}."]
     kept = [r for r in rows if r.get("kept")]
     if kept:
-        lines += ["", f"† {len(kept)} rows are kept from an earlier analysis of runs that are no longer under the "
-                      "roots (not archived): the first reliability statistics below do not include them, the "
+        lines += ["", f"† {len(kept)} rows are kept from an earlier analysis of trials that are not under the "
+                      "roots (a cell that was never archived; the first-generation CFD trials, archived apart in "
+                      "archive_solver1): the first reliability statistics below do not include them, the "
                       "earlier analysis's (last section) do."]
     if rel and rel["agents"]:
         lines += _reliability_lines(rel, "## Reliability over the settings run (stratified bootstrap, 95% CI)")

@@ -11,6 +11,7 @@ format (file names, columns, the results.json reader, the win test); nothing her
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -22,6 +23,7 @@ from aerorl import run_format as rf
 from aerorl.errors import FileFormatError
 from experiments.paper import CONF_DIR
 
+CFD_ENVS = ("cfd", "cfd_variable")  # the env names (conf/env/) that a CFD trial's results.json records
 RETURN_THRESHOLD = 105.0  # Task 1, default reward: "reached the maximum return" (won returns ~109)
 # columns of Trial.history (eval.csv, in aerorl.run_format.EVAL_COLUMNS order)
 EPISODE, STEPS, EVAL_RETURN, EVAL_WON = (rf.EVAL_COLUMNS.index(c) for c in ("episode", "steps", "eval_return", "eval_won"))
@@ -141,6 +143,23 @@ class Trial:
     res: dict = field(repr=False)
     _history: np.ndarray | None = field(default=None, repr=False)
     _traj: dict | None = field(default=None, repr=False)
+
+    def physics(self) -> str | None:
+        """The solver and grid a CFD trial trained on, ``solver 2, grid c50`` (its job's provenance.json
+        gives the solver's version, its results.json the named grid; "not recorded" where they do
+        not say); None for a low-order trial."""
+        if self.res.get("env") not in CFD_ENVS:
+            return None
+        prov = self.dir.parent / "provenance.json"
+        version = None
+        if prov.is_file():
+            try:
+                version = json.loads(prov.read_text()).get("solver_version")
+            except (OSError, ValueError, AttributeError):
+                version = None
+        grid = (self.res.get("settings") or {}).get("cfd_grid")
+        return (f"solver {version if version is not None else 'not recorded'}, "
+                f"grid {grid if grid is not None else 'not recorded'}")
 
     @property
     def history(self) -> np.ndarray:

@@ -8,6 +8,7 @@ Knows the trials (experiments.runs), the statistics (experiments.stats) and the 
 from __future__ import annotations
 
 import csv
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,8 @@ def table_rows(trials, table: str, presets=None, paper=None) -> list[dict]:
                        "ci_lo": lo if n else None, "ci_hi": hi if n else None,
                        "paper_won": pk, "paper_of": pn}
                 compare_with_paper(row)
+                if preset in CFD_PRESETS:  # which solver and grid each trial trained on
+                    row["cfd_physics"] = physics_of(ts)
                 rets = np.array([t.test_return for t in ts])
                 row["return_mean"] = float(rets.mean()) if n else None
                 row["return_iqm"] = iqm(rets) if n else None
@@ -90,6 +93,18 @@ def table_rows(trials, table: str, presets=None, paper=None) -> list[dict]:
                     row["steps_to_105"], row["reached_105"] = "-", None
                 rows.append(row)
     return rows
+
+
+CFD_PRESETS = {p for ps in CFD_TABLES.values() for p in ps}
+# the solver of a kept CFD row whose analysis recorded none: every analysis since the trials record
+# their solver and grid does; the ones before counted the first-generation trials only
+EARLIER_CFD = "first-generation solver, grid not recorded"  # its trials: docs/results/study/archive_solver1
+
+
+def physics_of(trials) -> str:
+    """The solvers and grids of CFD trials, with their counts: ``solver 2, grid c50: 20`` (``-``: none)."""
+    counts = Counter(t.physics() for t in trials)
+    return "; ".join(f"{k}: {n}" for k, n in sorted(counts.items())) or "-"
 
 
 def compare_with_paper(row: dict) -> dict:
@@ -201,12 +216,13 @@ CSV_FIELDS = ["table", "preset", "case", "agent", "metric", "n", "won", "rate", 
 def write_csv(rows, path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    fields = CSV_FIELDS + (["cfd_physics"] if any("cfd_physics" in r for r in rows) else [])  # a table with a CFD row
     with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: ("" if r.get(k) is None else (f"{r[k]:.4f}" if isinstance(r[k], float) else r[k]))
-                        for k in CSV_FIELDS})
+                        for k in fields})
 
 
 def keep_earlier_rows(rows, prev: dict) -> dict | None:
@@ -223,5 +239,7 @@ def keep_earlier_rows(rows, prev: dict) -> dict | None:
         o = old.get((r["preset"], r["agent"], r["metric"]))
         if not r["n"] and o is not None:
             rows[i] = compare_with_paper({**o, "kept": True})
+            if r["preset"] in CFD_PRESETS:  # an analysis that did not record them predates the campaign's (solver 2)
+                rows[i].setdefault("cfd_physics", EARLIER_CFD)
             kept += 1
     return (prev.get("earlier_reliability") or prev.get("reliability")) if kept else None

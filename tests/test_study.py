@@ -993,3 +993,45 @@ def test_compacting_an_archive_keeps_whole_sets_and_each_targets_first_row(tmp_p
     assert compact_trajectories(dest, whole=("eval4",), targets=False)  # a transfer source: the other sets dropped
     with tarfile.open(dest, "r:xz") as tar:
         assert tar.extractfile("member_00/test_trajectory.csv").read().decode().splitlines(keepends=True) == [header] + rows[:6]
+
+
+def _cfd_trial(d: Path, agent: str, seed: int, grid: str | None, solver: int | None):
+    fake_trial(d, "baseline", agent, seed, True, env="cfd")
+    res = json.loads((d / "results.json").read_text())
+    res["episodes"] = 500
+    if grid is not None:
+        res["settings"]["cfd_grid"] = grid
+    (d / "results.json").write_text(json.dumps(res))
+    if solver is not None:
+        (d.parent / "provenance.json").write_text(json.dumps({"solver_version": solver}))
+
+
+def test_a_cfd_row_says_which_solver_and_grid_each_trial_used(tmp_path):
+    from experiments import figures as F
+
+    for s in range(2):  # a job of the campaign (its provenance names solver 2), and a first-generation trial
+        _cfd_trial(tmp_path / "cfd" / "sac" / "seeds_0-1" / f"member_{s:02d}", "sac", s, "c50", 2)
+    _cfd_trial(tmp_path / "old" / "ddpg" / "seed_0", "ddpg", 0, None, None)
+    trials = RUNS.collect(tmp_path)
+    assert sorted((t.preset, t.physics()) for t in trials) == [
+        ("cfd", "solver 2, grid c50"), ("cfd", "solver 2, grid c50"), ("cfd", "solver not recorded, grid not recorded")]
+    rows = T.table_rows(trials, "table4", presets=["baseline", "cfd"])
+    cfd = {r["agent"]: r["cfd_physics"] for r in rows if r["preset"] == "cfd"}
+    assert cfd == {"sac": "solver 2, grid c50: 2", "ddpg": "solver not recorded, grid not recorded: 1", "td3": "-"}
+    assert all("cfd_physics" not in r for r in rows if r["preset"] == "baseline")
+    text = REP.markdown(rows, "table4")
+    assert "| CFD (solver 2, grid c50: 2) | sac |" in text and "| CFD | td3 | not run |" in text
+    T.write_csv(rows, tmp_path / "t.csv")
+    header = (tmp_path / "t.csv").read_text().splitlines()[0]
+    assert header.endswith(",kept,cfd_physics")
+    T.write_csv([r for r in rows if r["preset"] == "baseline"], tmp_path / "lo.csv")
+    assert (tmp_path / "lo.csv").read_text().splitlines()[0].endswith(",kept")  # a low-order table: no such column
+    labels = F.wins_grid(rows)[0]
+    assert labels == ["Baseline", "CFD (solver not recorded, grid not recorded / solver 2, grid c50)"]  # rows in agent order
+    # a row kept from an earlier analysis that did not record them says so
+    prev = {"rows": [{**r, "n": 2, "won": 2} for r in rows if r["preset"] == "cfd" and r["agent"] == "td3"]}
+    for r in prev["rows"]:
+        r.pop("cfd_physics")
+    fresh = T.table_rows([t for t in trials if t.agent != "td3"], "table4", presets=["cfd"])
+    T.keep_earlier_rows(fresh, prev)
+    assert [r["cfd_physics"] for r in fresh if r["agent"] == "td3"] == [T.EARLIER_CFD]
