@@ -56,7 +56,7 @@ from aerorl.kinds import (  # noqa: F401  (the kinds, re-exported: where they we
 
 __all__ = ["SCHEMA", "Boolean", "Check", "Choice", "Device", "ListOf", "Node", "Integer", "Number", "Optional",
            "Pair", "Probability", "Sizes", "Text", "available_memory", "buffer_bytes", "check_memory", "clamp_warmup",
-           "network_bytes", "register_configs", "unlisted", "validate"]
+           "network_bytes", "register_configs", "unlisted", "validate", "with_defaults"]
 
 
 # ---------------------------------------------------------------------------------------- the schema
@@ -151,6 +151,29 @@ def unlisted(plain: dict, node: Check = None, prefix: str = "") -> list:
             out.append(path)
         else:
             out += unlisted(v, declared[k], path)
+    return out
+
+
+def with_defaults(plain: dict, node: Check = None) -> dict:
+    """A plain configuration with every key it lacks at its dataclass default (a copy; the ``agent``
+    and ``env`` nodes by their ``name`` and ``physics_model``). Two configurations that differ only in
+    keys one of them leaves at the default are then equal: a run folder written before a key was
+    added to ``conf/`` (conf/ leaving it to the dataclass) still resumes."""
+    node = SCHEMA if node is None else node
+    if isinstance(node, Switch) and isinstance(plain, dict):
+        which = plain.get(node.on, node.default)
+        if not isinstance(which, str) or which not in node.kind.options:
+            return plain
+        node = node.nodes(which)
+    if not isinstance(node, Node) or not isinstance(plain, dict):
+        return plain
+    out = dict(plain)
+    if node.fields is not None:
+        for k, v in defaults_of(node.fields, skip=node.ignored).items():
+            out.setdefault(k, v)
+    for k, kind in node.known().items():
+        if isinstance(out.get(k), dict):
+            out[k] = with_defaults(out[k], kind)
     return out
 
 

@@ -123,3 +123,26 @@ def test_the_reference_in_the_docs_is_generated_from_the_dataclasses():
     text = (CONF.parent / "docs" / "configuration.md").read_text()
     begin, end = "<!-- generated: python -m aerorl.config_schema -->\n", "<!-- end of the generated section -->"
     assert text[text.index(begin) + len(begin):text.index(end)] == reference()
+
+
+@pytest.mark.parametrize("env", ["low_order", "cfd"])
+def test_a_run_saved_without_the_keys_conf_did_not_name_still_resumes(compose_cfg, env):
+    """A checkpoint written before conf/ named every key (env.task.ring_*, env.physics.cl_amp, ...,
+    env.cfd.solver.plate_angle_deg were the dataclasses' alone) matches the run composed today: a
+    key absent is a key at its default. A key at another value still does not match."""
+    from aerorl.training.settings import run_config
+
+    cfg = compose_cfg(f"env={env}", "checkpoint_every=10")
+    old = OmegaConf.to_container(cfg, resolve=True)
+    for k in ("ring_r_min", "ring_r_max", "ring_half_angle_deg"):
+        del old["env"]["task"][k]
+    if env == "low_order":
+        for k in ("cl_amp", "cd_mean", "cd_amp"):
+            del old["env"]["physics"][k]
+    else:
+        del old["env"]["cfd"]["solver"]["plate_angle_deg"]
+    assert run_config(old) == run_config(cfg)
+    old["env"]["task"]["ring_r_min"] = 1.6
+    assert run_config(old) != run_config(cfg)
+    odd = run_config({"env": "not a mapping", "agent": []})  # a received file: no crash, and no match
+    assert odd["env"] == "not a mapping" and odd["agent"] == [] and odd != run_config(cfg)

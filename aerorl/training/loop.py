@@ -41,7 +41,7 @@ from aerorl.training.metrics import EpisodeMetrics
 from aerorl.training.recorder import TrainingRecorder
 from aerorl.training.rollout import test_policy
 from aerorl.training.report import job_label, log, summary, to_log_files
-from aerorl.training.settings import TrainConfig, agent_kwargs, key_settings, run_config, without_user_keys
+from aerorl.training.settings import TrainConfig, agent_kwargs, key_settings, run_config
 from aerorl.training.signals import CheckpointOnSignal
 from aerorl.training.tblog import StepMetrics, flat_hparams, log_config_text, log_hparams, log_updates
 
@@ -542,9 +542,11 @@ class Trainer:
         plain = checkpoint.read_meta(d)
         saved = plain.get("config")
         mine = self._run_config()
+        theirs = run_config(saved) if isinstance(saved, dict) else None
         if isinstance(saved, dict) and "checkpoint_every" not in saved:  # written when it was free on every resume
             mine.pop("checkpoint_every", None)
-        if not isinstance(saved, dict) or without_user_keys(saved) != mine:
+            theirs.pop("checkpoint_every", None)
+        if theirs is None or theirs != mine:
             raise ConfigError(f"{self.run_dir} holds a checkpoint of another configuration; resume it with the "
                               f"same settings (see {self.run_dir / rf.CONFIG}) or use a new run directory")
         checkpoint.restore(d, plain, self, self.buffer, self.agent.device, "a checkpoint of this run")

@@ -131,15 +131,21 @@ def take_user_keys(loaded, mine) -> str | None:
 def free_on_resume(cfg) -> tuple:
     """The keys of FREE_ON_RESUME that a resume of ``cfg`` may change: on the CFD, checkpoint_every
     sets where the members are held for a checkpoint (aerorl.training.loop), so it stays."""
-    cfd = (cfg.get("env") or {}).get("physics_model", "low_order") == "cfd"  # a DictConfig or a plain dict
+    env = cfg.get("env")  # a DictConfig or a plain dict (a checkpoint's, which may hold anything)
+    cfd = hasattr(env, "get") and env.get("physics_model", "low_order") == "cfd"
     return tuple(k for k in FREE_ON_RESUME if not (cfd and k == "checkpoint_every"))
 
 
 def run_config(cfg) -> dict:
-    """The configuration that determines a run's numbers (what a resume must match)."""
+    """The configuration that determines a run's numbers (what a resume must match), of a composed
+    configuration or of the plain one a checkpoint holds: every key at its default where absent
+    (aerorl.config_schema.with_defaults: a checkpoint written before conf/ named a key still
+    matches), without the keys a resume may change and the user's (USER_KEYS)."""
     from omegaconf import OmegaConf
 
-    c = OmegaConf.to_container(cfg, resolve=True)
+    from aerorl.config_schema import with_defaults
+
+    c = with_defaults(OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg))
     for k in free_on_resume(cfg):
         c.pop(k, None)
     if not c.get("record_training", False):  # as in checkpoints written before the key existed
