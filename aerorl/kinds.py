@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import os
 from typing import Callable
 
@@ -45,7 +46,8 @@ def fail(key: str, value, allowed: str, note: str = "") -> None:
 
 
 def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+    """A real number that is not a boolean: Python's, or numpy's scalars (registered as numbers.Real)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 class Check:
@@ -201,6 +203,8 @@ class ListOf(Check):
         self.allowed = what or f"{n} of {item.allowed.replace('a ', '', 1).replace('an ', '', 1)}"
 
     def __call__(self, value, key):
+        if hasattr(value, "tolist") and getattr(value, "ndim", None) == 1:  # a 1-D numpy array, as a list
+            value = value.tolist()
         if not isinstance(value, (list, tuple)):
             fail(key, value, self.allowed, f"; {_given(value)} was given")
         if len(value) < self.min_len or (self.max_len is not None and len(value) > self.max_len):
@@ -310,8 +314,6 @@ class Switch(Check):
             raise ConfigError(f"{key}.{self.on} is missing: {self.kind.allowed}")
         which = self.kind(value.get(self.on, self.default), f"{key}.{self.on}")
         return self.nodes(which)(value, key)
-
-
 
 
 # ---------------------------------------------------------------------------------------- settings
