@@ -130,7 +130,7 @@ def test_a_run_saved_without_the_keys_conf_did_not_name_still_resumes(compose_cf
     """A checkpoint written before conf/ named every key (env.task.ring_*, env.physics.cl_amp, ...,
     env.cfd.solver.plate_angle_deg were the dataclasses' alone) matches the run composed today: a
     key absent is a key at its default. A key at another value still does not match."""
-    from aerorl.training.settings import run_config
+    from aerorl.training.loop import resume_config as run_config
 
     cfg = compose_cfg(f"env={env}", "checkpoint_every=10")
     old = OmegaConf.to_container(cfg, resolve=True)

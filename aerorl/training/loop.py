@@ -46,6 +46,16 @@ from aerorl.training.signals import CheckpointOnSignal
 from aerorl.training.tblog import StepMetrics, flat_hparams, log_config_text, log_hparams, log_updates
 
 
+def resume_config(cfg) -> dict:
+    """What a checkpoint records of its run's configuration and a resume compares: run_config with
+    every absent key at its default (aerorl.config_schema.with_defaults), so that a checkpoint written
+    before conf/ named a key (it was the dataclass's alone) still matches."""
+    from omegaconf import OmegaConf
+
+    from aerorl.config_schema import with_defaults
+
+    return run_config(with_defaults(OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)))
+
 
 @dataclass
 class Episode:
@@ -531,7 +541,7 @@ class Trainer:
             self._write_history(e)
 
     def _run_config(self) -> dict:
-        return run_config(self.cfg)
+        return resume_config(self.cfg)
 
     def load_checkpoint(self) -> bool:
         """Continue from the run directory's checkpoint, if it has one; every file is checked first
@@ -542,7 +552,7 @@ class Trainer:
         plain = checkpoint.read_meta(d)
         saved = plain.get("config")
         mine = self._run_config()
-        theirs = run_config(saved) if isinstance(saved, dict) else None
+        theirs = resume_config(saved) if isinstance(saved, dict) else None
         if isinstance(saved, dict) and "checkpoint_every" not in saved:  # written when it was free on every resume
             mine.pop("checkpoint_every", None)
             theirs.pop("checkpoint_every", None)

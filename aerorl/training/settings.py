@@ -138,14 +138,11 @@ def free_on_resume(cfg) -> tuple:
 
 def run_config(cfg) -> dict:
     """The configuration that determines a run's numbers (what a resume must match), of a composed
-    configuration or of the plain one a checkpoint holds: every key at its default where absent
-    (aerorl.config_schema.with_defaults: a checkpoint written before conf/ named a key still
-    matches), without the keys a resume may change and the user's (USER_KEYS)."""
+    configuration or of the plain one a checkpoint holds: without the keys a resume may change and
+    the user's (USER_KEYS)."""
     from omegaconf import OmegaConf
 
-    from aerorl.config_schema import with_defaults
-
-    c = with_defaults(OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg))
+    c = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
     for k in free_on_resume(cfg):
         c.pop(k, None)
     if not c.get("record_training", False):  # as in checkpoints written before the key existed
