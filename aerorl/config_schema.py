@@ -28,7 +28,6 @@ reports those errors under the keys as typed too.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 
 from aerorl.errors import ConfigError
@@ -411,21 +410,18 @@ def _nodes() -> list:
 def reference() -> str:
     """The tables of every configuration key, its default and what it allows, generated from the
     dataclasses (``python -m aerorl.config_schema``: docs/configuration.md holds them)."""
-    from aerorl.kinds import KIND
-
     lines = []
     for prefix, cls, skip, where in _nodes():
-        fields = [f for f in dataclasses.fields(cls) if f.name not in skip and f.metadata.get("in_conf", True)
-                  and KIND in f.metadata]
-        if not fields:
+        kinds, defaults = kinds_of(cls, skip), defaults_of(cls, skip)  # the fields of a configuration, as Node reads them
+        if not kinds:
             continue
         lines += ["", f"`{cls.__module__}.{cls.__name__}`" + (f" ({where})" if where else "") + ":", "",
                   "| key | default | allowed |", "|---|---|---|"]
-        for f in fields:
-            d = list(f.default) if isinstance(f.default, tuple) else f.default
+        for name, kind in kinds.items():
+            d = defaults[name]
             shown = ("null" if d is None else str(d).lower() if isinstance(d, bool) else
                      "[" + ", ".join(map(str, d)) + "]" if isinstance(d, list) else f"{d}")
-            lines.append(f"| `{prefix}{f.name}` | {shown} | {f.metadata[KIND].documented} |")
+            lines.append(f"| `{prefix}{name}` | {shown} | {kind.documented} |")
     return "\n".join(lines[1:]) + "\n"
 
 
