@@ -11,18 +11,21 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 CONF_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
 
 
-@pytest.fixture
-def compose_cfg():
-    """Compose the Hydra configuration of conf/ with overrides, as `python -m aerorl.train` does."""
+def compose_config(*overrides):
+    """The Hydra configuration of conf/ with overrides, as `python -m aerorl.train` composes it (with
+    the dataclasses' defaults and the named CFD grids registered, as the command line does)."""
     from hydra import compose, initialize_config_dir
 
-    import aerorl.train  # noqa: F401  (registers the named CFD grids, as the command line does)
+    import aerorl.train  # noqa: F401  (registers the dataclasses' defaults and the named CFD grids)
 
-    def _compose(*overrides):
-        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            return compose("config", overrides=list(overrides))
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose("config", overrides=list(overrides))
 
-    return _compose
+
+@pytest.fixture
+def compose_cfg():
+    """:func:`compose_config`, as a fixture."""
+    return compose_config
 
 
 SIGNAL_AT_TICK = """

@@ -273,15 +273,12 @@ def test_the_study_trains_the_cfd_row_on_the_training_grid(tmp_path, capsys):
 
     cmds = [c for c in R.plan(["table4"], tmp_path, cfd=True) if any(a.startswith("env=cfd") for a in c.argv)]
     assert cmds
-    from hydra import compose, initialize_config_dir
-
-    from tests.conftest import CONF_DIR
+    from tests.conftest import compose_config
 
     for c in cmds:
         over = [a for a in c.argv if "=" in a and not a.startswith(("hydra.", "-")) and "range(" not in a
                 and not a.startswith(("seed=", "agent="))]
-        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            cfg = compose("config", overrides=over)
+        cfg = compose_config(*over)
         assert grid_name(OmegaConf.to_container(cfg.env.cfd.solver)) == "c50", over
 
 

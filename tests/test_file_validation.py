@@ -96,10 +96,9 @@ OVERRIDES = ["agent=td3", "members=2", "episodes=4", "warmup_episodes=1", "progr
 @pytest.fixture(scope="module")
 def killed_run(tmp_path_factory):
     """A run killed after its first checkpoint (episode 2 of 4)."""
-    from hydra import compose, initialize_config_dir
+    from tests.conftest import compose_config
 
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose("config", overrides=OVERRIDES)
+    cfg = compose_config(*OVERRIDES)
     run = tmp_path_factory.mktemp("killed") / "run"
 
     class Killed(Exception):

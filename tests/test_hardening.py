@@ -43,10 +43,9 @@ def evaluate(capsys, *argv) -> tuple[int, str]:
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
-    from hydra import compose, initialize_config_dir
+    from tests.conftest import compose_config
 
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose("config", overrides=OVERRIDES)
+    cfg = compose_config(*OVERRIDES)
     run = tmp_path_factory.mktemp("finished") / "run"
     Trainer(cfg, run).run()
     return run
