@@ -188,10 +188,16 @@ RATES_4 = [[0.0, 250.0, -400.0, 500.0],
            [0.0, -300.0, 100.0, 0.0],
            [0.0, 200.0, -150.0, 350.0]]
 RATES_1 = [[300.0], [-200.0], [450.0], [-500.0], [125.0], [0.0]]
+RATES_5 = [r + [x] for r, x in zip(RATES_4, [150.0, -350.0, 425.0, -75.0, 275.0, -450.0])]
+# every plate at the same time-step count (max_cfl 0): groups of 5 plates >= BASIS_MIN_PLATES, so the
+# explicit scheme's corrector goes through its stored streamfunction basis (the 4-plate cases split into smaller groups)
+TINY_BASIS = {**TINY_EXPLICIT, "max_cfl": 0.0, "substeps": 2}
 
 SOLVER_CASES = {  # name: (grid and precision, warmup_convective [c/U0], pitch rates)
     "tiny_explicit_4plates_f64": ({**TINY_EXPLICIT, "precision": "float64"}, 0.5, RATES_4),
     "tiny_crank_nicolson_1plate_f64": ({**TINY_CN, "precision": "float64"}, 0.5, RATES_1),
+    "tiny_explicit_5plates_basis_f64": ({**TINY_BASIS, "precision": "float64"}, 0.5, RATES_5),
+    "tiny_explicit_5plates_basis_f32": ({**TINY_BASIS, "precision": "float32"}, 0.5, RATES_5),
     "c50_4plates_f64": ("c50", 0.2, RATES_4[:4]),
     "c50_4plates_f32": ("c50", 0.2, RATES_4[:4]),
 }
