@@ -12,11 +12,11 @@ from aerorl.agents.base import OffPolicyAgent
 from aerorl.run_format import CHECKPOINT, TRAINING_PATHS
 from aerorl.training import (DONE, TRAIN, TRAINED, WAIT, CheckpointOnSignal, TrainingRecorder, agent_kwargs, key_settings,
                              load_training_paths, test_policy)
-from aerorl.training.loop import Episode, Trainer
+from aerorl.training.loop import Trainer
 
 member_seed = OffPolicyAgent.member_seed
 
-__all__ = ["CHECKPOINT", "DONE", "TRAIN", "TRAINED", "TRAINING_PATHS", "WAIT", "CheckpointOnSignal", "Episode",
+__all__ = ["CHECKPOINT", "DONE", "TRAIN", "TRAINED", "TRAINING_PATHS", "WAIT", "CheckpointOnSignal",
            "Trainer", "TrainingRecorder", "agent_kwargs", "key_settings", "load_training_paths", "member_seed",
            "test_policy", "validate"]
 

@@ -114,7 +114,7 @@ def test_a_cfd_run_keeps_its_checkpoint_spacing_on_resume(uninterrupted, train_s
 
 def test_a_cfd_run_shows_its_progress_inside_episodes(tmp_path, compose_cfg, monkeypatch, capsys):
     """The bar of a CFD run says the control step of the episode, the time per tick and the time left."""
-    from aerorl.training.loop import TickMeter
+    from aerorl.training.progress import TickMeter
     from aerorl.trainer import Trainer
 
     monkeypatch.setattr(TickMeter, "EVERY", 0.0)

@@ -351,7 +351,7 @@ def test_ensemble_progress_bar_and_evaluate_of_the_top_directory(compose_cfg, tm
     returns, won = np.array([r[4] for r in last]), np.array([r[5] for r in last])
     assert "(2 members)" in err and "4/4" in err  # 2 members x 2 episodes
     want = {"won": f"{int((won == 1.0).sum())}/2", "eval_mean": f"{returns.mean():.1f}", "eval_min": f"{returns.min():.1f}"}
-    assert trainer.ensemble_postfix() == want
+    assert trainer.bar.postfix() == want
     assert f"eval_mean={want['eval_mean']}" in err and f"eval_min={want['eval_min']}" in err
     code = evaluate.main([str(run)])
     out = capsys.readouterr().out

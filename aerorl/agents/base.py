@@ -446,7 +446,7 @@ class OffPolicyAgent:
         if reset_num_timesteps:
             self.num_timesteps = 0
             if self._learner is not None:
-                self._learner.obs = None  # the learner starts its episodes anew
+                self._learner.members.obs = None  # the learner starts its episodes anew
         previous = torch.get_num_threads()
         if threads:
             torch.set_num_threads(int(threads))

@@ -1,7 +1,11 @@
 """Training: the loop of the paper's protocol and its parts.
 
 =================  ===========================================================================
-``loop``           :class:`Trainer`: ticks, training steps, outputs of a run
+``loop``           :class:`Trainer`: the protocol's loop and the outputs of a run
+``tick``           :func:`tick`: one control step of every member, shared by the loop and ``learn``
+``observer``       :class:`Observer`: what both loops tell TensorBoard and the progress bar
+``progress``       :class:`ProgressBar`, :class:`TickMeter`: the progress bar, an observer
+``tblog``          :class:`TensorBoard`: the TensorBoard observer and hyper-parameters
 ``evaluator``      :class:`SnapshotEvaluator`: snapshot evaluation and the members' phases
 ``rollout``        the deterministic rollout (evaluation, final test, re-tests): :func:`test_policy`
 ``checkpoint``     the composed state of a trainer written to and read from ``checkpoint/``

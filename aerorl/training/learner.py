@@ -43,9 +43,11 @@ from aerorl import run_format as rf
 from aerorl.buffers import ReplayBuffer
 from aerorl.errors import ConfigError, require
 from aerorl.training import checkpoint
-from aerorl.training.metrics import EpisodeMetrics
+from aerorl.training.observer import notify
+from aerorl.training.progress import ProgressBar
 from aerorl.training.signals import CheckpointOnSignal
-from aerorl.training.tblog import StepMetrics, log_hparams, log_updates
+from aerorl.training.tblog import TensorBoard
+from aerorl.training.tick import Members, tick
 
 Callback = Callable[["Learner"], Union[bool, None]]
 
@@ -78,6 +80,27 @@ def _reset_seed(member_seed: int, episode: int, stream: int) -> int:
 TRAIN_STREAM, EVAL_STREAM, ACTION_STREAM = 0, 1, 2
 
 
+class GymMembers:
+    """The members' Gymnasium envs behind the tick's env interface: ``step(a, mask)`` with actions in
+    [-1, 1] (scaled to each env's bounds), float32 observations (E, obs_dim); an episode that ends
+    is started again by the learner (:meth:`Learner.reset`)."""
+
+    def __init__(self, envs: list, to_env: Callable[[np.ndarray], np.ndarray]):
+        self.envs, self.to_env = envs, to_env
+
+    def step(self, a: np.ndarray, mask=None):
+        require(mask is None, "mask", "None: every member of learn() steps at every tick", mask)
+        act = self.to_env(a)
+        E = len(self.envs)
+        rows, reward = [], np.zeros(E)
+        term, trunc = np.zeros(E, dtype=bool), np.zeros(E, dtype=bool)
+        for e, env in enumerate(self.envs):
+            o2, r, te, tr, _ = env.step(act[e])
+            rows.append(np.asarray(o2, dtype=np.float32).reshape(-1))
+            reward[e], term[e], trunc[e] = float(r), te, tr
+        return np.stack(rows), reward, term, trunc, None
+
+
 class Learner:
     """The state of ``learn`` on an agent: its envs, replay buffer, counters and RNG streams (kept
     on the agent between calls, so that a second ``learn`` continues)."""
@@ -95,13 +118,11 @@ class Learner:
         self.buffer = ReplayBuffer(self.buffer_size, agent.obs_dim, agent.act_dim, E, agent.device, generator=agent.generator)
         self.member_seeds = [agent.member_seed(agent.seed, e) for e in range(E)]
         self.rng = [np.random.default_rng(np.random.SeedSequence([s, ACTION_STREAM])) for s in self.member_seeds]
-        self.episodes = np.zeros(E, dtype=np.int64)
-        self.ep_return = np.zeros(E)
-        self.ep_length = np.zeros(E, dtype=np.int64)
+        self.gym = GymMembers(envs, self.to_env)
+        self.members = Members(E, agent.device)  # observations (None: the episodes start at the next learn) ...
+        self.episodes = np.zeros(E, dtype=np.int64)  # ... and completed training episodes
         self.last_returns = np.full(E, np.nan)  # each member's last finished training episode
         self.evaluations: list[dict] = []  # {"steps", "returns" (E,), "won" (E,) or None}
-        self.obs = None
-        self.metrics = EpisodeMetrics(E, agent.device)
         self.eval_envs = None
         self.target = agent.num_timesteps
 
@@ -115,55 +136,32 @@ class Learner:
         return np.asarray(obs, dtype=np.float32).reshape(-1)
 
     def start_episodes(self) -> None:
-        self.obs = np.stack([self.reset(e) for e in range(self.E)])
-        self.ep_return[:] = 0.0
-        self.ep_length[:] = 0
+        self.members.obs = np.stack([self.reset(e) for e in range(self.E)])
+        self.members.ep_return[:] = 0.0
+        self.members.ep_length[:] = 0
 
     def to_env(self, a: np.ndarray) -> np.ndarray:
         ag = self.agent
         return ag.action_low + (a + 1.0) * 0.5 * (ag.action_high - ag.action_low)
 
     # ------------------------------------------------------------------ one step of every member
-    def step(self, batch_size: int, step_metrics: StepMetrics | None, writers) -> None:
+    def step(self, batch_size: int, observers=()) -> None:
+        """One tick (:func:`aerorl.training.tick.tick`) of every member: at random and without a
+        gradient step for the first ``learning_starts`` steps; an episode that ends starts again."""
         ag, E = self.agent, self.E
-        with torch.no_grad():
-            o = torch.as_tensor(self.obs, device=ag.device).view(E, 1, -1)
-            a = ag.policy(o, deterministic=False).view(E, -1).cpu().numpy()
-        if ag.num_timesteps < self.learning_starts:
-            a = np.stack([g.uniform(-1.0, 1.0, size=ag.act_dim) for g in self.rng]).astype(np.float32)
-        act = self.to_env(a)
-        next_obs = np.empty_like(self.obs)
-        reward, term, trunc = np.zeros(E), np.zeros(E, dtype=bool), np.zeros(E, dtype=bool)
-        for e, env in enumerate(self.envs):
-            o2, r, te, tr, _ = env.step(act[e])
-            next_obs[e], reward[e], term[e], trunc[e] = np.asarray(o2, dtype=np.float32).reshape(-1), float(r), te, tr
-        self.buffer.add(self.obs, a, reward, next_obs, term)
+        explore = np.full(E, ag.num_timesteps < self.learning_starts)
+        _, term, trunc, learn, m = tick(ag, self.buffer, self.members, self.gym, batch_size, training=np.ones(E, dtype=bool),
+                                        explore=explore, rng=self.rng, lockstep=False)
         ag.num_timesteps += 1
         step = ag.num_timesteps
-        if step > self.learning_starts:
-            m = ag.update(self.buffer.sample(batch_size))
-            learn = np.ones(E, dtype=bool)
-            self.metrics.add(m, learn)
-            if step_metrics is not None:
-                for e in step_metrics.add(m, learn):
-                    means = step_metrics.pop(e)
-                    if writers is not None:
-                        log_updates(writers[e], means, step)
-        self.ep_return += reward
-        self.ep_length += 1
-        self.obs = next_obs
+        if m is not None:
+            notify(observers, "updated", m, learn, np.full(E, step))
         for e in np.flatnonzero(term | trunc):
-            self.last_returns[e] = self.ep_return[e]
-            means = self.metrics.pop(e)
-            if writers is not None:
-                w = writers[e]
-                w.add_scalar(rf.TB_TRAIN_RETURN, self.ep_return[e], step)
-                w.add_scalar(rf.TB_TRAIN_LENGTH, self.ep_length[e], step)
-                for k, v in means.items():
-                    w.add_scalar(rf.TENSORBOARD_NAMES.get(k, k), v, step)
+            stats = {"steps": step, **self.members.end_episode(e)}
+            self.last_returns[e] = stats["return"]
+            notify(observers, "episode", e, stats)
             self.episodes[e] += 1
-            self.ep_return[e], self.ep_length[e] = 0.0, 0
-            self.obs[e] = self.reset(e)
+            self.members.obs[e] = self.reset(e)
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, n_episodes: int) -> dict:
@@ -264,7 +262,7 @@ def learn(agent, total_steps: int, *, callback: Callback | Sequence[Callback] | 
             resumed = True
     if not resumed:
         ln.target = agent.num_timesteps + total_steps
-    if resumed or ln.obs is None:
+    if resumed or ln.members.obs is None:
         ln.start_episodes()
     if eval_freq:
         if eval_env is None:
@@ -276,70 +274,48 @@ def learn(agent, total_steps: int, *, callback: Callback | Sequence[Callback] | 
             eval_env = lambda: gym.make(spec)  # noqa: E731
         if ln.eval_envs is None or eval_env is not getattr(ln, "_eval_source", None):
             ln.eval_envs, ln._eval_source = make_envs(eval_env, E, "eval_env"), eval_env
-    writers = None
-    if tensorboard_log is not None:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writers = [SummaryWriter(str(rf.member_dir(tensorboard_log, e, E)), purge_step=agent.num_timesteps + 1 if resumed else None)
-                   for e in range(E)]
-    step_metrics = StepMetrics(E, log_interval, agent.device) if log_interval and writers is not None else None
-    bar = None
+    observers = []
+    tb = None
+    if tensorboard_log is not None:  # the writers open now, dropping a resumed run's events after its checkpoint
+        tb = TensorBoard([rf.member_dir(tensorboard_log, e, E) for e in range(E)],
+                         lambda e: agent.num_timesteps + 1 if resumed else None, log_interval, agent.device)
+        tb.writer(0)
+        observers.append(tb)
     if progress_bar:
-        from tqdm import tqdm
-
-        bar = tqdm(total=ln.target, initial=agent.num_timesteps, unit="step", dynamic_ncols=True,
-                   desc=f"{type(agent).__name__} seed {agent.seed}" + (f" ({E} members)" if E > 1 else ""))
+        observers.append(ProgressBar(ln.target, agent.num_timesteps, f"{type(agent).__name__} seed {agent.seed}"
+                                     + (f" ({E} members)" if E > 1 else ""), "step", E))
     B = int(agent.cfg.batch_size)
     t0, start = time.perf_counter(), agent.num_timesteps
     stopped = False
-    with CheckpointOnSignal(enabled=ckpt_dir is not None) as stop:
-        while agent.num_timesteps < ln.target and not stopped:
-            ln.step(B, step_metrics, writers)
-            n = agent.num_timesteps
-            if eval_freq and n % eval_freq == 0:
-                ev = ln.evaluate(n_eval_episodes)
-                if writers is not None:
+    try:
+        with CheckpointOnSignal(enabled=ckpt_dir is not None) as stop:
+            while agent.num_timesteps < ln.target and not stopped:
+                ln.step(B, observers)
+                n = agent.num_timesteps
+                if eval_freq and n % eval_freq == 0:
+                    ev = ln.evaluate(n_eval_episodes)
                     for e in range(E):
-                        writers[e].add_scalar(rf.TB_EVAL_RETURN, ev["returns"][e], n)
-                        if ev["won"] is not None:
-                            writers[e].add_scalar(rf.TB_EVAL_WON, ev["won"][e], n)
-                if bar is not None:
-                    bar.set_postfix(_eval_postfix(ev))
-            if writers is not None and n % 1000 == 0:
-                rate = (n - start) / max(time.perf_counter() - t0, 1e-9)
-                for w in writers:
-                    w.add_scalar(rf.TB_STEPS_PER_SECOND, rate, n)
-            if bar is not None:
-                bar.update(1)
-            for cb in cbs:
-                if cb(ln) is False:
-                    stopped = True
-            killed = stop.received is not None
-            if ckpt_dir is not None and ((checkpoint_freq and n % checkpoint_freq == 0) or killed):
-                _save(ln, ckpt_dir)
-                if killed:
-                    stop.pass_on()
-    if bar is not None:
-        bar.close()
-    if ckpt_dir is not None:
-        _save(ln, ckpt_dir)
-    if writers is not None:
-        _final_hparams(ln, writers)
-        for w in writers:
-            w.close()
+                        notify(observers, "evaluation", e, n, ev["returns"][e], None if ev["won"] is None else ev["won"][e])
+                if n % 1000 == 0:
+                    rate = (n - start) / max(time.perf_counter() - t0, 1e-9)
+                    for e in range(E):
+                        notify(observers, "speed", e, n, rate)
+                notify(observers, "ticked")
+                for cb in cbs:
+                    if cb(ln) is False:
+                        stopped = True
+                killed = stop.received is not None
+                if ckpt_dir is not None and ((checkpoint_freq and n % checkpoint_freq == 0) or killed):
+                    _save(ln, ckpt_dir)
+                    if killed:
+                        stop.pass_on()
+        if ckpt_dir is not None:
+            _save(ln, ckpt_dir)
+        if tb is not None:
+            _final_hparams(ln, tb)
+    finally:
+        notify(observers, "close")
     return ln
-
-
-def _eval_postfix(ev: dict) -> dict:
-    r = np.asarray(ev["returns"])
-    if len(r) == 1:
-        out = {"eval_return": f"{r[0]:.1f}"}
-    else:
-        out = {"eval_mean": f"{r.mean():.1f}", "eval_min": f"{r.min():.1f}"}
-    if ev["won"] is not None:
-        w = np.asarray(ev["won"])
-        out["won"] = f"{int((w == 1.0).sum())}/{len(w)}"
-    return out
 
 
 def _save(ln: Learner, d: Path) -> None:
@@ -347,11 +323,11 @@ def _save(ln: Learner, d: Path) -> None:
     checkpoint.save(d, ln.state_dict(), ln.buffer)
 
 
-def _final_hparams(ln: Learner, writers) -> None:
+def _final_hparams(ln: Learner, tb: TensorBoard) -> None:
     import dataclasses
 
     ag = ln.agent
-    for e, w in enumerate(writers):
+    for e in range(ln.E):
         hp = {"agent": type(ag).__name__.lower(), "seed": ag.seed, "member_seed": ln.member_seeds[e], "members": ln.E,
               "env": getattr(getattr(ln.envs[e], "spec", None), "id", None) or type(ln.envs[e]).__name__,
               "learning_starts": ln.learning_starts, "buffer_size": ln.buffer_size,
@@ -362,4 +338,4 @@ def _final_hparams(ln: Learner, writers) -> None:
             if ln.evaluations[-1]["won"] is not None:
                 metrics["won"] = ln.evaluations[-1]["won"][e]
         if metrics:
-            log_hparams(w, hp, metrics, ag.num_timesteps)
+            tb.hparams(e, hp, metrics, ag.num_timesteps)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,13 +36,15 @@ from aerorl.errors import ConfigError
 from aerorl.tensorfile import save_tensors
 from aerorl.training import checkpoint, initialization
 from aerorl.training.evaluator import DONE, TRAIN, SnapshotEvaluator
-from aerorl.training.metrics import EpisodeMetrics
+from aerorl.training.observer import notify
+from aerorl.training.progress import ProgressBar, TickMeter
 from aerorl.training.recorder import TrainingRecorder
 from aerorl.training.rollout import test_policy
 from aerorl.training.report import job_label, log, summary, to_log_files
 from aerorl.training.settings import TrainConfig, agent_kwargs, key_settings, run_config
 from aerorl.training.signals import CheckpointOnSignal
-from aerorl.training.tblog import StepMetrics, flat_hparams, log_config_text, log_hparams, log_updates
+from aerorl.training.tblog import TensorBoard, flat_hparams
+from aerorl.training.tick import Members, tick
 
 
 def resume_config(cfg) -> dict:
@@ -55,44 +56,6 @@ def resume_config(cfg) -> dict:
     from aerorl.config_schema import with_defaults
 
     return run_config(with_defaults(OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)))
-
-
-@dataclass
-class Episode:
-    """Running statistics of one member's current training episode."""
-
-    ret: float = 0.0
-    length: int = 0
-
-
-class TickMeter:
-    """A CFD run's progress inside its episodes, on the progress bar (every 2 s): the control step of
-    member 0's training episode, the measured time per tick (every plate's control step, the gradient
-    steps), and the time left at that cost (the episodes left at the mean length so far, or the
-    task's max_steps before any)."""
-
-    EVERY = 2.0  # seconds between updates
-
-    def __init__(self, bar, trainer):
-        self.bar, self.tr = bar, trainer
-        self.t0 = self.last = time.perf_counter()
-        self.n = 0
-
-    def tick(self) -> None:
-        self.n += 1
-        now = time.perf_counter()
-        if now - self.last < self.EVERY:
-            return
-        self.last = now
-        tr = self.tr
-        per = (now - self.t0) / self.n
-        lengths = [row[3] for h in tr.history for row in h]
-        mean_len = float(np.mean(lengths)) if lengths else float(tr.task.cfg.max_steps)
-        left = max(int(tr.cfg.episodes) - int(tr.episode.min()), 0) * mean_len * per
-        h, m = divmod(int(left) // 60, 60)
-        last = {"eval_return": f"{tr.last_eval[0]:.1f}"} if tr.E == 1 and np.isfinite(tr.last_eval[0]) else {}
-        self.bar.set_postfix({**(tr.ensemble_postfix() if tr.E > 1 else last), "step": tr.cur[0].length,
-                              "s/tick": f"{per:.2f}", "left": f"~{h}:{m:02d}"})
 
 
 class Trainer:
@@ -148,11 +111,11 @@ class Trainer:
         self.buffer = ReplayBuffer(int(cfg.buffer.capacity), self.task.obs_dim, self.task.act_dim, E,
                                    cfg.device, generator=self.agent.generator)
         self.evaluator = SnapshotEvaluator(self.agent, eval_env, self.eval_targets)
-        # per-member counters
-        self.obs = self.train_env.observe()  # the training plates' observations (reset when the run starts)
+        # per-member counters; the training plates' observations (reset when the run starts) and episodes
+        self.members = Members(E, self.agent.device)
+        self.members.obs = self.train_env.observe()
         self.episode = np.zeros(E, dtype=np.int64)  # completed training episodes
         self.env_steps = np.zeros(E, dtype=np.int64)
-        self.cur = [Episode() for _ in range(E)]
         self.history = [[] for _ in range(E)]  # rows of eval.csv (run_format.EVAL_COLUMNS)
         self.best = [(-np.inf, -1, None) for _ in range(E)]  # (score, episode, actor state)
         self.recorder = TrainingRecorder() if cfg.get("record_training", False) else None  # member 0's episodes
@@ -163,14 +126,13 @@ class Trainer:
         # stopped at any moment and resumed from its last checkpoint gives the same numbers.
         self.barrier = 0 if restores_mid_episode(self.train_env.physics) else int(cfg.checkpoint_every)
         self.held = np.zeros(E, dtype=bool)
-        self.metrics = EpisodeMetrics(E, self.agent.device)
         every = int(cfg.get("tb_loss_every", TrainConfig.tb_loss_every))  # TensorBoard only: not in a checkpoint
-        self.step_metrics = StepMetrics(E, every, self.agent.device) if every else None
+        self.tensorboard = TensorBoard([rf.member_dir(self.run_dir, e, E) / rf.TENSORBOARD for e in range(E)],
+                                       self._purge_step, every, self.agent.device)
+        self.observers = [self.tensorboard]  # and the progress bar, made when the run starts
         self.job = ""  # "job k/N" in a Hydra multirun (set when the run starts)
-        self.last_eval = np.full(E, np.nan)  # each member's last evaluation return (the ensemble's bar)
-        self.last_won = np.zeros(E)
+        self.bar: ProgressBar | None = None
         self.elapsed = 0.0
-        self._writers = None
         self._checkpointed = 0  # evaluations of the slowest member at the last checkpoint
 
     @property
@@ -188,16 +150,11 @@ class Trainer:
         d.mkdir(parents=True, exist_ok=True)
         return d
 
-    def writer(self, e: int):
-        if self._writers is None:
-            from torch.utils.tensorboard import SummaryWriter
-
-            def purge(i):  # events logged after the checkpoint are dropped on a resume
-                of = self.evaluator.of[i]
-                return int(of["steps"] if of is not None else self.env_steps[i]) or None
-
-            self._writers = [SummaryWriter(str(self.member_dir(i) / rf.TENSORBOARD), purge_step=purge(i)) for i in range(self.E)]
-        return self._writers[e]
+    def _purge_step(self, e: int) -> int | None:
+        """Member e's TensorBoard events from this step on are dropped when its writer opens: on a
+        resume, those logged after the checkpoint (from the episode whose evaluation was running)."""
+        of = self.evaluator.of[e]
+        return int(of["steps"] if of is not None else self.env_steps[e]) or None
 
     # ------------------------------------------------------------------ main loop
     def run(self, on_checkpoint=None) -> list[dict]:
@@ -209,11 +166,10 @@ class Trainer:
             self.close()
 
     def close(self) -> None:
-        """Close the plates' physics (a CFD server this trainer started stops) and the writers."""
+        """Close the plates' physics (a CFD server this trainer started stops) and the observers (TensorBoard)."""
         for env in (self.train_env, self.evaluator.env):
             env.close()
-        for w in self._writers or []:
-            w.close()
+        notify(self.observers, "close")
 
     def _run(self, on_checkpoint=None) -> list[dict]:
         from omegaconf import OmegaConf
@@ -228,34 +184,36 @@ class Trainer:
             log.info(f"{len(files)} members start from the networks of {self.cfg[initialization.KEY]}")
         OmegaConf.save(self.cfg, self.run_dir / rf.CONFIG, resolve=True)
         if not resumed:
-            self.obs = self.train_env.reset(np.arange(self.E))
+            self.members.obs = self.train_env.reset(np.arange(self.E))
         for e in range(self.E):  # now: a resumed run's writers drop the events logged after its checkpoint
-            w = self.writer(e)
+            self.tensorboard.writer(e)
             if not resumed:
-                log_config_text(w, OmegaConf.to_yaml(self.cfg, resolve=True))
+                self.tensorboard.text(e, OmegaConf.to_yaml(self.cfg, resolve=True))
         self.job = job_label()
         if self.job:
             log.info(f"{self.job}: {self.cfg.agent.name} seed {self.cfg.seed}" + (f", {self.E} members" if self.E > 1 else "")
                      + f" in {self.run_dir}" + (" (resumed)" if resumed else ""))
-        bar = self._progress_bar()
+        bar = self.bar = self._progress_bar()
+        if bar is not None:
+            self.observers.append(bar)
+            if self.barrier:  # CFD: progress inside episodes
+                self.observers.append(TickMeter(bar, self))
         t0 = time.perf_counter() - self.elapsed
         cfg, E = self.cfg, self.E
         B = int(cfg.agent.batch_size)
         warmup = int(cfg.warmup_episodes)
         ckpt_every = int(cfg.checkpoint_every)
         ev = self.evaluator
-        ticks = TickMeter(bar, self) if bar is not None and self.barrier else None  # CFD: progress inside episodes
         with CheckpointOnSignal(enabled=ckpt_every > 0) as stop:
             while np.any(self.phase != DONE):
-                if ticks is not None:
-                    ticks.tick()
+                notify(self.observers, "ticked")
                 self._checkpoint_due = False
                 training = (self.phase == TRAIN) & ~self.held
                 if training.any() or E > 1:  # E > 1: every tick draws the same random numbers (see _train_tick)
                     self._train_tick(training, warmup, B)
                 if ev.busy.any():
                     for e in ev.tick():
-                        self._finish_eval(e, time.perf_counter() - t0, bar, ckpt_every)
+                        self._finish_eval(e, time.perf_counter() - t0, ckpt_every)
                 if self.held.all() and not ev.busy.any():  # every member held, no evaluation: no plate is mid-episode
                     self.held[:] = False
                     self._checkpoint_due = True
@@ -271,6 +229,7 @@ class Trainer:
                     stop.pass_on()
         self.elapsed = time.perf_counter() - t0
         if bar is not None:
+            self.observers.remove(bar)
             bar.close()
         if ckpt_every:
             self.save_checkpoint()
@@ -297,39 +256,18 @@ class Trainer:
             to_log_files(summary(results) + f"\noutputs in {self.run_dir}")
 
     def _train_tick(self, training: np.ndarray, warmup: int, B: int) -> None:
-        E = self.E
-        warm = self.episode < warmup
-        with torch.no_grad():
-            o = torch.as_tensor(self.obs, device=self.agent.device).view(E, 1, -1)
-            a = self.agent.policy(o, deterministic=False).view(E, -1).cpu().numpy()
-        for e in np.flatnonzero(warm & training):
-            a[e] = self.rng[e].uniform(-1.0, 1.0, size=a.shape[1])
-        mask = None if training.all() else training
-        if self.recorder is not None and training[0]:
-            self.recorder.step(self.train_env.state[0], float(a[0, 0]))
-        obs2, r, term, trunc, _ = self.train_env.step(a, mask)
-        if self.recorder is not None and training[0] and (term[0] or trunc[0]):
-            self.recorder.end(self.train_env.state[0], self.train_env.targets[0])
-        self.buffer.add(self.obs, a, r, obs2, term, mask)
-        learn = training & ~warm
-        m = None
-        if E > 1:
-            # Members are independent: each tick makes the same calls, hence the same random draws
-            # and the same arithmetic, whatever the other members do; a member not learning now is
-            # masked out (its parameters, moments and targets stay bit-identical).
-            m = self.agent.update(self.buffer.sample(B), torch.as_tensor(learn, device=self.agent.device))
-            self.metrics.add(m, learn)
-        elif learn[0]:
-            m = self.agent.update(self.buffer.sample(B))
-            self.metrics.add(m, learn)
+        """One tick (:func:`aerorl.training.tick.tick`) of the members in ``training``; the members in
+        their first ``warmup`` episodes act at random and make no gradient step."""
+        rec = self.recorder if self.recorder is not None and training[0] else None
+        r, term, trunc, learn, m = tick(self.agent, self.buffer, self.members, self.train_env, B, training=training,
+                                        explore=self.episode < warmup, rng=self.rng, lockstep=self.E > 1,
+                                        before_step=None if rec is None else
+                                        lambda a: rec.step(self.train_env.state[0], float(a[0, 0])))
+        if rec is not None and (term[0] or trunc[0]):
+            rec.end(self.train_env.state[0], self.train_env.targets[0])
         self.env_steps += training
-        if m is not None and self.step_metrics is not None:
-            for e in self.step_metrics.add(m, learn):
-                log_updates(self.writer(e), self.step_metrics.pop(e), int(self.env_steps[e]))
-        for e in np.flatnonzero(training):
-            self.cur[e].ret += float(r[e])
-            self.cur[e].length += 1
-        self.obs = obs2
+        if m is not None:
+            notify(self.observers, "updated", m, learn, self.env_steps)
         for e in np.flatnonzero(training & (term | trunc)):
             self._end_episode(e)
 
@@ -338,41 +276,28 @@ class Trainer:
 
     def _end_episode(self, e: int) -> None:
         """Member e ended a training episode: evaluate a snapshot of its policy, go on training."""
-        c = self.cur[e]
-        stats = {"episode": int(self.episode[e]), "steps": int(self.env_steps[e]), "return": c.ret,
-                 "length": c.length, "metrics": self.metrics.pop(e)}
-        self.cur[e] = Episode()
+        stats = {"episode": int(self.episode[e]), "steps": int(self.env_steps[e]), **self.members.end_episode(e)}
         self.episode[e] += 1
         trained = self._trained(e)
         if not trained:
-            self.obs[e] = self.train_env.reset([e])[0]
+            self.members.obs[e] = self.train_env.reset([e])[0]
         self.evaluator.episode_ended(e, stats, trained)
         if self.barrier and not trained and self.episode[e] % self.barrier == 0:
             self.held[e] = True
 
-    def _finish_eval(self, e: int, wall: float, bar, ckpt_every: int) -> None:
+    def _finish_eval(self, e: int, wall: float, ckpt_every: int) -> None:
         stats, score, won = self.evaluator.result(e)
         ep = stats["episode"]
         self.history[e].append([ep, stats["steps"], stats["return"], stats["length"], score, won])
         if score > self.best[e][0]:
             self.best[e] = (score, ep, self.agent.actor_state(e, self.evaluator.snapshot))
-        w = self.writer(e)
-        step = stats["steps"]
-        w.add_scalar(rf.TB_TRAIN_RETURN, stats["return"], step)
-        w.add_scalar(rf.TB_TRAIN_LENGTH, stats["length"], step)
-        w.add_scalar(rf.TB_EVAL_RETURN, score, step)
-        w.add_scalar(rf.TB_EVAL_WON, won, step)
-        for k, v in stats["metrics"].items():
-            w.add_scalar(rf.TENSORBOARD_NAMES.get(k, k), v, step)
-        w.add_scalar(rf.TB_STEPS_PER_SECOND, float(self.env_steps.sum()) / max(wall, 1e-9) / self.E, step)
         self.evaluator.release(e, self._trained(e))
-        self.last_eval[e], self.last_won[e] = score, won
-        if bar is not None and self.E == 1:
-            bar.update(1)
-            bar.set_postfix(eval_return=f"{score:.1f}", won="yes" if won == 1.0 else "no")
-        elif bar is not None:  # the ensemble: every member's evaluations, and the members' last ones
-            bar.update(1)
-            bar.set_postfix(self.ensemble_postfix())
+        # the training episode is logged with its evaluation: a resume drops the events from the
+        # episode whose evaluation was running at the checkpoint (see _purge_step) and logs both again
+        step = stats["steps"]
+        notify(self.observers, "episode", e, stats)
+        notify(self.observers, "evaluation", e, step, score, won)
+        notify(self.observers, "speed", e, step, float(self.env_steps.sum()) / max(wall, 1e-9) / self.E)
         # checkpoint each time the slowest member has completed another ckpt_every evaluations
         slowest = min(len(h) for h in self.history)
         if not self.barrier and ckpt_every and slowest % ckpt_every == 0 and slowest > self._checkpointed \
@@ -380,31 +305,17 @@ class Trainer:
             self._checkpointed = slowest
             self._checkpoint_due = True
 
-    def ensemble_postfix(self) -> dict:
-        """The ensemble's progress: members whose last evaluation reached every target (of E), and
-        the mean and minimum over the members evaluated so far of their last evaluation return."""
-        seen = np.isfinite(self.last_eval)
-        if not seen.any():
-            return {}
-        r = self.last_eval[seen]
-        return {"won": f"{int((self.last_won[seen] == 1.0).sum())}/{self.E}", "eval_mean": f"{r.mean():.1f}",
-                "eval_min": f"{r.min():.1f}"}
-
-    def _progress_bar(self):
+    def _progress_bar(self) -> ProgressBar | None:
+        """The bar of the run's evaluations (an ensemble's: every member's), with the members' last
+        evaluations before this process (a resumed run)."""
         if not self.progress:
             return None
-        from tqdm import tqdm
-
         desc = f"{self.job + ' ' if self.job else ''}{self.cfg.agent.name} seed {self.cfg.seed}"
+        last = [(h[-1][4], h[-1][5]) if h else (np.nan, np.nan) for h in self.history]
         if self.E == 1:
-            return tqdm(total=int(self.cfg.episodes), initial=int(self.episode[0]), desc=desc, unit="ep", dynamic_ncols=True)
-        for e, h in enumerate(self.history):  # a resumed ensemble: the members' last evaluations
-            if h:
-                self.last_eval[e], self.last_won[e] = h[-1][4], h[-1][5]
-        bar = tqdm(total=int(self.cfg.episodes) * self.E, initial=sum(len(h) for h in self.history),
-                   desc=f"{desc} ({self.E} members)", unit="ep", dynamic_ncols=True)
-        bar.set_postfix(self.ensemble_postfix())
-        return bar
+            return ProgressBar(int(self.cfg.episodes), int(self.episode[0]), desc, "ep", 1, last)
+        return ProgressBar(int(self.cfg.episodes) * self.E, sum(len(h) for h in self.history), f"{desc} ({self.E} members)",
+                           "ep", self.E, last)
 
     # ------------------------------------------------------------------ final test and outputs
     def test_policies(self) -> dict:
@@ -447,8 +358,8 @@ class Trainer:
                 "best_episode": int(self.best[e][1]), "best_eval_return": float(self.best[e][0]),
                 "settings": self._key_settings(),
             }
-            if self._writers:
-                log_hparams(self.writer(e), self._hparams(res), {"won": float(res["won"]), "test_return": res["test_return"],
+            if self.tensorboard.opened():
+                self.tensorboard.hparams(e, self._hparams(res), {"won": float(res["won"]), "test_return": res["test_return"],
                             "best_eval_return": res["best_eval_return"]}, int(self.env_steps[e]))
             rf.write_test_trajectories(d / rf.TEST_TRAJECTORY, tests, e)
             t = tests[primary]
@@ -498,16 +409,15 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
         """Everything needed to continue exactly: this loop's counters, RNG states and records, and
-        the state of each part (agent, training plates, evaluator, metrics, recorder); the replay
+        the state of each part (members' episodes, agent, training plates, evaluator, recorder); the replay
         buffer's rings are written by the buffer itself (see :mod:`aerorl.training.checkpoint`)."""
         state = {
             "config": self._run_config(), "elapsed": self.elapsed, "checkpointed": self._checkpointed,
             "history": self.history, "best": [[b[0], b[1]] for b in self.best], "best_actors": [b[2] for b in self.best],
             "rng": {"trainer": [g.bit_generator.state for g in self.rng], "test": [g.bit_generator.state for g in self.rng_test]},
-            "obs": self.obs, "episode": self.episode, "env_steps": self.env_steps,
-            "episode_return": np.array([c.ret for c in self.cur]), "episode_length": np.array([c.length for c in self.cur]),
+            "episode": self.episode, "env_steps": self.env_steps, **self.members.state_dict(),
             "agent": self.agent.state_dict(), "train_env": self.train_env.state_dict(),
-            "evaluator": self.evaluator.state_dict(), "metrics": self.metrics.state_dict(),
+            "evaluator": self.evaluator.state_dict(),
         }
         if self.recorder is not None:
             state["recorder"] = self.recorder.state_dict()
@@ -517,13 +427,12 @@ class Trainer:
         self.agent.load_state_dict(state["agent"])
         self.train_env.load_state_dict(state["train_env"])
         self.evaluator.load_state_dict(state["evaluator"])
-        self.metrics.load_state_dict(state["metrics"])
+        self.members.load_state_dict(state)
         for g, s in zip(self.rng, state["rng"]["trainer"], strict=True):
             g.bit_generator.state = s
         for g, s in zip(self.rng_test, state["rng"]["test"], strict=True):
             g.bit_generator.state = s
-        self.obs, self.episode, self.env_steps = state["obs"].copy(), state["episode"].copy(), state["env_steps"].copy()
-        self.cur = [Episode(float(r), int(n)) for r, n in zip(state["episode_return"], state["episode_length"])]
+        self.episode, self.env_steps = state["episode"].copy(), state["env_steps"].copy()
         self.elapsed, self._checkpointed = float(state["elapsed"]), int(state["checkpointed"])
         if not 0 <= self.elapsed < float("inf"):  # it becomes results.json's wall_time: JSON has no Infinity or NaN
             raise ValueError(f"elapsed={self.elapsed!r} is not a finite number of seconds >= 0")

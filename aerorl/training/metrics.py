@@ -38,5 +38,5 @@ class EpisodeMetrics:
         return {"sums": {k: v.cpu() for k, v in self.sums.items()}, "counts": {k: v.cpu() for k, v in self.counts.items()}}
 
     def load_state_dict(self, state: dict) -> None:
-        self.sums = {k: v.to(self.device) for k, v in state["sums"].items()}
-        self.counts = {k: state["counts"][k].to(self.device, dtype=torch.float32) for k in self.sums}
+        self.sums = {k: v.to(self.device, copy=True) for k, v in state["sums"].items()}  # its own, not the state's
+        self.counts = {k: state["counts"][k].to(self.device, dtype=torch.float32, copy=True) for k in self.sums}
