@@ -13,7 +13,9 @@ Colonius & Taira (2008), written in the frame that translates and rotates with t
   fluid: the fluid force on the plate is F = -rho sum_k f_k ds.
 * Time stepping: second-order Adams-Bashforth for advection and, by default, for diffusion too
   (``diffusion="explicit"``; ``"crank_nicolson"`` treats it implicitly), and implicit
-  (backward-Euler) no-slip forcing, all diagonal in sine transforms on each level.
+  (backward-Euler) no-slip forcing, all diagonal in sine transforms on each level: the time
+  steppers of :mod:`aerorl.cfd.stepper`, one per diffusion scheme, in named stages (predictor,
+  force solve, corrector).
 * No-slip: E u^{n+1} = U_g^{n+1} + Omega x r_k at the markers. The plate never moves on the grid,
   so the map f -> E u(f) is a fixed matrix M, built and LU-factorised once per time step size.
 * Free flight (strong coupling): m' (V^{n+1} - V^n)/dt = R F^{n+1} + m' g is solved together with
@@ -44,29 +46,18 @@ import json
 import math
 import threading
 from dataclasses import asdict, dataclass
-from time import perf_counter
 
 import numpy as np
 import scipy.linalg as sla
 
 from aerorl.cfd.body import DELTAS, PlateMarkers, roma_delta  # noqa: F401  (roma_delta: part of the public API)
-from aerorl.cfd.grid import NestedGrid, dst2
+from aerorl.cfd.grid import NestedGrid
 from aerorl.cfd.grids import GRIDS, REFERENCE
+from aerorl.cfd.stepper import STEPPERS
 from aerorl.errors import require
 from aerorl.kinds import Choice, Integer, Number, Positive, check_fields, setting
 
 SOLVER_VERSION = 2  # bump when the discretisation changes: invalidates cached initial flows
-
-# The largest diffusion number nu dt / h^2 that explicit (AB2) diffusion may use. The 5-point
-# Laplacian's most negative eigenvalue is -8 / h^2 and AB2 is stable on the real axis for
-# lambda dt in (-1, 0]: 8 nu dt / h^2 <= 1/2 keeps diffusion at half that limit, leaving the rest
-# of AB2's stability region to the advection (whose Courant number ``max_cfl`` bounds).
-MAX_DIFFUSION_NUMBER = 1.0 / 16.0
-
-# From this many plates on, the corrector adds the forcing's streamfunction from a stored basis
-# (one matrix product for the whole batch, memory-bound: 2 nb x all nodes) instead of solving a
-# second multi-level Poisson problem per plate (the two agree to round-off).
-BASIS_MIN_PLATES = 4
 
 # Resource limits of one solver (refused beyond, in the configuration and by the server).
 LIMITS = {"nx": 4096, "ny": 4096, "levels": 12, "cells": 1 << 24, "cells_per_chord": 1024,
@@ -106,8 +97,9 @@ class CfdParams:
         jump_correction: ``none`` (default) or ``shear``: no-slip imposed at the plate itself, not
             at E's sample points, through the jump of the shear across the plate (C f added to
             E u; see :mod:`aerorl.cfd.body`).
-        diffusion: ``explicit`` (AB2, with the diffusion-number limit MAX_DIFFUSION_NUMBER) or
-            ``crank_nicolson``.
+        diffusion: ``explicit`` (AB2, with the diffusion-number limit
+            :data:`aerorl.cfd.stepper.MAX_DIFFUSION_NUMBER`) or
+            ``crank_nicolson``: the time stepper (:data:`aerorl.cfd.stepper.STEPPERS`).
         precision: ``float32`` or ``float64`` for the vorticity and streamfunction fields.
         max_cfl: a control step uses more than ``substeps`` time steps (up to ``max_substeps``)
             when the Courant number of the flow at its start would exceed this; 0 disables.
@@ -135,7 +127,7 @@ class CfdParams:
     ib_retraction: float = setting(0.0, Number(0.0, what="cells, less than c/4"))
     kernel: str = setting("roma3", Choice(*DELTAS))
     jump_correction: str = setting("none", Choice("none", "shear"))
-    diffusion: str = setting(_REF["diffusion"], Choice("explicit", "crank_nicolson"))
+    diffusion: str = setting(_REF["diffusion"], Choice(*STEPPERS))
     precision: str = setting("float32", Choice("float32", "float64"))
     max_cfl: float = setting(0.75, Number(0.0, 1.5, what="a Courant number; 0: always `substeps` time steps per control step"))
     max_substeps: int = setting(_REF["max_substeps"], Integer(1, LIMITS["max_substeps"], what="time steps per control step"))
@@ -191,35 +183,10 @@ def rot(theta: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def advection(om, psi, h, x, y, U1, U2, Om):
-    """-div(u_rel omega) at the interior nodes, u_rel = curl(psi) + (-U1 + Om y, -U2 - Om x).
-
-    ``om``, ``psi``: (N, nx + 1, ny + 1); ``U1``, ``U2``, ``Om``: (N,) in the fields' precision.
-    Fluxes on the cell faces between nodes: x-flux at (i+1/2, j) with u averaged from its four
-    x-edges, omega from its two nodes; likewise in y. Written with few temporaries (the factor
-    1/2 of the omega average is folded into the velocity).
-    """
-    q = 0.125 / h
-    sx = psi[:, :-1, :] + psi[:, 1:, :]
-    F = sx[:, :, 2:] - sx[:, :, :-2]
-    F *= q
-    F += (0.5 * (Om[:, None] * y[None, 1:-1] - U1[:, None]))[:, None, :]
-    F *= om[:, :-1, 1:-1] + om[:, 1:, 1:-1]
-    sy = psi[:, :, :-1] + psi[:, :, 1:]
-    G = sy[:, :-2, :] - sy[:, 2:, :]
-    G *= q
-    G += (0.5 * (-Om[:, None] * x[None, 1:-1] - U2[:, None]))[:, :, None]
-    G *= om[:, 1:-1, :-1] + om[:, 1:-1, 1:]
-    out = F[:, :-1, :] - F[:, 1:, :]
-    out += G[:, :, :-1]
-    out -= G[:, :, 1:]
-    out *= 1.0 / h
-    return out
-
-
 class Operators:
-    """What all plates on one grid share: the grid, the markers, and per time-step size the
-    implicit-diffusion factors, M and the LU factorisations of the force system. Thread-safe."""
+    """What all plates on one grid share: the grid, the markers, the time stepper of the diffusion
+    scheme, and per time-step size the implicit-diffusion factors, M and the LU factorisations of
+    the force system. Thread-safe."""
 
     def __init__(self, p: CfdParams):
         self.p = p
@@ -231,6 +198,7 @@ class Operators:
         self._lock = threading.RLock()
         self.xs = [x.astype(self.dtype) for x in self.grid.x]
         self.ys = [y.astype(self.dtype) for y in self.grid.y]
+        self.stepper = STEPPERS[p.diffusion](self)
 
     def dt(self, n: int) -> float:
         return self.p.control_dt / n
@@ -250,27 +218,12 @@ class Operators:
     def add_force_vorticity(self, omega0: np.ndarray, f: np.ndarray, n: int) -> None:
         """omega0 += dt A^-1 curl(E^T f) on the finest level's interior, for multipliers f (N, 2 nb)
         (A: the implicit-diffusion operator; the identity with explicit diffusion)."""
-        i0, i1, j0, j1 = self.body.window
-        src = self.dt(n) * self.body.curl_of_spread(f)
-        if self.p.diffusion == "crank_nicolson":
-            full = np.zeros((f.shape[0], self.grid.nx - 1, self.grid.ny - 1), dtype=omega0.dtype)
-            full[:, i0 - 1:i1 - 1, j0 - 1:j1 - 1] = src
-            cn0 = self.cn(n)[0].astype(omega0.dtype, copy=False)
-            omega0[:, 1:-1, 1:-1] += dst2(dst2(full) * cn0)
-        else:
-            omega0[:, i0:i1, j0:j1] += src.astype(omega0.dtype, copy=False)
+        self.stepper.add_forcing(omega0, self.dt(n) * self.body.curl_of_spread(f), n)
 
-    def _unit_responses(self, n: int) -> None:
-        """M (marker velocity per unit multiplier, float64) and, with explicit diffusion, the
-        streamfunction basis Psi (all levels, per unit multiplier and unit dt, field precision).
-
-        With explicit diffusion the forcing's vorticity is dt times a fixed linear map of f, so
-        M(dt) = dt M1: computed once (2 nb multi-level Poisson solves), every other step size is
-        a scaling of it. Crank-Nicolson's M holds (1 - dt nu L / 2)^-1 and is solved per step size."""
-        ops = self._ops(n)
-        if self.p.diffusion == "explicit" and "M_unit_dt" in self.__dict__:
-            ops["M"] = self.M_unit_dt * self.dt(n)
-            return
+    def unit_responses(self, n: int, streamfunctions: bool = False):
+        """(M, Psi): the marker velocity per unit multiplier (float64, 2 nb x 2 nb) and, if
+        ``streamfunctions``, the streamfunction on all levels per unit multiplier and unit dt
+        (field precision, 2 nb x all nodes; else None). 2 nb multi-level Poisson solves."""
         g, n2 = self.grid, 2 * self.body.nb
         cols, psis = [], []
         for start in range(0, n2, 32):  # unit multipliers, 32 at a time
@@ -280,29 +233,19 @@ class Operators:
             g.restrict_all(om)
             psi = g.poisson(om)
             cols.append(self.body.velocity(psi[0]))
-            if self.p.diffusion == "explicit" and "psi_basis" not in self.__dict__:
+            if streamfunctions:
                 psis.append(np.stack(psi, axis=1).reshape(len(e), -1) / self.dt(n))
-        ops["M"] = np.ascontiguousarray(np.concatenate(cols).T)
-        if psis:
-            self.psi_basis = np.concatenate(psis).astype(self.dtype)
-        if self.p.diffusion == "explicit":
-            self.M_unit_dt = ops["M"] / self.dt(n)
+        M = np.ascontiguousarray(np.concatenate(cols).T)
+        return M, np.concatenate(psis).astype(self.dtype) if streamfunctions else None
 
     def response_matrix(self, n: int) -> np.ndarray:
-        """M: velocity at the markers per unit multiplier (through all levels), float64."""
+        """M: velocity at the markers per unit multiplier (through all levels), float64; the
+        stepper says how it depends on the step size."""
         with self._lock:
-            if "M" not in self._ops(n):
-                self._unit_responses(n)
-            return self._ops(n)["M"]
-
-    def corrected_psi(self, psi: list, f: np.ndarray, n: int) -> None:
-        """psi += the streamfunction of the forcing f (explicit diffusion): the forcing's vorticity
-        is dt times a fixed linear map of f, so its streamfunction on every level is dt Psi f."""
-        self.response_matrix(n)
-        d = (f * self.dt(n)).astype(self.dtype) @ self.psi_basis
-        d = d.reshape(f.shape[0], self.grid.levels, self.grid.nx + 1, self.grid.ny + 1)
-        for k, a in enumerate(psi):
-            a += d[:, k]
+            ops = self._ops(n)
+            if "M" not in ops:
+                ops["M"] = self.stepper.response_matrix(n)
+            return ops["M"]
 
     def factor(self, n: int, mass: float | None):
         """LU factors of the force system: fixed motion (mass None) or free flight with mass m' per span."""
@@ -322,11 +265,9 @@ class Operators:
             return ops[key]
 
     def substeps_for_diffusion(self) -> int:
-        """The fewest time steps per control step that explicit diffusion allows on the finest level."""
-        if self.p.diffusion != "explicit":
-            return 1
-        d = self.p.nu * self.p.control_dt / self.p.h ** 2
-        return max(1, math.ceil(d / MAX_DIFFUSION_NUMBER - 1e-12))
+        """The fewest time steps per control step that the diffusion scheme allows (explicit
+        diffusion: its diffusion-number limit on the finest level)."""
+        return self.stepper.min_substeps()
 
 
 _STATE = ("has_prev", "dt_prev", "t", "xy", "vel", "beta", "force", "moment", "rate", "f", "mass", "last_substeps")
@@ -360,7 +301,7 @@ class PlateSolver:
         self.N = plates
         self.nu = self.p.nu
         self.dtype = self.ops.dtype
-        self.timers = None  # a defaultdict(float) here collects the time per part of a step
+        self.timers = None  # a defaultdict(float) here collects the time per stage of a step (aerorl.cfd.stepper)
         self.reset_flow()
 
     # ------------------------------------------------------------------ state
@@ -500,110 +441,9 @@ class PlateSolver:
 
     def substep(self, beta_dot, vel_next=None, n: int | None = None) -> None:
         """One time step control_dt / n (default ``substeps``) of every plate at pitch rates
-        ``beta_dot``; free flight unless ``vel_next`` (N, 2) is given."""
-        n = self.p.substeps if n is None else n
-        g, p, ops, body = self.grid, self.p, self.ops, self.body
-        dt, dtype = ops.dt(n), self.dtype
-        Om = np.broadcast_to(np.asarray(beta_dot, dtype=float), (self.N,))
-        tm = self.timers
-        t0 = perf_counter()
-        U = self.grid_velocity()
-        U1, U2, Omf = U[:, 0].astype(dtype), U[:, 1].astype(dtype), Om.astype(dtype)
-        explicit = p.diffusion == "explicit"
-        nl = [advection(self.omega[k], self.psi[k], g.hs[k], ops.xs[k], ops.ys[k], U1, U2, Omf) for k in range(g.levels)]
-        if explicit:
-            for k in range(g.levels):
-                nl[k] += self.nu * NestedGrid.laplacian(self.omega[k], g.hs[k])
-        r = dt / self.dt_prev
-        w1 = np.where(self.has_prev, 1.0 + 0.5 * r, 1.0).astype(dtype)[:, None, None] * dtype.type(dt)
-        w0 = np.where(self.has_prev, -0.5 * r, 0.0).astype(dtype)[:, None, None] * dtype.type(dt)
-        if tm is not None:
-            t1 = perf_counter()
-            tm["advection" + (" and diffusion" if explicit else "")] += t1 - t0
-        new = g.zeros((self.N,), dtype)
-        if explicit:
-            for k in range(g.levels):
-                w = new[k][:, 1:-1, 1:-1]
-                w[...] = self.omega[k][:, 1:-1, 1:-1]
-                w += w1 * nl[k]
-                w += w0 * self.nl_prev[k]
-            g.restrict_all(new)
-            for k in range(g.levels - 2, -1, -1):
-                g.set_boundary_from_coarse(new[k], new[k + 1])
-        else:
-            a, cn = 0.5 * self.nu * dt, ops.cn(n)
-            for k in range(g.levels - 1, -1, -1):
-                w, hk = self.omega[k], g.hs[k]
-                if k < g.levels - 1:
-                    g.set_boundary_from_coarse(new[k], new[k + 1])
-                # rhs = w + a L w + dt (AB2 advection) + a (boundary values of omega^{n+1}) / h^2
-                c = a / (hk * hk)
-                rhs = w[:, 2:, 1:-1] + w[:, :-2, 1:-1]
-                rhs += w[:, 1:-1, 2:]
-                rhs += w[:, 1:-1, :-2]
-                rhs *= dtype.type(c)
-                rhs += dtype.type(1.0 - 4.0 * c) * w[:, 1:-1, 1:-1]
-                rhs += w1 * nl[k]
-                rhs += w0 * self.nl_prev[k]
-                g.add_boundary_term(rhs, new[k], c)
-                new[k][:, 1:-1, 1:-1] = dst2(dst2(rhs) * cn[k])
-            g.restrict_all(new)
-        if tm is not None:
-            t2 = perf_counter()
-            tm["vorticity update" + ("" if explicit else " (CN solves)")] += t2 - t1
-        psi = g.poisson(new, self.psi)
-        if tm is not None:
-            t3 = perf_counter()
-            tm["poisson (predictor)"] += t3 - t2
-        ustar = body.velocity(psi[0])
-        beta_next = self.beta + Om * dt
-        th = beta_next - body.phi
-        c, s = np.cos(th), np.sin(th)
-        if vel_next is None:
-            Vb = self.vel + dt * np.array([0.0, -p.gravity])
-        else:
-            Vb = np.asarray(vel_next, dtype=float)
-        Ub1, Ub2 = c * Vb[:, 0] + s * Vb[:, 1], -s * Vb[:, 0] + c * Vb[:, 1]  # R^T V
-        rhs = np.concatenate([Ub1[:, None] - Om[:, None] * body.by[None, :], Ub2[:, None] + Om[:, None] * body.bx[None, :]],
-                             axis=1) - ustar
-        f = np.empty_like(rhs)
-        masses = [None] if vel_next is not None else np.unique(self.mass)
-        for m in masses:
-            rows = slice(None) if m is None or len(masses) == 1 else self.mass == m
-            f[rows] = sla.lu_solve(ops.factor(n, m), rhs[rows].T, check_finite=False).T  # a non-finite plate stays its own
-        ops.add_force_vorticity(new[0], f, n)
-        g.restrict_all(new)
-        if tm is not None:
-            t4 = perf_counter()
-            tm["body: interpolate, force solve, spread"] += t4 - t3
-        if explicit and self.N >= BASIS_MIN_PLATES:
-            ops.corrected_psi(psi, f, n)
-            self.psi = psi
-        else:
-            self.psi = g.poisson(new, psi)
-        if tm is not None:
-            t5 = perf_counter()
-            tm["corrector (streamfunction of the forcing)"] += t5 - t4
-        self.omega = new
-        self.nl_prev = nl
-        self.has_prev = np.ones(self.N, bool)
-        self.dt_prev = np.full(self.N, dt)
-        Fg = -p.fluid_density * body.total(f)  # grid axes
-        self.force = np.stack([c * Fg[:, 0] - s * Fg[:, 1], s * Fg[:, 0] + c * Fg[:, 1]], axis=1)  # R F
-        self.moment = -p.fluid_density * body.torque(f)
-        self.f = f
-        v_old = self.vel.copy()
-        if vel_next is None:
-            self.vel = self.vel + dt * (self.force / self.mass[:, None] + np.array([0.0, -p.gravity]))
-        else:
-            self.vel = np.array(Vb, dtype=float)
-        self.xy = self.xy + 0.5 * dt * (v_old + self.vel)
-        self.beta = beta_next
-        self.rate = np.array(Om, dtype=float)
-        self.t = self.t + dt
-        if tm is not None:
-            tm["other"] += perf_counter() - t5
-            tm["substeps"] += self.N
+        ``beta_dot``; free flight unless ``vel_next`` (N, 2) is given (the stages: the grid's
+        :class:`aerorl.cfd.stepper.TimeStepper`)."""
+        self.ops.stepper.step(self, beta_dot, vel_next, self.p.substeps if n is None else n)
 
     # ------------------------------------------------------------------ diagnostics
     def coefficients(self, speed: float | None = None) -> tuple[np.ndarray, np.ndarray]:
