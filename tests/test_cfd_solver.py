@@ -530,6 +530,27 @@ def test_explicit_force_system_of_any_step_size_is_the_unit_response_scaled():
     assert not np.allclose(cn.response_matrix(7), cn.response_matrix(3) * 3 / 7, rtol=1e-6)  # CN: its own per step size
 
 
+@pytest.mark.parametrize("diffusion, explicit_terms, predictor", [("explicit", "advection and diffusion", "vorticity update"),
+                                                                  ("crank_nicolson", "advection", "vorticity update (CN solves)")])
+def test_a_step_times_the_named_stages_of_its_diffusion_schemes_stepper(diffusion, explicit_terms, predictor):
+    """With ``timers`` set, each time step adds the wall time of each of its stepper's stages under
+    the names benchmarks/cfd_step.py reports and the plates it stepped under ``substeps``; the
+    numbers are the same with and without timers."""
+    from collections import defaultdict
+
+    p = CfdParams(**{**C24, "diffusion": diffusion, "precision": "float64"})
+    timed, plain = PlateSolver(p, plates=2), PlateSolver(p, plates=2)
+    timed.timers = defaultdict(float)
+    for s in (timed, plain):
+        s.advance([100.0, -200.0], substeps=2)
+    stages = {explicit_terms, predictor, "poisson (predictor)", "body: interpolate, force solve, spread",
+              "corrector (streamfunction of the forcing)", "other"}
+    assert set(timed.timers) == stages | {"substeps"}
+    assert timed.timers["substeps"] == 2 * 2
+    assert all(timed.timers[k] > 0.0 for k in stages)
+    assert np.array_equal(timed.force, plain.force) and np.array_equal(timed.omega[0], plain.omega[0])
+
+
 def test_validation_report_joins_parts_and_extrapolates_a_first_order_series(tmp_path, monkeypatch):
     """experiments/cfd_validation.py: a forces case computed in parts is joined by angle only when
     whole; the four-grid table extrapolates c/50, c/80, c/128 (here phi = 1 + 2h exactly: order 1,
