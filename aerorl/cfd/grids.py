@@ -14,8 +14,8 @@ the study's, and every CFD entry point names one of them:
 
 ``ACCURACY`` holds each grid's validated figures (docs/cfd.md, docs/results/cfd/tables.md;
 benchmarks/results/cfd_grids.md for the cost), the one line a run prints about its grid. The
-validation study's grids (docs/results/cfd/) are declared here too: FIRST_SERIES, UNIFORM_L6 and
-LOCAL (the two named grids among them).
+validation study's grids (docs/results/cfd/) are declared here too: FIRST_SERIES, BOX, UNIFORM_L6,
+LOCAL (the two named grids among them) and IMPULSIVE_CELLS_PER_CHORD.
 
 In Hydra, ``cfd_grid=NAME`` selects a grid over ``env.cfd.solver`` (registered by
 :func:`register_configs`, which :mod:`aerorl.train` calls).
@@ -44,9 +44,13 @@ GRIDS = {
 }
 
 # ------------------------------------------------------------------ the validation study's grids
-# (docs/cfd.md; experiments/cfd_validation.py runs its cases on these, some with one setting changed)
+# (docs/cfd.md; experiments/cfd_validation/families.py runs its cases on these, some with one setting changed)
 # The first series: c/32, c/50, c/80 on the 4-level box (finest level about 4c x 2.56c).
 FIRST_SERIES = {"c32": uniform(32), "c50_L4": uniform(50), "c80": uniform(80)}
+# The box study: the first series' c/50 with the box doubled (5 levels) and doubled twice more (7; 6: c50_L6 below).
+BOX = {"c50_L5": uniform(50, levels=5), "c50_L7": uniform(50, levels=7)}
+# The impulsive response's series: uniform(cpc) on the 4-level box for each of these cells per chord.
+IMPULSIVE_CELLS_PER_CHORD = (16, 24, 32, 48, 50, 64, 80, 96, 128)
 # The same on the 6-level box (the coarsest level 0.64c over about 128c x 82c), and c/128 with
 # Crank-Nicolson diffusion (which moves every mean by less than 0.01% at c/50); c50_L6 is the
 # training grid.
