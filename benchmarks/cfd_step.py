@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 from aerorl.cfd.solver import CfdParams, PlateSolver  # noqa: E402
 from experiments.archive import machine_provenance  # noqa: E402
 from aerorl.cfd.grids import FIRST_SERIES  # noqa: E402
-from experiments.cfd_validation import archived_episodes  # noqa: E402
+from experiments.cfd_validation.episodes import archived_episodes  # noqa: E402
 
 GRID_KEYS = ("cells_per_chord", "nx", "ny", "levels")
 # the benchmark's grid: c/50, 200 x 128 x 4 levels (the first generation's default; --solver levels=6: its
