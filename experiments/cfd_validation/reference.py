@@ -1,4 +1,4 @@
-"""The h -> 0 reference of each mean (docs/cfd.md, "The reference grid and the force target").
+"""The h -> 0 reference of each mean (docs/cfd.md, *Validation*, "The reference of each mean").
 
 From c/50, c/80, c/128 of the uniform 6-level series where c/128 is computed at that angle, else
 from c/32, c/50, c/80. Where the c/50-c/128 series is not clean and the jump-corrected c/50, c/80,
