@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from aerorl import run_format as rf
 from aerorl.agents import AGENTS
@@ -26,7 +25,6 @@ from aerorl.errors import ConfigError, FileFormatError
 from aerorl.envs import make_task
 from aerorl.envs.task import eval_set
 from aerorl.plots import run_figure
-from aerorl.tensorfile import load_tensors, require_keys
 from aerorl.training import agent_kwargs, test_policy
 from aerorl.training.settings import take_user_keys
 
@@ -64,18 +62,15 @@ def load_run(run_dir: Path, cfd_server: dict | None = None):
 
 
 def load_policy(path: Path, agent, member: int) -> dict:
-    """Read the policy file ``path`` into member ``member`` of ``agent``; the file's contents.
-    FileFormatError naming the file if its actor does not fit the agent or is not finite."""
-    policy = load_tensors(path)
-    require_keys(policy, ("actor",), path)
+    """Read the policy file ``path`` (:func:`aerorl.run_format.read_policy`) into member ``member``
+    of ``agent``; the file's contents. FileFormatError naming the file if its actor does not fit the
+    agent or is not finite."""
+    policy = rf.read_policy(path)
     actor = policy["actor"]
     want = {k: tuple(v.shape[1:]) for k, v in agent.actor.state_dict().items()}
-    got = {k: tuple(v.shape) for k, v in actor.items()} if isinstance(actor, dict) and all(
-        isinstance(v, torch.Tensor) for v in actor.values()) else None
+    got = {k: tuple(v.shape) for k, v in actor.items()}
     if got != want:
         raise FileFormatError(path, f"its actor does not match the run's configuration: {got} instead of {want}")
-    if not all(bool(torch.isfinite(v).all()) for v in actor.values()):
-        raise FileFormatError(path, "its actor holds NaN or infinite values")
     agent.load_actor_state(member, actor)
     return policy
 

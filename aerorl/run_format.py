@@ -2,8 +2,8 @@
 
 A run (``python -m aerorl.train``) writes into its run directory; an ensemble run (E > 1) writes
 the per-member files into ``member_00/`` ... ``member_{E-1}/`` (see :func:`member_dir`). Every
-reader and writer of these files goes through this module, which imports neither torch nor the
-agents, so that analyses of finished runs load fast. docs/outputs.md describes the same files.
+reader and writer of these files goes through this module, which imports no agent, and torch only
+to write or read ``policy.pt`` and ``networks.pt``, so that analyses of finished runs load fast. docs/outputs.md describes the same files.
 
 Per member: ``results.json`` (the run record), ``eval.csv`` (one row per training episode,
 :data:`EVAL_COLUMNS`), ``test_trajectory.csv`` (:data:`TRAJECTORY_COLUMNS`), ``policy.pt``, ``networks.pt``,
@@ -87,6 +87,55 @@ def write_results(path, record: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(record, indent=2))
     os.replace(tmp, path)
+
+
+def write_policy(path, actor: dict, algo: str, policy: str, episode: int) -> None:
+    """policy.pt: a member's tested actor ({name: tensor}), its algorithm, which policy it is
+    (``final`` or ``best``) and the training episode it was taken after (with its sha256: see
+    :mod:`aerorl.tensorfile`, which imports torch when a policy is first written or read)."""
+    from aerorl.tensorfile import save_tensors
+
+    save_tensors({"actor": actor, "algo": algo, "policy": policy, "episode": int(episode)}, path)
+
+
+def read_policy(path) -> dict:
+    """policy.pt's contents; FileFormatError naming the file unless its actor is a dict of finite
+    tensors (whether they fit an agent is the reader's to check: :func:`aerorl.evaluate.load_policy`)."""
+    import torch
+
+    from aerorl.tensorfile import load_tensors, require_keys
+
+    policy = load_tensors(path)
+    require_keys(policy, ("actor",), path)
+    actor = policy["actor"]
+    if not (isinstance(actor, dict) and all(isinstance(v, torch.Tensor) for v in actor.values())):
+        raise FileFormatError(path, "its 'actor' entry is not a dict of tensors")
+    if not all(bool(torch.isfinite(v).all()) for v in actor.values()):
+        raise FileFormatError(path, "its actor holds NaN or infinite values")
+    return policy
+
+
+def write_networks(path, algo: str, episode: int, networks: dict) -> None:
+    """networks.pt: a member's final networks (actor, critics, targets), from which another run starts
+    (``init_from``, :mod:`aerorl.training.initialization`)."""
+    from aerorl.tensorfile import save_tensors
+
+    save_tensors({"format": NETWORKS_FORMAT, "algo": algo, "episode": int(episode), "networks": networks}, path)
+
+
+def read_networks(path, algo: str) -> dict:
+    """The member networks of networks.pt (FileFormatError naming it if it is not one of ``algo``)."""
+    from aerorl.tensorfile import load_tensors, require_keys
+
+    obj = load_tensors(path)
+    require_keys(obj, ("format", "algo", "networks"), path)
+    if obj["format"] != NETWORKS_FORMAT:
+        raise FileFormatError(path, f"its 'format' entry is {obj['format']!r}, expected {NETWORKS_FORMAT!r}")
+    if obj["algo"] != algo:
+        raise FileFormatError(path, f"holds {obj['algo']!r} networks; this run trains {algo!r}")
+    if not isinstance(obj["networks"], dict):
+        raise FileFormatError(path, "its 'networks' entry is not a dict of networks")
+    return obj["networks"]
 
 
 # bounds on the files read back (a received run folder): nesting of JSON and YAML, size of config.yaml

@@ -76,3 +76,26 @@ def test_trajectory_round_trip_and_the_win_test(tmp_path):
 def test_member_directories():
     assert rf.member_dir("/r", 0, 1).as_posix() == "/r"
     assert rf.member_dir("/r", 3, 20).as_posix() == "/r/member_03"
+
+
+def test_policy_and_networks_files_round_trip_and_refuse_what_is_not_theirs(tmp_path):
+    import torch
+
+    actor = {"0.weight": torch.arange(6.0).view(2, 3), "0.bias": torch.zeros(2)}
+    rf.write_policy(tmp_path / rf.POLICY, actor, "td3", "best", 41)
+    got = rf.read_policy(tmp_path / rf.POLICY)
+    assert (got["algo"], got["policy"], got["episode"]) == ("td3", "best", 41)
+    assert all(torch.equal(got["actor"][k], v) for k, v in actor.items())
+    networks = {"actor": actor, "critic": {"w": torch.ones(3)}}
+    rf.write_networks(tmp_path / rf.NETWORKS, "sac", 500, networks)
+    assert torch.equal(rf.read_networks(tmp_path / rf.NETWORKS, "sac")["critic"]["w"], torch.ones(3))
+    with pytest.raises(FileFormatError, match=r"networks\.pt.*holds 'sac' networks; this run trains 'td3'"):
+        rf.read_networks(tmp_path / rf.NETWORKS, "td3")
+    with pytest.raises(FileFormatError, match=r"policy\.pt: lacks the entries \['format', 'networks'\]"):  # not a networks file
+        rf.read_networks(tmp_path / rf.POLICY, "td3")
+    rf.write_policy(tmp_path / "nan.pt", {"w": torch.tensor([float("nan")])}, "td3", "final", 0)
+    with pytest.raises(FileFormatError, match=r"nan\.pt.*NaN or infinite"):
+        rf.read_policy(tmp_path / "nan.pt")
+    rf.write_policy(tmp_path / "odd.pt", [1, 2], "td3", "final", 0)
+    with pytest.raises(FileFormatError, match=r"odd\.pt.*not a dict of tensors"):
+        rf.read_policy(tmp_path / "odd.pt")

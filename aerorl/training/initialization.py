@@ -19,7 +19,6 @@ from pathlib import Path
 
 from aerorl import run_format as rf
 from aerorl.errors import ConfigError, FileFormatError
-from aerorl.tensorfile import load_tensors, require_keys
 
 KEY = "init_from"
 
@@ -46,19 +45,6 @@ def source_config(run_dir: Path):
     return OmegaConf.create(plain)
 
 
-def read_networks(path: Path, algo: str) -> dict:
-    """The member networks of ``networks.pt`` (FileFormatError naming it if it is not one of ``algo``)."""
-    obj = load_tensors(path)
-    require_keys(obj, ("format", "algo", "networks"), path)
-    if obj["format"] != rf.NETWORKS_FORMAT:
-        raise FileFormatError(path, f"its 'format' entry is {obj['format']!r}, expected {rf.NETWORKS_FORMAT!r}")
-    if obj["algo"] != algo:
-        raise FileFormatError(path, f"holds {obj['algo']!r} networks; this run trains {algo!r}")
-    if not isinstance(obj["networks"], dict):
-        raise FileFormatError(path, "its 'networks' entry is not a dict of networks")
-    return obj["networks"]
-
-
 def initialize(agent, cfg) -> list[Path]:
     """Load every member of ``agent`` from ``cfg.init_from`` (see the module's doc); the files read."""
     src = Path(str(cfg[KEY]))
@@ -82,7 +68,7 @@ def initialize(agent, cfg) -> list[Path]:
         if not path.is_file():
             raise ConfigError(f"{KEY}={str(src)!r} is not allowed: {path} does not exist (a finished run writes it; "
                               f"runs of aerorl before it did not)")
-        networks = read_networks(path, algo)  # a refused file: its own FileFormatError, said once
+        networks = rf.read_networks(path, algo)  # a refused file: its own FileFormatError, said once
         try:
             agent.load_member_networks(e, networks)
         except (ValueError, KeyError, TypeError, RuntimeError, AttributeError, IndexError) as err:

@@ -33,7 +33,6 @@ from aerorl.envs.batch import GliderBatch
 from aerorl.envs.physics import restores_mid_episode
 from aerorl.envs.task import eval_set
 from aerorl.errors import ConfigError
-from aerorl.tensorfile import save_tensors
 from aerorl.training import checkpoint, initialization
 from aerorl.training.evaluator import DONE, TRAIN, SnapshotEvaluator
 from aerorl.training.observer import notify
@@ -324,8 +323,8 @@ class Trainer:
     def finish(self) -> list[dict]:
         final_actor = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
         for e in range(self.E):  # the final networks, from which init_from=<this run> starts another
-            save_tensors({"format": rf.NETWORKS_FORMAT, "algo": self.cfg.agent.name, "episode": int(self.episode[e]),
-                          "networks": self.agent.member_networks(e)}, self.member_dir(e) / rf.NETWORKS)
+            rf.write_networks(self.member_dir(e) / rf.NETWORKS, self.cfg.agent.name, int(self.episode[e]),
+                              self.agent.member_networks(e))
         use_best = bool(self.cfg.env.test_best_policy)
         if use_best:
             for e in range(self.E):
@@ -337,9 +336,8 @@ class Trainer:
         results = []
         for e in range(self.E):
             d = self.member_dir(e)
-            save_tensors({"actor": self.agent.actor_state(e), "algo": self.cfg.agent.name,  # with its sha256
-                          "policy": "best" if use_best else "final",
-                          "episode": self.best[e][1] if use_best else int(self.cfg.episodes) - 1}, d / rf.POLICY)
+            rf.write_policy(d / rf.POLICY, self.agent.actor_state(e), self.cfg.agent.name, "best" if use_best else "final",
+                            self.best[e][1] if use_best else int(self.cfg.episodes) - 1)
             self._write_history(e)
             per_set = {}
             for name, t in tests.items():
