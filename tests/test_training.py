@@ -391,3 +391,26 @@ def test_task2_figure_pairs_paths_with_targets():
     assert star.get_color() == line.get_color() == "tab:green"
     assert [t.get_text() for t in ax.texts] == ["A", "B2"]
     plt.close(fig)
+
+
+def test_eval_records_keep_the_rows_and_the_best_policy_and_round_trip():
+    from aerorl.training.records import EvalRecords
+
+    rec, asked = EvalRecords(2), []
+
+    def actor(tag):
+        return lambda: asked.append(tag) or {"w": tag}
+
+    rec.add(0, {"episode": 0, "steps": 10, "return": -3.0, "length": 10}, 5.0, 0.0, actor("a"))
+    rec.add(0, {"episode": 1, "steps": 25, "return": -1.0, "length": 15}, 4.0, 0.0, actor("b"))  # lower: not the best
+    rec.add(0, {"episode": 2, "steps": 35, "return": 2.0, "length": 10}, 9.0, 1.0, actor("c"))
+    assert asked == ["a", "c"]  # the snapshot's actor is copied only where it is the best so far
+    assert rec.best[0] == (9.0, 2, {"w": "c"}) and rec.best[1] == (-np.inf, -1, None)
+    np.testing.assert_array_equal(rec.rows(0)[:, 1], [10, 25, 35])
+    assert rec.rows(1).shape == (0, 6) and rec.slowest() == 0
+    assert rec.last()[0] == (9.0, 1.0) and np.isnan(rec.last()[1]).all()
+    other = EvalRecords(2)
+    other.load_state_dict(rec.state_dict())
+    assert other.history == rec.history and other.best == rec.best
+    with pytest.raises(ValueError, match="records of 2 members, expected 3"):
+        EvalRecords(3).load_state_dict(rec.state_dict())

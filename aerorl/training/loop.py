@@ -38,6 +38,7 @@ from aerorl.training.evaluator import DONE, TRAIN, SnapshotEvaluator
 from aerorl.training.observer import notify
 from aerorl.training.progress import ProgressBar, TickMeter
 from aerorl.training.recorder import TrainingRecorder
+from aerorl.training.records import EvalRecords
 from aerorl.training.rollout import test_policy
 from aerorl.training.report import job_label, log, summary, to_log_files
 from aerorl.training.settings import TrainConfig, agent_kwargs, key_settings, run_config
@@ -115,8 +116,7 @@ class Trainer:
         self.members.obs = self.train_env.observe()
         self.episode = np.zeros(E, dtype=np.int64)  # completed training episodes
         self.env_steps = np.zeros(E, dtype=np.int64)
-        self.history = [[] for _ in range(E)]  # rows of eval.csv (run_format.EVAL_COLUMNS)
-        self.best = [(-np.inf, -1, None) for _ in range(E)]  # (score, episode, actor state)
+        self.records = EvalRecords(E)  # the rows of each member's eval.csv and its best policy
         self.recorder = TrainingRecorder() if cfg.get("record_training", False) else None  # member 0's episodes
         # A plate whose physics cannot be put back mid-episode (the CFD solver's flow) is checkpointed
         # only where no plate is mid-episode: a member that ends episode k * checkpoint_every is held
@@ -242,7 +242,7 @@ class Trainer:
 
         name = signal.Signals(signum).name if signum else "a signal"
         ck = self.run_dir / rf.CHECKPOINT
-        where = (f"its checkpoint of {min(len(h) for h in self.history)} episodes per member is {ck}" if not self.barrier
+        where = (f"its checkpoint of {self.records.slowest()} episodes per member is {ck}" if not self.barrier
                  else f"it resumes from its last checkpoint, {ck}, taken where no plate was mid-episode" if ck.is_dir()
                  else "it has no checkpoint yet: a resume starts it again")
         print(f"stopped by {name}: {where} (continue: aerorl-train resume={self.run_dir})", file=sys.stderr, flush=True)
@@ -286,10 +286,7 @@ class Trainer:
 
     def _finish_eval(self, e: int, wall: float, ckpt_every: int) -> None:
         stats, score, won = self.evaluator.result(e)
-        ep = stats["episode"]
-        self.history[e].append([ep, stats["steps"], stats["return"], stats["length"], score, won])
-        if score > self.best[e][0]:
-            self.best[e] = (score, ep, self.agent.actor_state(e, self.evaluator.snapshot))
+        self.records.add(e, stats, score, won, lambda: self.agent.actor_state(e, self.evaluator.snapshot))
         self.evaluator.release(e, self._trained(e))
         # the training episode is logged with its evaluation: a resume drops the events from the
         # episode whose evaluation was running at the checkpoint (see _purge_step) and logs both again
@@ -298,7 +295,7 @@ class Trainer:
         notify(self.observers, "evaluation", e, step, score, won)
         notify(self.observers, "speed", e, step, float(self.env_steps.sum()) / max(wall, 1e-9) / self.E)
         # checkpoint each time the slowest member has completed another ckpt_every evaluations
-        slowest = min(len(h) for h in self.history)
+        slowest = self.records.slowest()
         if not self.barrier and ckpt_every and slowest % ckpt_every == 0 and slowest > self._checkpointed \
                 and np.any(self.phase != DONE):
             self._checkpointed = slowest
@@ -310,10 +307,10 @@ class Trainer:
         if not self.progress:
             return None
         desc = f"{self.job + ' ' if self.job else ''}{self.cfg.agent.name} seed {self.cfg.seed}"
-        last = [(h[-1][4], h[-1][5]) if h else (np.nan, np.nan) for h in self.history]
+        last = self.records.last()
         if self.E == 1:
             return ProgressBar(int(self.cfg.episodes), int(self.episode[0]), desc, "ep", 1, last)
-        return ProgressBar(int(self.cfg.episodes) * self.E, sum(len(h) for h in self.history), f"{desc} ({self.E} members)",
+        return ProgressBar(int(self.cfg.episodes) * self.E, sum(len(h) for h in self.records.history), f"{desc} ({self.E} members)",
                            "ep", self.E, last)
 
     # ------------------------------------------------------------------ final test and outputs
@@ -328,8 +325,8 @@ class Trainer:
         use_best = bool(self.cfg.env.test_best_policy)
         if use_best:
             for e in range(self.E):
-                if self.best[e][2] is not None:
-                    self.agent.load_actor_state(e, self.best[e][2])
+                if self.records.best[e][2] is not None:
+                    self.agent.load_actor_state(e, self.records.best[e][2])
         tests = self.test_policies()
         from aerorl.plots import run_figure
 
@@ -337,7 +334,7 @@ class Trainer:
         for e in range(self.E):
             d = self.member_dir(e)
             rf.write_policy(d / rf.POLICY, self.agent.actor_state(e), self.cfg.agent.name, "best" if use_best else "final",
-                            self.best[e][1] if use_best else int(self.cfg.episodes) - 1)
+                            self.records.best[e][1] if use_best else int(self.cfg.episodes) - 1)
             self._write_history(e)
             per_set = {}
             for name, t in tests.items():
@@ -353,7 +350,7 @@ class Trainer:
                 "seed": int(self.cfg.seed), "member": e, "member_seed": self.agent.member_seed(self.cfg.seed, e),
                 "members": self.E, "agent": self.cfg.agent.name, "env": self.cfg.env.name,
                 "tested_policy": "best" if use_best else "final",
-                "best_episode": int(self.best[e][1]), "best_eval_return": float(self.best[e][0]),
+                "best_episode": int(self.records.best[e][1]), "best_eval_return": float(self.records.best[e][0]),
                 "settings": self._key_settings(),
             }
             if self.tensorboard.opened():
@@ -362,7 +359,7 @@ class Trainer:
             rf.write_test_trajectories(d / rf.TEST_TRAJECTORY, tests, e)
             t = tests[primary]
             T = t["won"].shape[1]
-            h = np.array(self.history[e]) if self.history[e] else np.zeros((0, len(rf.EVAL_COLUMNS)))
+            h = self.records.rows(e)
             run_figure(d / rf.RUN_FIGURE, [np.array(t["paths"][e * T + j]) for j in range(T)], t["targets"], h[:, 1], h[:, 4],
                        f"{self.cfg.agent.name} seed {res['member_seed']}: {'WON' if res['won'] else 'LOST'} "
                        f"(test return {res['test_return']:.2f})", self.task.cfg.chord,
@@ -383,7 +380,7 @@ class Trainer:
 
         d = self.member_dir(0)
         self.recorder.save(d / rf.TRAINING_PATHS)
-        h = np.array(self.history[0]) if self.history[0] else np.zeros((0, len(rf.EVAL_COLUMNS)))
+        h = self.records.rows(0)
         training_figure(d / rf.TRAINING_FIGURE, self.recorder.episodes, self.recorder.targets, h[:, 2], h[:, 4],
                         np.array(test["paths"][0]), test["actions"][0], test["targets"][0], res["test_return"],
                         f"{self.cfg.agent.name} seed {res['member_seed']}", self.task.cfg.chord)
@@ -402,30 +399,35 @@ class Trainer:
         return {**key_settings(self.cfg), "device": str(self.cfg.device)}
 
     def _write_history(self, e: int) -> None:
-        rf.write_eval(self.member_dir(e) / rf.EVAL, self.history[e])
+        rf.write_eval(self.member_dir(e) / rf.EVAL, self.records.history[e])
 
     # ------------------------------------------------------------------ checkpoints
-    def state_dict(self) -> dict:
-        """Everything needed to continue exactly: this loop's counters, RNG states and records, and
-        the state of each part (members' episodes, agent, training plates, evaluator, recorder); the replay
-        buffer's rings are written by the buffer itself (see :mod:`aerorl.training.checkpoint`)."""
-        state = {
-            "config": self._run_config(), "elapsed": self.elapsed, "checkpointed": self._checkpointed,
-            "history": self.history, "best": [[b[0], b[1]] for b in self.best], "best_actors": [b[2] for b in self.best],
-            "rng": {"trainer": [g.bit_generator.state for g in self.rng], "test": [g.bit_generator.state for g in self.rng_test]},
-            "episode": self.episode, "env_steps": self.env_steps, **self.members.state_dict(),
-            "agent": self.agent.state_dict(), "train_env": self.train_env.state_dict(),
-            "evaluator": self.evaluator.state_dict(),
-        }
+    def _parts(self) -> tuple[dict, tuple]:
+        """The parts whose state a checkpoint composes: by name (each one's ``state_dict()`` under
+        its name) and those whose keys sit at the top (where checkpoints have always had them)."""
+        named = {"agent": self.agent, "train_env": self.train_env, "evaluator": self.evaluator}
         if self.recorder is not None:
-            state["recorder"] = self.recorder.state_dict()
-        return state
+            named["recorder"] = self.recorder
+        return named, (self.members, self.records)
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue exactly: this loop's counters and RNG states, and the state
+        of each part (:meth:`_parts`); the replay buffer's rings are written by the buffer itself
+        (see :mod:`aerorl.training.checkpoint`)."""
+        named, flat = self._parts()
+        state = {"config": self._run_config(), "elapsed": self.elapsed, "checkpointed": self._checkpointed,
+                 "rng": {"trainer": [g.bit_generator.state for g in self.rng], "test": [g.bit_generator.state for g in self.rng_test]},
+                 "episode": self.episode, "env_steps": self.env_steps}
+        for part in flat:
+            state.update(part.state_dict())
+        return {**state, **{name: part.state_dict() for name, part in named.items()}}
 
     def load_state_dict(self, state: dict) -> None:
-        self.agent.load_state_dict(state["agent"])
-        self.train_env.load_state_dict(state["train_env"])
-        self.evaluator.load_state_dict(state["evaluator"])
-        self.members.load_state_dict(state)
+        named, flat = self._parts()
+        for name, part in named.items():
+            part.load_state_dict(state[name])
+        for part in flat:
+            part.load_state_dict(state)
         for g, s in zip(self.rng, state["rng"]["trainer"], strict=True):
             g.bit_generator.state = s
         for g, s in zip(self.rng_test, state["rng"]["test"], strict=True):
@@ -434,12 +436,6 @@ class Trainer:
         self.elapsed, self._checkpointed = float(state["elapsed"]), int(state["checkpointed"])
         if not 0 <= self.elapsed < float("inf"):  # it becomes results.json's wall_time: JSON has no Infinity or NaN
             raise ValueError(f"elapsed={self.elapsed!r} is not a finite number of seconds >= 0")
-        self.history = [list(h) for h in state["history"]]
-        self.best = [(s, ep, st) for (s, ep), st in zip(state["best"], state["best_actors"], strict=True)]
-        if len(self.history) != self.E or len(self.best) != self.E:
-            raise ValueError(f"records of {len(self.history)} members, expected {self.E}")
-        if self.recorder is not None:
-            self.recorder.load_state_dict(state["recorder"], self.run_dir / rf.CHECKPOINT / rf.CHECKPOINT_ARRAYS)
 
     def save_checkpoint(self) -> None:
         """Write RUN_DIR/checkpoint/ (atomically replacing the last one) and each member's eval.csv."""

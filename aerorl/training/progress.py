@@ -85,7 +85,7 @@ class TickMeter(Observer):
         self.last = now
         tr = self.tr
         per = (now - self.t0) / self.n
-        lengths = [row[3] for h in tr.history for row in h]
+        lengths = [row[3] for h in tr.records.history for row in h]
         mean_len = float(np.mean(lengths)) if lengths else float(tr.task.cfg.max_steps)
         left = max(int(tr.cfg.episodes) - int(tr.episode.min()), 0) * mean_len * per
         h, m = divmod(int(left) // 60, 60)

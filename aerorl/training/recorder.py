@@ -53,15 +53,18 @@ class TrainingRecorder:
         a.pop("columns")
         return a
 
-    def load_state_dict(self, state: dict, path="recorder") -> None:
+    def load_state_dict(self, state: dict, path=None) -> None:
+        """The recorded episodes of ``state``; FileFormatError naming ``path`` (a checkpoint's part,
+        path None: ValueError, which the checkpoint's reader names its directory in) if they do not fit."""
         paths, lengths, targets, current = (np.asarray(state[k]) for k in ("paths", "lengths", "targets", "current"))
         w = len(self.COLUMNS)
         ok = (paths.ndim == 2 and paths.shape[1] == w and current.ndim == 2 and current.shape[1] == w
               and lengths.ndim == 1 and np.issubdtype(lengths.dtype, np.integer) and np.all(lengths >= 1)
               and int(lengths.sum()) == len(paths) and targets.shape == (len(lengths), 2))
         if not ok:
-            raise FileFormatError(path, f"recorded paths of {paths.shape} rows, lengths summing to {int(lengths.sum())}, "
-                                        f"targets {targets.shape}: expected rows of {w} values, one target per episode")
+            why = (f"recorded paths of {paths.shape} rows, lengths summing to {int(lengths.sum())}, targets "
+                   f"{targets.shape}: expected rows of {w} values, one target per episode")
+            raise ValueError(why) if path is None else FileFormatError(path, why)
         self.episodes = np.split(paths, np.cumsum(lengths)[:-1]) if len(lengths) else []
         self.targets = list(targets)
         self.rows = [list(r) for r in current]
