@@ -30,15 +30,15 @@ STATE0 = [0.0, 0.0, -10.0, 0.0, 0.0]
 SEED = 20240621
 BUDGET_S = 25.0
 MAX_FRAMES = 2000
-REPLY_TYPES = {"ready", "state", "states", "pong", "bye", "error"}
+REPLY_TYPES = {"ready", "states", "pong", "bye", "error"}
 
 VALID = [
-    {"type": "hello", "version": 1, "params": TINY},
+    {"type": "hello", "version": 2, "params": TINY},
     {"type": "hello", "version": 2, "plates": 2, "params": TINY},
-    {"type": "reset", "state": STATE0, "target": [-0.02, 0.002], "params": {"density_ratio": 30.0}},
+    {"type": "reset", "plates": [0], "states": [STATE0], "targets": [[-0.02, 0.002]], "params": [{"density_ratio": 30.0}]},
     {"type": "reset", "plates": [0, 1], "states": [STATE0, STATE0], "targets": [[-0.02, 0.0], [-0.02, 0.0]],
      "params": [None, {"density_ratio": 20.0}]},
-    {"type": "step", "pitch_rate": -100.0},
+    {"type": "step", "pitch_rates": [-100.0]},
     {"type": "step", "pitch_rates": [100.0, -100.0], "active": [True, False]},
     {"type": "ping"},
 ]
@@ -160,7 +160,7 @@ def test_fuzzed_frames_get_documented_answers_and_the_server_goes_on(fuzz_server
                 setup = [VALID[0], VALID[2]] if rng.random() < 0.5 else [VALID[1], VALID[3]]
                 for msg in setup:
                     P.send_message(sock, msg)
-                    assert P.recv_message(sock, time.monotonic() + 30)["type"] in ("ready", "state", "states")
+                    assert P.recv_message(sock, time.monotonic() + 30)["type"] in ("ready", "states")
         kind, data, framed = fz.case()
         kinds[kind] += 1
         frames += 1

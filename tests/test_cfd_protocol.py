@@ -50,22 +50,22 @@ def call(sock, msg):
 
 
 def hello(sock, params=TINY):
-    r = call(sock, {"type": "hello", "version": 1, "params": params})
+    r = call(sock, {"type": "hello", "version": 2, "params": params})
     assert r["type"] == "ready", r
     return r
 
 
 # ------------------------------------------------------------------------------ framing
 def test_frame_is_big_endian_length_and_utf8_json():
-    data = P.encode({"type": "step", "pitch_rate": -1.5, "note": "é"})
+    data = P.encode({"type": "step", "pitch_rates": [-1.5], "note": "é"})
     n = struct.unpack(">I", data[:4])[0]
     assert n == len(data) - 4
-    assert json.loads(data[4:].decode("utf-8")) == {"type": "step", "pitch_rate": -1.5, "note": "é"}
-    assert P.decode(data[4:])["pitch_rate"] == -1.5
+    assert json.loads(data[4:].decode("utf-8")) == {"type": "step", "pitch_rates": [-1.5], "note": "é"}
+    assert P.decode(data[4:])["pitch_rates"] == [-1.5]
 
 
 @pytest.mark.parametrize("payload,code", [(b"{not json", "bad_json"), (b"\xff\xfe", "bad_json"), (b"[1, 2]", "bad_message"),
-                                          (b'{"pitch_rate": 1}', "bad_message"), (b'{"type": "step", "x": NaN}', "bad_json")])
+                                          (b'{"pitch_rates": [1]}', "bad_message"), (b'{"type": "step", "x": NaN}', "bad_json")])
 def test_invalid_payloads_are_rejected_with_a_code(payload, code):
     with pytest.raises(P.ProtocolError) as e:
         P.decode(payload)
@@ -74,25 +74,26 @@ def test_invalid_payloads_are_rejected_with_a_code(payload, code):
 
 def test_nan_cannot_be_sent():
     with pytest.raises(ValueError):
-        P.encode({"type": "step", "pitch_rate": float("nan")})
+        P.encode({"type": "step", "pitch_rates": [float("nan")]})
 
 
 # ------------------------------------------------------------------------------ server behaviour
 def test_handshake_reset_step_close_round_trip(server):
     with raw_connect(server) as s:
         r = hello(s)
-        assert r["version"] == 1 and r["control_dt"] == pytest.approx(2e-5)
+        assert r["version"] == 2 and r["plates"] == 1 and r["control_dt"] == pytest.approx(2e-5)
         assert r["params"]["cells_per_chord"] == 16 and r["params"]["reynolds"] == 300.0
-        st = call(s, {"type": "reset", "state": STATE0, "target": [-0.02, 0.002]})
-        assert st["type"] == "state" and st["step"] == 0 and st["state"] == STATE0
-        assert st["force"][0] > 0 and abs(st["force"][1]) < 1e-4 * st["force"][0]  # drag of the initial flow (float32 fields)
-        st = call(s, {"type": "step", "pitch_rate": -200.0})
-        assert st["type"] == "state" and st["step"] == 1
-        x, y, u, v, beta = st["state"]
+        st = call(s, {"type": "reset", "plates": [0], "states": [STATE0], "targets": [[-0.02, 0.002]]})
+        assert st["type"] == "states" and st["status"] == ["ok"] and st["step"] == [0] and st["states"] == [STATE0]
+        fx, fy = st["forces"][0]
+        assert fx > 0 and abs(fy) < 1e-4 * fx  # drag of the initial flow (float32 fields)
+        st = call(s, {"type": "step", "pitch_rates": [-200.0]})
+        assert st["type"] == "states" and st["status"] == ["ok"] and st["step"] == [1]
+        x, y, u, v, beta = st["states"][0]
         assert beta == pytest.approx(-200.0 * 2e-5)
         assert x == pytest.approx(-10.0 * 2e-5, rel=0.01)
         assert u > -10.0  # drag decelerates the plate
-        assert st["force"][0] > 0  # drag points to +x for a plate flying to -x
+        assert st["forces"][0][0] > 0  # drag points to +x for a plate flying to -x
         assert call(s, {"type": "ping"})["type"] == "pong"
         assert call(s, {"type": "close"})["type"] == "bye"
         assert s.recv(1) == b""  # the server closed this connection
@@ -103,19 +104,20 @@ def test_malformed_messages_get_error_replies_and_the_connection_goes_on(server)
         s.sendall(struct.pack(">I", 9) + b"{garbage!")
         r = P.recv_message(s)
         assert r == {"type": "error", "code": "bad_json", "message": r["message"]}
-        assert call(s, {"type": "step", "pitch_rate": 1.0})["code"] == "not_ready"  # no hello yet
+        assert call(s, {"type": "step", "pitch_rates": [1.0]})["code"] == "not_ready"  # no hello yet
         assert call(s, {"type": "hello", "version": 999})["code"] == "version"
-        assert call(s, {"type": "hello", "version": 1, "params": {"nx": 30}})["code"] == "bad_value"
-        assert call(s, {"type": "hello", "version": 1, "params": {"warp_drive": 1}})["code"] == "bad_value"
+        assert call(s, {"type": "hello", "version": 2, "params": {"nx": 30}})["code"] == "bad_value"
+        assert call(s, {"type": "hello", "version": 2, "params": {"warp_drive": 1}})["code"] == "bad_value"
         hello(s)
-        assert call(s, {"type": "step", "pitch_rate": 1.0})["code"] == "not_ready"  # no reset yet
-        assert call(s, {"type": "reset", "state": [0, 0, -10]})["code"] == "bad_value"
-        assert call(s, {"type": "reset", "state": STATE0, "params": {"nx": 64}})["code"] == "bad_value"
+        r = call(s, {"type": "step", "pitch_rates": [1.0]})  # no reset yet: nothing steps
+        assert r["status"] == ["not_reset"] and r["states"] == [None] and r["step"] == [0]
+        assert call(s, {"type": "reset", "plates": [0], "states": [[0, 0, -10]]})["code"] == "bad_value"
+        assert call(s, {"type": "reset", "plates": [0], "states": [STATE0], "params": [{"nx": 64}]})["code"] == "bad_value"
         assert call(s, {"type": "dance"})["code"] == "bad_message"
-        assert call(s, {"type": "reset", "state": STATE0})["type"] == "state"
-        assert call(s, {"type": "step", "pitch_rate": "fast"})["code"] == "bad_value"
-        assert call(s, {"type": "step", "pitch_rate": True})["code"] == "bad_value"
-        assert call(s, {"type": "step", "pitch_rate": 10.0})["type"] == "state"
+        assert call(s, {"type": "reset", "plates": [0], "states": [STATE0]})["type"] == "states"
+        assert call(s, {"type": "step", "pitch_rates": ["fast"]})["code"] == "bad_value"
+        assert call(s, {"type": "step", "pitch_rates": [True]})["code"] == "bad_value"
+        assert call(s, {"type": "step", "pitch_rates": [10.0]})["status"] == ["ok"]
 
 
 def test_oversized_frame_closes_only_that_connection(server):
@@ -130,17 +132,17 @@ def test_oversized_frame_closes_only_that_connection(server):
 def test_server_survives_a_client_vanishing_mid_episode(server):
     s = raw_connect(server)
     hello(s)
-    call(s, {"type": "reset", "state": STATE0})
-    call(s, {"type": "step", "pitch_rate": 0.0})
-    P.send_message(s, {"type": "step", "pitch_rate": 0.0})  # no wait for the reply
+    call(s, {"type": "reset", "plates": [0], "states": [STATE0]})
+    call(s, {"type": "step", "pitch_rates": [0.0]})
+    P.send_message(s, {"type": "step", "pitch_rates": [0.0]})  # no wait for the reply
     s.close()
     s2 = raw_connect(server)
     s2.sendall(struct.pack(">I", 100) + b'{"type": "st')  # then a client dying in the middle of a frame
     s2.close()
     with raw_connect(server) as s:
         hello(s)
-        assert call(s, {"type": "reset", "state": STATE0})["state"] == STATE0
-        assert call(s, {"type": "step", "pitch_rate": 0.0})["step"] == 1
+        assert call(s, {"type": "reset", "plates": [0], "states": [STATE0]})["states"] == [STATE0]
+        assert call(s, {"type": "step", "pitch_rates": [0.0]})["step"] == [1]
     assert server.alive()
 
 
@@ -513,18 +515,18 @@ def test_deeply_nested_json_is_bad_json_and_the_connection_goes_on(server):
 
 
 HELLO_BAD = [
-    (b'{"type": "hello", "version": 1, "params": {"nx": "big"}}', "cfd.nx"),
-    (b'{"type": "hello", "version": 1, "params": {"nx": 1e999}}', "cfd.nx"),
-    (b'{"type": "hello", "version": 1, "params": {"nx": 1' + b"0" * 400 + b'}}', "cfd.nx"),
-    (b'{"type": "hello", "version": 1, "params": {"nx": 64.5}}', "cfd.nx"),
-    (b'{"type": "hello", "version": 1, "params": {"levels": true}}', "cfd.levels"),
-    (b'{"type": "hello", "version": 1, "params": {"reynolds": -1e999}}', "cfd.reynolds"),
-    (b'{"type": "hello", "version": 1, "params": {"markers": 3}}', "cfd.markers"),
-    (b'{"type": "hello", "version": 1, "params": [1, 2]}', "'params' must be an object"),
+    (b'{"type": "hello", "version": 2, "params": {"nx": "big"}}', "cfd.nx"),
+    (b'{"type": "hello", "version": 2, "params": {"nx": 1e999}}', "cfd.nx"),
+    (b'{"type": "hello", "version": 2, "params": {"nx": 1' + b"0" * 400 + b'}}', "cfd.nx"),
+    (b'{"type": "hello", "version": 2, "params": {"nx": 64.5}}', "cfd.nx"),
+    (b'{"type": "hello", "version": 2, "params": {"levels": true}}', "cfd.levels"),
+    (b'{"type": "hello", "version": 2, "params": {"reynolds": -1e999}}', "cfd.reynolds"),
+    (b'{"type": "hello", "version": 2, "params": {"markers": 3}}', "cfd.markers"),
+    (b'{"type": "hello", "version": 2, "params": [1, 2]}', "'params' must be an object"),
     (b'{"type": "hello", "version": true}', "field 'version' must be an integer"),
-    (b'{"type": "hello", "version": 1.0}', "field 'version' must be an integer"),
+    (b'{"type": "hello", "version": 2.0}', "field 'version' must be an integer"),
     (b'{"type": "hello", "version": "2"}', "field 'version' must be an integer"),
-    (b'{"type": "hello", "version": 1, "plates": 2}', "field 'plates'"),
+    (b'{"type": "hello", "version": 2, "plates": 2.0}', "field 'plates'"),
     (b'{"type": "hello", "version": 2, "plates": true}', "field 'plates'"),
     (b'{"type": "hello", "version": 2, "plates": 0}', "field 'plates'"),
 ]
@@ -550,7 +552,7 @@ LIMIT_BAD = [({"nx": 8192}, "cfd.nx"), ({"ny": 4100}, "cfd.ny"), ({"levels": 13}
 def test_requests_beyond_the_limits_are_bad_value(server, params, says):
     with raw_connect(server) as s:
         t0 = time.monotonic()
-        r = call(s, {"type": "hello", "version": 1, "params": {**TINY, **params}})
+        r = call(s, {"type": "hello", "version": 2, "params": {**TINY, **params}})
         assert r["type"] == "error" and r["code"] == "bad_value", r
         assert says in r["message"], r["message"]
         assert time.monotonic() - t0 < 5  # refused before anything is built
@@ -567,12 +569,14 @@ def test_too_many_plates_are_bad_value(server):
 def test_huge_pitch_rates_answer_diverged_then_a_reset_goes_on(server, rate):
     with raw_connect(server) as s:
         hello(s)
-        call(s, {"type": "reset", "state": STATE0})
-        r = call(s, {"type": "step", "pitch_rate": rate})
-        assert r["type"] == "error" and r["code"] == "diverged", r
-        assert call(s, {"type": "step", "pitch_rate": 0.0})["code"] == "not_ready"
-        assert call(s, {"type": "reset", "state": STATE0})["state"] == STATE0
-        assert call(s, {"type": "step", "pitch_rate": 0.0})["step"] == 1
+        call(s, {"type": "reset", "plates": [0], "states": [STATE0]})
+        r = call(s, {"type": "step", "pitch_rates": [rate]})
+        assert r["type"] == "states" and r["status"] == ["diverged"], r
+        r = call(s, {"type": "step", "pitch_rates": [0.0]})  # not stepped until it is reset
+        assert r["status"] == ["diverged"] and r["step"] == [0] and r["substeps"] == [0], r
+        r = call(s, {"type": "reset", "plates": [0], "states": [STATE0]})
+        assert r["status"] == ["ok"] and r["states"] == [STATE0]
+        assert call(s, {"type": "step", "pitch_rates": [0.0]})["step"] == [1]
 
 
 def test_an_initial_flow_that_diverges_answers_diverged_and_the_connection_goes_on(server):
@@ -582,7 +586,7 @@ def test_an_initial_flow_that_diverges_answers_diverged_and_the_connection_goes_
            "control_dt": 1e-4, "diffusion": "crank_nicolson", "max_substeps": 1, "precision": "float64"}
     with raw_connect(server) as s:
         hello(s, bad)
-        r = call(s, {"type": "reset", "state": STATE0})
+        r = call(s, {"type": "reset", "plates": [0], "states": [STATE0]})
         assert r["type"] == "error" and r["code"] == "diverged" and "initial flow diverged" in r["message"], r
         assert call(s, {"type": "ping"})["type"] == "pong"
     rest = [0.0, 0.0, 0.0, 0.0, 0.0]
@@ -603,11 +607,11 @@ def test_an_initial_flow_that_diverges_answers_diverged_and_the_connection_goes_
 def test_pitch_rate_of_1e4_never_answers_internal(server):
     with raw_connect(server) as s:
         hello(s)
-        call(s, {"type": "reset", "state": STATE0})
+        call(s, {"type": "reset", "plates": [0], "states": [STATE0]})
         for _ in range(5):
-            r = call(s, {"type": "step", "pitch_rate": 1e4})
-            assert r["type"] == "state" or r["code"] == "diverged", r
-            if r["type"] != "state":
+            r = call(s, {"type": "step", "pitch_rates": [1e4]})
+            assert r["type"] == "states" and r["status"][0] in ("ok", "diverged"), r
+            if r["status"] != ["ok"]:
                 break
 
 
@@ -724,14 +728,14 @@ def _closed_within(sock, seconds) -> bool:
 
 def test_token_is_required_when_set(strict_server):
     with _pinged_connection(strict_server) as s:
-        r = call(s, {"type": "hello", "version": 1, "params": TINY})
+        r = call(s, {"type": "hello", "version": 2, "params": TINY})
         assert r["code"] == "auth" and _closed_within(s, 5)
     with raw_connect(strict_server) as s:
-        assert call(s, {"type": "hello", "version": 1, "params": TINY, "token": "s3cre"})["code"] == "auth"
+        assert call(s, {"type": "hello", "version": 2, "params": TINY, "token": "s3cre"})["code"] == "auth"
     with raw_connect(strict_server) as s:
-        assert call(s, {"type": "hello", "version": 1, "params": TINY, "token": 12})["code"] == "auth"
+        assert call(s, {"type": "hello", "version": 2, "params": TINY, "token": 12})["code"] == "auth"
     with raw_connect(strict_server) as s:
-        assert call(s, {"type": "hello", "version": 1, "params": TINY, "token": "s3cret"})["type"] == "ready"
+        assert call(s, {"type": "hello", "version": 2, "params": TINY, "token": "s3cret"})["type"] == "ready"
     with CfdClientPhysics(TINY, host=strict_server.host, port=strict_server.port, token="s3cret") as c:
         assert c.reset(np.array([STATE0])).shape == (1, 5)
     with pytest.raises(CfdServerError, match=r"\[auth\]"):
@@ -779,19 +783,40 @@ def test_idle_and_dripping_connections_are_closed(strict_server):
 F64 = {**TINY, "precision": "float64"}
 
 
-def test_version_1_and_version_2_clients_on_one_server(server):
-    """A raw version-1 session and a version-2 client side by side give one plate the same flight."""
-    rates = [300.0, -200.0, 500.0, 0.0]
-    with raw_connect(server) as s, CfdBatchPhysics(2, F64, host=server.host, port=server.port) as b:
-        assert call(s, {"type": "hello", "version": 1, "params": F64})["version"] == 1
-        call(s, {"type": "reset", "state": STATE0})
-        b.reset(np.array([STATE0, STATE0]))
-        for r in rates:
-            v1 = call(s, {"type": "step", "pitch_rate": r})
-            v2 = b.advance(np.array([r, -r]))
-            np.testing.assert_allclose(v2[0], v1["state"], rtol=1e-12, atol=1e-15)
-            np.testing.assert_allclose(b.last_forces[0], v1["force"], rtol=1e-10, atol=1e-15)
-        assert v1["step"] == len(rates) and call(s, {"type": "ping"}) == {"type": "pong", "version": 1, "versions": [1, 2]}
+def test_version_1_is_refused_naming_the_last_commit_that_serves_it(server):
+    """Protocol version 1 (one plate per connection) was retired: its hello is refused with error
+    'version', naming the versions served and the last commit whose server answers version 1; the
+    connection goes on, and a version-1 request in a version-2 session is bad_value."""
+    with raw_connect(server) as s:
+        r = call(s, {"type": "hello", "version": 1, "params": TINY})
+        assert r == {"type": "error", "code": "version", "message": "protocol version 1 is not supported; this server speaks [2] "
+                     "(version 1 was retired: commit 516c99b is the last that serves it)"}, r
+        assert call(s, {"type": "ping"}) == {"type": "pong", "version": 2, "versions": [2]}
+        assert call(s, {"type": "reset", "state": STATE0})["code"] == "not_ready"  # no session was opened
+        assert hello(s)["version"] == 2
+        r = call(s, {"type": "reset", "state": STATE0})
+        assert r["code"] == "bad_value" and "field 'plates'" in r["message"], r
+        r = call(s, {"type": "step", "pitch_rate": 0.0})
+        assert r["code"] == "bad_value" and "pitch_rates" in r["message"], r
+        assert call(s, {"type": "reset", "plates": [0], "states": [STATE0]})["status"] == ["ok"]
+
+
+def test_the_commit_named_for_version_1_serves_it():
+    """RETIRED_VERSIONS names a commit whose protocol module still answers version 1 (where the
+    history is at hand: a git checkout holding that commit)."""
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    commit = P.RETIRED_VERSIONS[1]
+    try:
+        old = subprocess.run(["git", "show", f"{commit}:aerorl/cfd/protocol.py"], cwd=root, capture_output=True, text=True,
+                             timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        pytest.skip("git is not available")
+    if old.returncode != 0:
+        pytest.skip(f"commit {commit} is not in this checkout's history")
+    assert "PROTOCOL_VERSIONS = (1, 2)" in old.stdout
+    assert 1 not in P.PROTOCOL_VERSIONS and P.PROTOCOL_VERSIONS == (P.PROTOCOL_VERSION,)
 
 
 def _alone(server, rates, state=STATE0, body=None):
@@ -891,7 +916,7 @@ def test_a_reset_whose_client_has_gone_stops(server):
     """The initial flow of a long warm-up is abandoned when its client disconnects."""
     with raw_connect(server) as s:
         hello(s, {**TINY, "warmup_convective": 200.0})  # 10000 time steps: many seconds
-        P.send_message(s, {"type": "reset", "state": [0.0, 0.0, -10.0, 0.0, 0.0123]})
+        P.send_message(s, {"type": "reset", "plates": [0], "states": [[0.0, 0.0, -10.0, 0.0, 0.0123]]})
         time.sleep(0.3)
     deadline = time.monotonic() + 20
     while "closed its connection during a reset" not in server.stderr_tail(20000):

@@ -19,8 +19,10 @@ import struct
 import time
 
 TOKEN_ENV = "AERORL_CFD_TOKEN"  # where the client and our server find the shared token when none is given
-PROTOCOL_VERSION = 2  # the newest version this code speaks
-PROTOCOL_VERSIONS = (1, 2)  # the versions a server answers
+PROTOCOL_VERSION = 2  # the version this code speaks
+PROTOCOL_VERSIONS = (2,)  # the versions a server answers
+# versions no longer served, and the last commit whose server still answers each (named in the refusal)
+RETIRED_VERSIONS = {1: "516c99b"}
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB; longer frames are refused (the connection is then closed)
 HEADER = struct.Struct(">I")
 

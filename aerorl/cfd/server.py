@@ -1,8 +1,8 @@
 """The CFD solver as a socket server: ``python -m aerorl.cfd.server --port 5555``.
 
 Serves clients over TCP with the protocol of docs/cfd_protocol.md, each connection in its own
-thread with its own session: one plate (protocol version 1) or N plates advanced together on one
-:class:`~aerorl.cfd.solver.PlateSolver` (version 2). A malformed message gets an error reply and
+thread with its own session: N plates advanced together on one
+:class:`~aerorl.cfd.solver.PlateSolver` (protocol version 2). A malformed message gets an error reply and
 the connection goes on; a client that disconnects (even in the middle of an episode) only ends
 its connection. With ``--port 0`` the operating system picks a free port; the server always
 prints one line
@@ -45,9 +45,7 @@ from aerorl.errors import ConfigError
 
 log = logging.getLogger("aerorl.cfd.server")
 PARAM_FIELDS = {f.name for f in dataclasses.fields(CfdParams)}
-# parameters that change only the plate's dynamics, not the flow: allowed in a version-1 "reset"
-BODY_FIELDS = {"density_ratio", "gravity", "thickness_ratio", "span"}
-# per-plate parameters of a version-2 "reset" (the plate's mass); gravity and span are per session
+# per-plate parameters of a "reset" (the plate's mass); gravity and span are per session
 PLATE_FIELDS = {"density_ratio", "thickness_ratio"}
 SERVER_NAME = "aerorl-ibpm"
 TOKEN_ENV = P.TOKEN_ENV
@@ -236,7 +234,7 @@ def _make_params(base: CfdParams | None, values: dict) -> CfdParams:
 
 
 class Session:
-    """The solver state behind one connection: one plate (version 1) or N plates (version 2)."""
+    """The solver state behind one connection: N plates (protocol version 2)."""
 
     def __init__(self, cache_dir=None, operators: OperatorCache | None = None, token: str | None = None, alive=None):
         self.cache_dir = cache_dir
@@ -274,7 +272,7 @@ class Session:
         return handler(msg)
 
     def on_ping(self, msg):
-        return {"type": "pong", "version": self.version or 1, "versions": list(P.PROTOCOL_VERSIONS)}
+        return {"type": "pong", "version": self.version or P.PROTOCOL_VERSION, "versions": list(P.PROTOCOL_VERSIONS)}
 
     def on_close(self, msg):
         return {"type": "bye"}
@@ -289,11 +287,11 @@ class Session:
         if isinstance(version, bool) or not isinstance(version, int):
             raise P.ProtocolError("bad_value", f"field 'version' must be an integer, got {P._short(version)}")
         if version not in P.PROTOCOL_VERSIONS:
-            raise P.ProtocolError("version", f"protocol version {version} is not supported; this server speaks {list(P.PROTOCOL_VERSIONS)}")
-        if version == 1:
-            n = P.integer(msg, "plates", 1, 1, default=1)
-        else:
-            n = P.integer(msg, "plates", 1, LIMITS["plates"], default=1)
+            retired = P.RETIRED_VERSIONS.get(version)
+            raise P.ProtocolError("version", f"protocol version {P._short(version)} is not supported; this server speaks "
+                                  f"{list(P.PROTOCOL_VERSIONS)}" + ("" if retired is None else
+                                  f" (version {version} was retired: commit {retired} is the last that serves it)"))
+        n = P.integer(msg, "plates", 1, LIMITS["plates"], default=1)
         p = _make_params(None, _params(msg.get("params"), PARAM_FIELDS, "params"))
         nodes = (p.nx + 1) * (p.ny + 1) * p.levels
         work = nodes * max(n, 2 * p.cells_per_chord)
@@ -312,11 +310,8 @@ class Session:
         self.force = np.full((n, 2), np.nan)  # its fluid force [N] (for the span)
         self.time = np.zeros(n)
         self.substeps = np.zeros(n, int)
-        reply = {"type": "ready", "version": version, "server": SERVER_NAME, "control_dt": p.control_dt,
-                 "params": dataclasses.asdict(p)}
-        if version >= 2:
-            reply.update(plates=n, limits={**LIMITS, "node_plates": SERVER_LIMITS["node_plates"]})
-        return reply
+        return {"type": "ready", "version": version, "server": SERVER_NAME, "control_dt": p.control_dt,
+                "params": dataclasses.asdict(p), "plates": n, "limits": {**LIMITS, "node_plates": SERVER_LIMITS["node_plates"]}}
 
     def _require_ready(self):
         if not self.ready:
@@ -325,16 +320,6 @@ class Session:
     # ------------------------------------------------------------------ reset
     def on_reset(self, msg):
         self._require_ready()
-        if self.version == 1:
-            state = P.vector(msg, "state", 5)
-            P.vector(msg, "target", 2, required=False)  # informational; the physics does not need it
-            body = _params(msg.get("params"), BODY_FIELDS, "params")
-            p = _make_params(self.params, body) if body else self.params
-            self._check_speed(state, 0)
-            if p != self.params:  # gravity and span are the session's; the flow parameters are unchanged
-                self.params = self.solver.p = p
-            self._reset([0], [state], [p.mass_per_span])
-            return self._state_v1()
         plates = msg.get("plates")
         if (not isinstance(plates, list) or not plates or len(plates) > self.n
                 or not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < self.n for i in plates)
@@ -413,19 +398,13 @@ class Session:
     # ------------------------------------------------------------------ step
     def on_step(self, msg):
         self._require_ready()
-        if self.version == 1:
-            if not self.running[0]:
-                raise P.ProtocolError("not_ready", "send 'reset' before 'step' (or after a diverged step)")
-            rates = np.array([P.number(msg, "pitch_rate")])
-            go = np.ones(1, bool)
-        else:
-            rates = np.array(P.vector(msg, "pitch_rates", self.n))
-            active = msg.get("active")
-            if active is None:
-                active = [True] * self.n
-            if not isinstance(active, list) or len(active) != self.n or not all(isinstance(a, bool) for a in active):
-                raise P.ProtocolError("bad_value", f"field 'active' must be a list of {self.n} booleans, got {P._short(active)}")
-            go = np.array(active, bool) & self.running
+        rates = np.array(P.vector(msg, "pitch_rates", self.n))
+        active = msg.get("active")
+        if active is None:
+            active = [True] * self.n
+        if not isinstance(active, list) or len(active) != self.n or not all(isinstance(a, bool) for a in active):
+            raise P.ProtocolError("bad_value", f"field 'active' must be a list of {self.n} booleans, got {P._short(active)}")
+        go = np.array(active, bool) & self.running
         if go.any():
             try:
                 if self.alive is not None:  # a step of many time steps stops when its client leaves
@@ -446,18 +425,9 @@ class Session:
             self._record(np.flatnonzero(ok))
         else:
             self.substeps[:] = 0
-        if self.version == 1:
-            if self.diverged[0]:
-                raise P.ProtocolError("diverged", f"the flow solution diverged at step {self.steps[0] + 1}; send 'reset'")
-            return self._state_v1()
         return self._states(go)
 
     # ------------------------------------------------------------------ replies
-    def _state_v1(self):
-        return {"type": "state", "step": int(self.steps[0]), "time": float(self.time[0]),
-                "state": [float(v) for v in self.state[0]], "force": [float(v) for v in self.force[0]],
-                "substeps": int(self.substeps[0])}
-
     def _states(self, done: np.ndarray):
         status, states, forces = [], [], []
         for i in range(self.n):
