@@ -223,7 +223,7 @@ class CfdBatchPhysics:
 
     batched = True  # an attribute older callers test for; the Physics protocol has no such flag
     restores_mid_episode = False  # a reset restarts the flow: exact at an episode's start only
-    VERSION = 2
+    VERSION = P.PROTOCOL_VERSION  # the one version the server speaks (docs/cfd_protocol.md)
 
     def __init__(self, plates: int = 1, params: dict | None = None, host: str | None = CfdConnection.host,
                  port: int | None = CfdConnection.port, server: ServerProcess | None = None,
@@ -278,9 +278,7 @@ class CfdBatchPhysics:
             where = self._where()
             self.close()
             raise CfdServerError(f"could not connect to the {where}: {e}") from None
-        hello = {"type": "hello", "version": self.VERSION, "params": self.params}
-        if self.VERSION >= 2:
-            hello["plates"] = self.n
+        hello = {"type": "hello", "version": self.VERSION, "params": self.params, "plates": self.n}
         if self.token:
             hello["token"] = self.token
         try:
