@@ -10,6 +10,7 @@
 ``rollout``        the deterministic rollout (evaluation, final test, re-tests): :func:`test_policy`
 ``checkpoint``     the composed state of a trainer written to and read from ``checkpoint/``
 ``recorder``       :class:`TrainingRecorder`: member 0's training episodes (``record_training``)
+``records``        :class:`EvalRecords`: each member's eval.csv rows and best policy
 ``metrics``        the agents' per-step metrics averaged over each episode
 ``signals``        :class:`CheckpointOnSignal`: SIGTERM / Ctrl-C write a checkpoint first
 ``settings``       what the configuration means to the agent, results.json and a resume
