@@ -28,6 +28,7 @@ reports those errors under the keys as typed too.
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 from aerorl.errors import ConfigError
@@ -55,7 +56,8 @@ from aerorl.kinds import (  # noqa: F401  (the kinds, re-exported: where they we
 
 __all__ = ["SCHEMA", "Boolean", "Check", "Choice", "Device", "ListOf", "Node", "Integer", "Number", "Optional",
            "Pair", "Probability", "Sizes", "Text", "available_memory", "buffer_bytes", "check_memory", "clamp_warmup",
-           "network_bytes", "register_configs", "unlisted", "validate", "with_defaults"]
+           "network_bytes", "register_configs", "retired_overrides", "unlisted", "validate", "with_defaults",
+           "without_retired"]
 
 
 # ---------------------------------------------------------------------------------------- the schema
@@ -153,12 +155,76 @@ def unlisted(plain: dict, node: Check = None, prefix: str = "") -> list:
     return out
 
 
+# ---------------------------------------------------------------------------------------- retired keys
+SOLVER_PREFIX = "env.cfd.solver."
+
+
+def without_retired(plain: dict) -> dict:
+    """A plain configuration without the solver settings that left (:data:`aerorl.cfd.solver.RETIRED`,
+    ``env.cfd.solver.kernel``, ``env.cfd.solver.jump_correction``) where they hold the value whose
+    behaviour remains (a copy where any is dropped): a run folder's config.yaml or a checkpoint
+    written before they left means what the solver does now. At any other value a ConfigError
+    names the key, the value and the last commit that runs it."""
+    from aerorl.cfd.solver import RETIRED, retired_params
+
+    env = plain.get("env") if isinstance(plain, dict) else None
+    cfd = env.get("cfd") if isinstance(env, dict) else None
+    solver = cfd.get("solver") if isinstance(cfd, dict) else None
+    if not isinstance(solver, dict) or not set(solver) & set(RETIRED):
+        return plain
+    return {**plain, "env": {**env, "cfd": {**cfd, "solver": retired_params(solver, SOLVER_PREFIX)}}}
+
+
+def _drop_retired(cfg) -> None:
+    """Remove the retired solver settings from ``cfg`` itself (an OmegaConf configuration or a dict
+    whose ``env.cfd.solver`` :func:`without_retired` found holding them): what builds the run from
+    it then never sees them."""
+    from aerorl.cfd.solver import RETIRED
+
+    solver = cfg["env"]["cfd"]["solver"]
+    try:
+        from omegaconf import OmegaConf, open_dict
+
+        writable = open_dict(solver) if OmegaConf.is_config(solver) else contextlib.nullcontext()
+    except ImportError:  # pragma: no cover
+        writable = contextlib.nullcontext()
+    with writable:
+        for k in RETIRED:
+            solver.pop(k, None)
+
+
+def retired_overrides(overrides) -> tuple[list, list]:
+    """(overrides, notes): command-line overrides without those of a retired solver setting at the
+    value whose behaviour remains (``env.cfd.solver.kernel=roma3``, also with ``+``, or ``~`` deleting
+    it), each with a note saying it is ignored; one at any other value raises the ConfigError of
+    :func:`aerorl.cfd.solver.retired_check` (naming the last commit that runs it). Accepted at that
+    value because a job script or a resume command written before (a resume may repeat the run's
+    overrides) means what the solver does now; refused elsewhere because nothing else can run."""
+    from aerorl.cfd.solver import RETIRED, retired_check
+
+    kept, notes = [], []
+    for o in overrides:
+        key, eq, value = str(o).partition("=")
+        name = key.lstrip("+~")
+        if not name.startswith(SOLVER_PREFIX) or name[len(SOLVER_PREFIX):] not in RETIRED:
+            kept.append(o)
+            continue
+        k = name[len(SOLVER_PREFIX):]
+        if eq:
+            v = value.strip()
+            retired_check(k, v[1:-1] if len(v) >= 2 and v[0] == v[-1] and v[0] in "'\"" else v, SOLVER_PREFIX)
+        notes.append(f"note: {o} is ignored: {k} was removed from the solver (issue 40), which always runs "
+                     f"{k}={RETIRED[k][0]!r} now; leave it out")
+    return kept, notes
+
+
 def with_defaults(plain: dict, node: Check = None) -> dict:
     """A plain configuration with every key it lacks at its dataclass default (a copy; the ``agent``
     and ``env`` nodes by their ``name`` and ``physics_model``). Two configurations that differ only in
     keys one of them leaves at the default are then equal: a run folder written before a key was
     added to ``conf/`` (conf/ leaving it to the dataclass) still resumes."""
-    node = SCHEMA if node is None else node
+    if node is None:
+        node, plain = SCHEMA, without_retired(plain)
     if isinstance(node, Switch) and isinstance(plain, dict):
         which = plain.get(node.on, node.default)
         if not isinstance(which, str) or which not in node.kind.options:
@@ -307,6 +373,10 @@ def validate(cfg, memory: int | None = -1, buffer: bool = True) -> dict:
         plain = _plain(cfg)
     except Exception as err:  # an interpolation that does not resolve, ...
         raise ConfigError(f"the configuration does not resolve: {err}") from None
+    mapped = without_retired(plain)  # a run folder's config.yaml written before they left
+    if mapped is not plain:
+        plain = mapped
+        _drop_retired(cfg)
     out = SCHEMA(plain, "")
     _write_back(cfg, plain, out, "")
     # across keys

@@ -16,6 +16,11 @@ resumes as a whole when the same multirun is rerun with its ``hydra.sweep.dir``.
 
 A short run is one override: when ``episodes`` leaves no episode past ``warmup_episodes`` (not set
 explicitly), ``warmup_episodes`` is lowered to ``episodes - 1`` with a printed note.
+
+An override of a setting that left the solver (``env.cfd.solver.kernel``, ``jump_correction``:
+:data:`aerorl.cfd.solver.RETIRED`) is ignored with a note at the value whose behaviour remains
+(``roma3``, ``none``: a job script or a resume command written before), and refused at any other,
+naming the last commit that runs it.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from aerorl.config_schema import register_configs
+from aerorl.config_schema import register_configs, retired_overrides
 from aerorl.errors import ConfigError, FileFormatError
 from aerorl.training.report import summary  # noqa: F401  (printed at the end of a run; imported from here before)
 from aerorl.training.settings import USER_KEYS, free_on_resume, take_user_keys
@@ -53,6 +58,9 @@ def compose_config(overrides=()) -> DictConfig:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
+    overrides, notes = retired_overrides(overrides)
+    for note in notes:
+        print(note, file=sys.stderr)
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
@@ -172,9 +180,23 @@ def literal_resume(argv: list[str]) -> list[str]:
     return out
 
 
+def without_retired_arguments(argv: list[str]) -> list[str]:
+    """The arguments without the overrides of a retired solver setting at the value that remains
+    (each said in a note on stderr; :func:`aerorl.config_schema.retired_overrides`); one at another
+    value ends the command with the configuration error that names the last commit that runs it."""
+    try:
+        kept, notes = retired_overrides(argv)
+    except ConfigError as err:
+        print(f"configuration error: {err}", file=sys.stderr)
+        sys.exit(2)
+    for note in notes:
+        print(note, file=sys.stderr)
+    return kept
+
+
 def main() -> float:
     """The command line (``aerorl-train``, ``python -m aerorl.train``): Hydra's, arguments in ``sys.argv``."""
-    sys.argv = [sys.argv[0], *literal_resume(sys.argv[1:])]
+    sys.argv = [sys.argv[0], *literal_resume(without_retired_arguments(sys.argv[1:]))]
     return train()
 
 

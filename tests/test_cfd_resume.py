@@ -104,6 +104,52 @@ def test_a_stopped_cfd_run_resumes_exactly_on_a_fresh_machine_from_the_carried_c
     assert outputs(fresh) == whole
 
 
+def written_before_the_solver_settings_left(run: Path, **solver) -> None:
+    """Put env.cfd.solver.kernel and jump_correction (default: at roma3 and none, as every run
+    wrote them up to commit 516c99b) into a run folder's config.yaml and its checkpoint's configuration."""
+    from omegaconf import OmegaConf
+
+    solver = solver or {"kernel": "roma3", "jump_correction": "none"}
+    cfg = OmegaConf.load(run / rf.CONFIG)
+    cfg.env.cfd.solver.update(solver)
+    OmegaConf.save(cfg, run / rf.CONFIG)
+    d = run / rf.CHECKPOINT
+    if d.is_dir():
+        names = rf.verify_manifest(d)
+        meta = json.loads((d / rf.CHECKPOINT_META).read_text())
+        meta["config"]["env"]["cfd"]["solver"].update(solver)
+        (d / rf.CHECKPOINT_META).write_text(json.dumps(meta))
+        rf.write_manifest(d, names)
+
+
+def test_a_cfd_run_stopped_before_the_solver_settings_left_resumes_to_the_same_bytes(
+        uninterrupted, tmp_path, train_signalled_at_tick, monkeypatch):
+    """A run stopped when its config.yaml and checkpoint held env.cfd.solver.kernel=roma3 and
+    jump_correction=none resumes (also with the old command's override repeated, ignored with a
+    note) to the uninterrupted run's bytes, and its config.yaml no longer names them; one that
+    held kernel=hat is refused before anything runs, naming the key, the value and the last commit
+    that runs it."""
+    from omegaconf import OmegaConf
+
+    tmp, whole = uninterrupted
+    run = stopped(tmp, "before_retirement", 36, train_signalled_at_tick, monkeypatch)
+    written_before_the_solver_settings_left(run)
+    p = train([f"resume={run}", "env.cfd.solver.kernel=roma3"], tmp / "cache")
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "note: env.cfd.solver.kernel=roma3 is ignored: kernel was removed from the solver" in p.stderr
+    assert outputs(run) == whole
+    assert set(OmegaConf.load(run / rf.CONFIG).env.cfd.solver) == set(OmegaConf.load(tmp / "whole" / rf.CONFIG).env.cfd.solver)
+    hat = tmp_path / "hat"
+    hat.mkdir()
+    (hat / rf.CONFIG).write_bytes((tmp / "whole" / rf.CONFIG).read_bytes())
+    written_before_the_solver_settings_left(hat, kernel="hat")
+    p = train([f"resume={hat}"], tmp / "cache")
+    assert p.returncode == 2 and p.stderr.startswith(
+        "configuration error: env.cfd.solver.kernel='hat' is not allowed: kernel was removed from the solver (issue 40), "
+        "which always runs kernel='roma3' now; kernel='hat' runs at commit 516c99b and before"), p.stderr[-2000:]
+    assert set(os.listdir(hat)) <= {rf.CONFIG, "train.log"}  # nothing trained, no checkpoint (train.log: Hydra's)
+
+
 def test_a_cfd_run_keeps_its_checkpoint_spacing_on_resume(uninterrupted, train_signalled_at_tick, monkeypatch):
     """checkpoint_every sets where a CFD run's members are held: a resume may not change it."""
     tmp, _ = uninterrupted

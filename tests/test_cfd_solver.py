@@ -1,15 +1,16 @@
 """Physics checks of the immersed-boundary plate solver on coarse grids (the full study: docs/cfd.md)."""
 
+import dataclasses
 import math
 import time
 
 import numpy as np
 import pytest
 
-from aerorl.cfd.body import DELTAS
+from aerorl.cfd.body import roma_delta
 from aerorl.cfd.grid import NestedGrid
 from aerorl.cfd.flow_cache import initial_flow
-from aerorl.cfd.solver import CfdParams, PlateSolver
+from aerorl.cfd.solver import RETIRED, CfdParams, PlateSolver
 from aerorl.errors import ConfigError
 from aerorl.quasi_steady import PlateParams, QuasiSteadyPhysics
 
@@ -98,111 +99,37 @@ def test_added_mass_and_inertia_converge_to_potential_flow():
         assert q0 == pytest.approx(1.0, abs=0.01)
 
 
-@pytest.mark.parametrize("kernel", ["roma3", "hat"])
-def test_delta_kernels_keep_the_moment_conditions(kernel):
+def test_the_delta_keeps_the_moment_conditions():
     """sum_j delta(r - j) = 1 and sum_j (r - j) delta(r - j) = 0 wherever the marker sits in a cell."""
     r = np.linspace(-0.5, 0.5, 41)[:, None] - np.arange(-3, 4)[None, :]
-    w = DELTAS[kernel](r)
+    w = roma_delta(r)
     np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
     np.testing.assert_allclose((r * w).sum(axis=1), 0.0, atol=1e-12)
-    assert np.all(w[np.abs(r) >= {"roma3": 1.5, "hat": 1.0}[kernel]] == 0)
+    assert np.all(w[np.abs(r) >= 1.5] == 0)
 
 
-def test_hat_kernel_on_the_flight_grid_is_the_staggered_boundary_condition():
-    """Plate on a node line, midpoint markers of spacing h: each marker's normal velocity is exactly
-    the one v-edge it sits on (the c/h v-edges crossing the chord, none beyond it), its tangential
-    velocity the mean of the four u-edges around it (two columns straddling it, the rows above and
-    below the plate); the 3-point kernel spreads both over three rows."""
-    p = CfdParams(kernel="hat", **C24)
+def test_on_the_flight_grid_the_delta_samples_three_rows_of_normal_and_two_of_tangential_velocity():
+    """Plate on a node line, midpoint markers of spacing h: E takes each marker's normal velocity
+    from the v-edge rows y = 0, +-h (weights 2/3, 1/6, 1/6) and its tangential velocity from the
+    two u-edge rows at +-h/2 (1/2 each)."""
+    p = CfdParams(**C24)
     body = PlateSolver(p).ops.body
-    g = NestedGrid(p.nx, p.ny, p.h, p.levels, (p.center_x * p.chord, p.center_y * p.chord))
     i0, i1, j0, j1 = body.window
-    ev = body.Ev.reshape(body.nb, i1 - i0 + 1, j1 - j0)
-    eu = body.Eu.reshape(body.nb, i1 - i0, j1 - j0 + 1)
-    assert body.nb == 24
-    xv = (g.x[0][:-1] + 0.5 * p.h)[i0 - 1:i1]  # v-edge x, columns of the window
-    yv = g.y[0][j0:j1]
-    for k in range(body.nb):
-        (a, b), = np.argwhere(ev[k] > 1e-9)
-        assert ev[k, a, b] == pytest.approx(1.0, abs=1e-9)
-        assert xv[a] == pytest.approx(body.bx[k], abs=1e-12) and yv[b] == pytest.approx(0.0, abs=1e-12)
-        big = np.argwhere(eu[k] > 1e-9)
-        assert len(big) == 4 and np.allclose(eu[k][tuple(big.T)], 0.25)
-    crossed = np.unique(np.argwhere(ev > 1e-9)[:, 1])
-    assert xv[crossed].min() == pytest.approx(-0.5 * p.chord + 0.5 * p.h) and len(crossed) == 24
-    roma = PlateSolver(CfdParams(**C24)).ops.body
-    r0, r1, s0, s1 = roma.window
-    ev_roma = roma.Ev.reshape(roma.nb, r1 - r0 + 1, s1 - s0)
-    assert len(np.unique(np.argwhere(ev_roma > 1e-9)[:, 2])) == 3
+    ev = body.Ev.reshape(body.nb, i1 - i0 + 1, j1 - j0).sum(axis=1)  # (marker, row)
+    eu = body.Eu.reshape(body.nb, i1 - i0, j1 - j0 + 1).sum(axis=1)
+    for rows, weights in ((ev, [1 / 6, 2 / 3, 1 / 6]), (eu, [0.5, 0.5])):
+        used = np.flatnonzero(rows.max(axis=0) > 1e-12)
+        assert len(used) == len(weights) and np.all(np.diff(used) == 1)
+        np.testing.assert_allclose(rows[:, used], np.broadcast_to(weights, (body.nb, len(weights))), atol=1e-12)
 
 
-@pytest.mark.parametrize("kernel", ["roma3", "hat"])
-def test_kink_offsets_are_the_normal_distances_of_the_samples(kernel):
-    """On the flight grid E samples the tangential velocity on the two u-rows at +-h/2 (weights 1/2):
-    m = h/4 for every marker with either kernel; the normal velocity's samples: rows 0, +-h with
-    weights 2/3, 1/6, 1/6 (3-point: m = h/6) or row 0 alone (hat: m = 0). At another plate angle
-    the offsets are those of the rotated normal, and C acts on the tangential component only."""
-    p = CfdParams(kernel=kernel, **C24)
-    body = PlateSolver(p).ops.body
-    nb, h = body.nb, p.h
-    np.testing.assert_allclose(body.kink[:nb], h / 4, rtol=1e-12)
-    np.testing.assert_allclose(body.kink[nb:], {"roma3": h / 6, "hat": 0.0}[kernel], atol=1e-12 * h)
-    tilted = PlateSolver(CfdParams(kernel=kernel, plate_angle_deg=-30.0, **C24)).ops.body
-    C = tilted.jump_matrix(p.nu)
-    t, n = np.array([math.cos(tilted.phi), math.sin(tilted.phi)]), np.array([-math.sin(tilted.phi), math.cos(tilted.phi)])
-    k = tilted.nb // 2
-    f_normal, f_tangential = np.zeros(2 * tilted.nb), np.zeros(2 * tilted.nb)
-    f_normal[[k, k + tilted.nb]], f_tangential[[k, k + tilted.nb]] = n, t
-    assert np.abs(C @ f_normal).max() < 1e-12 * np.abs(C).max()
-    out = C @ f_tangential
-    np.testing.assert_allclose([out[k], out[k + tilted.nb]], tilted.kink[[k, k + tilted.nb]] * t / p.nu, rtol=1e-12)
-    assert 0 < tilted.kink.min() and tilted.kink.max() < 1.5 * h
-
-
-@pytest.mark.parametrize("kernel", ["roma3", "hat"])
-def test_the_jump_correction_recovers_the_velocity_at_the_plate_from_a_kinked_profile(kernel):
-    """A shear flow past the plate (on its node line) with slopes a+ above and a- below, u = U + a y:
-    E samples it at +-h/2, E u = U + (h/4)(a+ - a-); with the force the jump condition gives,
-    f = -nu (a+ - a-), E u + C f is U, the velocity at the plate itself, to round-off."""
-    p = CfdParams(kernel=kernel, precision="float64", **C24)
-    s = PlateSolver(p)
-    g, body = s.grid, s.ops.body
-    U, a_up, a_down = 3.0, -400.0, 250.0
-    y = g.y[0][None, :]
-    psi0 = np.broadcast_to(U * y + 0.5 * np.where(y > 0, a_up, a_down) * y ** 2, (g.nx + 1, g.ny + 1))[None]
-    ub = body.velocity(psi0)
-    nb = body.nb
-    np.testing.assert_allclose(ub[0, :nb], U + 0.25 * p.h * (a_up - a_down), rtol=1e-10)
-    f = np.zeros((1, 2 * nb))
-    f[0, :nb] = -p.nu * (a_up - a_down)
-    corrected = ub + f @ body.jump_matrix(p.nu).T
-    np.testing.assert_allclose(corrected[0, :nb], U, rtol=1e-10)
-    np.testing.assert_allclose(corrected[0, nb:], ub[0, nb:], atol=1e-12)
-
-
-@pytest.mark.parametrize("kernel", ["roma3", "hat"])
-@pytest.mark.parametrize("jump", ["none", "shear"])
-def test_no_slip_is_enforced_with_either_kernel(kernel, jump):
-    p = CfdParams(precision="float64", kernel=kernel, jump_correction=jump, **C24)
+def test_no_slip_is_enforced_on_a_pitched_plate():
+    p = CfdParams(precision="float64", **C24)
     s = PlateSolver(p)
     s.set_body([0, 0], [-10.0, 0.0], 0.3)
     for _ in range(20):
         s.substep(300.0, None)
     assert s.slip()[0] < 1e-9
-
-
-def test_the_hat_kernel_smears_the_edges_less_and_converges_to_the_same_added_mass():
-    """The 2-point kernel blocks the normal flow on the chord's own v-edges only: its effective
-    length exceeds the chord by under a third of the 3-point kernel's excess on each grid (measured:
-    0.044c against 0.172c at c/16, 0.020c against 0.084c at c/36), and it converges at about first
-    order to the chord as well."""
-    cpcs = (16, 24, 36)
-    hat = np.sqrt([impulsive_response(n, kernel="hat")[0] for n in cpcs])
-    roma = np.sqrt([impulsive_response(n)[0] for n in cpcs])
-    assert np.all(hat - 1 < 0.33 * (roma - 1)) and hat[0] > hat[1] > hat[2] > 1.0
-    order, q0 = extrapolate([1 / n for n in cpcs], hat)
-    assert 0.6 < order < 1.5
-    assert q0 == pytest.approx(1.0, abs=0.005)
 
 
 def test_no_slip_is_enforced_in_the_moving_rotating_frame():
@@ -238,19 +165,6 @@ def test_zero_incidence_drag_converges_above_blasius_and_there_is_no_lift():
     assert cd[0] > cd[1] > cd[2] > 0.153
     _, cd0 = extrapolate([1 / 16, 1 / 24, 1 / 36], cd)
     assert 0.153 < cd0 < 1.5 * 0.153
-
-
-def test_the_jump_correction_removes_most_of_the_friction_drags_grid_dependence():
-    """With no-slip imposed at the plate itself (jump_correction shear) the zero-incidence drag on
-    c/16, c/24, c/36 still falls with h, stays above Blasius and below the uncorrected drag of each
-    grid, and spreads over less than a third of the uncorrected series' range (measured 0.203,
-    0.198, 0.194 against 0.262, 0.228, 0.214): the sample points' offset was most of its O(h) error."""
-    grids = (16, 24, 36)
-    plain = [zero_incidence_drag(n)[0] for n in grids]
-    corrected = [zero_incidence_drag(n, jump_correction="shear")[0] for n in grids]
-    assert corrected[0] > corrected[1] > corrected[2] > 0.153
-    assert all(c < q for c, q in zip(corrected, plain))
-    assert corrected[0] - corrected[2] < (plain[0] - plain[2]) / 3
 
 
 @pytest.mark.parametrize("alpha", [40])
@@ -403,6 +317,49 @@ def test_the_initial_flow_cache_keeps_the_most_recently_used(tmp_path, monkeypat
 def test_bad_parameters_are_refused_with_the_key(bad):
     with pytest.raises(ConfigError, match="cfd\\."):
         CfdParams(**bad)
+
+
+def test_a_retired_setting_at_the_behaviour_that_remains_is_accepted_and_dropped():
+    """kernel and jump_correction left the solver (RETIRED): a parameter set written before, with
+    them at roma3 and none, builds the same parameters (equal, the same flow_dict, no such field);
+    retired_params drops them from a dict (a configuration's, a JSON file's, a client's hello)."""
+    from aerorl.cfd.solver import retired_params
+
+    old = {**C24, "kernel": "roma3", "jump_correction": "none"}
+    p = CfdParams(**old)
+    assert p == CfdParams(**C24) and p.flow_dict() == CfdParams(**C24).flow_dict()
+    assert "kernel" not in p.__dict__ and "jump_correction" not in p.flow_dict()
+    assert retired_params(old) == C24 and retired_params(C24) == C24
+    assert dataclasses.replace(p, substeps=3) == CfdParams(**{**C24, "substeps": 3})
+
+
+@pytest.mark.parametrize("key, value", [("kernel", "hat"), ("jump_correction", "shear")])
+def test_a_retired_setting_at_a_value_that_left_is_refused_naming_the_last_commit_that_runs_it(key, value):
+    from aerorl.cfd.solver import RETIRED_LAST_COMMIT, retired_params
+
+    said = (f"cfd.{key}='{value}' is not allowed: {key} was removed from the solver (issue 40), which always runs "
+            f"{key}='{RETIRED[key][0]}' now; {key}='{value}' runs at commit {RETIRED_LAST_COMMIT} and before")
+    with pytest.raises(ConfigError) as err:
+        CfdParams(**{**C24, key: value})
+    assert str(err.value) == said
+    with pytest.raises(ConfigError, match=f"^env.cfd.solver.{key}='{value}' is not allowed: .* commit 516c99b"):
+        retired_params({key: value}, "env.cfd.solver.")
+    with pytest.raises(ConfigError, match=f"^cfd.{key}=None is not allowed: {key} was removed"):
+        retired_params({key: None})
+
+
+def test_the_cache_key_of_a_flow_is_the_one_it_had_before_the_settings_left():
+    """CfdParams.key hashes the retired settings at the values that remain: keys computed at commit
+    516c99b (the last with kernel and jump_correction), so users' caches and the shipped flow stay valid."""
+    from aerorl.cfd.grids import GRIDS
+
+    p = CfdParams(**GRIDS["c50"])
+    assert p.key({"vel": [-p.speed0, 0.0], "beta": 0.0}) == "d85c72e754300e02"  # aerorl/cfd/flows/ibpm_d85c72e754300e02.npz
+    for kw, keys in (({}, ("58986388213123aa", "6f6026d96b123dce")),
+                     ({"markers": "ends", "ib_retraction": 2.0}, ("39c77b4923841c04", "825f7b03986fad40")),
+                     ({"precision": "float64", "plate_angle_deg": -30.0}, ("d527b31f6f250fb8", "f2d115732fb40e9a"))):
+        p = CfdParams(**C24, **kw)
+        assert (p.key(), p.key({"vel": [-p.speed0, 0.0], "beta": 0.2})) == keys, kw
 
 
 def test_time_step_adapts_to_the_courant_number():

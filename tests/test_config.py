@@ -157,6 +157,8 @@ CLI_CASES = [
     (['agent.actor_lr="0.001"'], "agent.actor_lr"), (["buffer.capacity=1e12"], "buffer.capacity"),
     (["env.test_sets=[]"], "env.test_sets"), (["seed=1e30"], "seed"), (["env=cfd", "env.cfd.solver.nx=7"], "env.cfd.solver.nx"),
     (["episodes=4", "warmup_episodes=9"], "warmup_episodes"),
+    (["env=cfd", "env.cfd.solver.kernel=hat"], "env.cfd.solver.kernel"),  # settings that left the solver
+    (["env=cfd", "+env.cfd.solver.jump_correction=shear"], "env.cfd.solver.jump_correction"),
 ]
 
 IN_PROCESS = """
@@ -331,3 +333,71 @@ def test_the_gymnasium_cfd_env_takes_a_named_grid(tmp_path, monkeypatch):
 def test_a_cfd_grid_with_a_low_order_env_is_refused_naming_the_key(compose_cfg):
     msg = error_of(compose_cfg("cfd_grid=c50"))
     assert msg.startswith("env.cfd is not a configuration key"), msg
+
+
+# ---------------------------------------------------------------------------------------- retired keys
+OLD_SOLVER = {"kernel": "roma3", "jump_correction": "none"}  # what runs wrote in env.cfd.solver up to commit 516c99b
+
+
+def written_before(cfg, **solver) -> dict:
+    """The plain configuration of ``cfg`` as the code before the retired settings left wrote it (config.yaml, a checkpoint)."""
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    plain["env"]["cfd"]["solver"].update(solver or OLD_SOLVER)
+    return plain
+
+
+def test_a_configuration_written_before_the_solver_settings_left_validates_and_compares_equal(compose_cfg):
+    """A run folder's config.yaml or checkpoint that holds env.cfd.solver.kernel=roma3 and
+    jump_correction=none (the defaults of the settings that left the solver) is valid, builds the
+    same CFD parameters, and compares equal for a resume; validate drops the keys from it."""
+    from aerorl.config_schema import with_defaults, without_retired
+    from aerorl.envs.physics import Plate, cfd_settings
+    from aerorl.envs.task import TaskConfig
+    from aerorl.training.loop import resume_config
+
+    cfg = compose_cfg("env=cfd")
+    old = written_before(cfg)
+    assert without_retired(old) == OmegaConf.to_container(cfg, resolve=True)
+    assert resume_config(old) == resume_config(cfg) and with_defaults(old) == with_defaults(OmegaConf.to_container(cfg))
+    old_cfg = OmegaConf.create(old)
+    assert validate(old_cfg) == validate(cfg)
+    assert "kernel" not in old_cfg.env.cfd.solver and "jump_correction" not in old_cfg.env.cfd.solver
+    plate = Plate.of(TaskConfig(**old["env"]["task"]))
+    assert cfd_settings(plate, old["env"]["cfd"]) == cfd_settings(plate, OmegaConf.to_container(cfg.env.cfd))
+    assert without_retired(OmegaConf.to_container(cfg)) == OmegaConf.to_container(cfg)
+
+
+@pytest.mark.parametrize("key, value", [("kernel", "hat"), ("jump_correction", "shear"), ("kernel", "peskin4")])
+def test_a_configuration_with_a_retired_solver_setting_is_refused_naming_it(compose_cfg, key, value):
+    from aerorl.envs.physics import Plate, cfd_settings
+    from aerorl.envs.task import TaskConfig
+    from aerorl.training.loop import resume_config
+
+    old = written_before(compose_cfg("env=cfd"), **{key: value})
+    said = f"env.cfd.solver.{key}='{value}' is not allowed: {key} was removed from the solver (issue 40), which always runs"
+    assert error_of(OmegaConf.create(old)).startswith(said)
+    if value != "peskin4":
+        assert error_of(OmegaConf.create(old)).endswith(f"; {key}='{value}' runs at commit 516c99b and before")
+    with pytest.raises(ConfigError, match=f"^env.cfd.solver.{key}='{value}' is not allowed"):
+        resume_config(old)
+    with pytest.raises(ConfigError, match=f"^env.cfd.solver.{key}='{value}' is not allowed"):
+        cfd_settings(Plate.of(TaskConfig(**old["env"]["task"])), old["env"]["cfd"])
+
+
+def test_a_retired_solver_setting_on_the_command_line_is_ignored_at_its_default_with_a_note(capsys):
+    """env.cfd.solver.kernel=roma3 (a job script or a resume command written before the setting left)
+    is dropped with a note saying so; the composed configuration is the one without it."""
+    from aerorl.config_schema import retired_overrides
+    from aerorl.train import compose_config, without_retired_arguments
+
+    args = ["env=cfd", "env.cfd.solver.kernel=roma3", "+env.cfd.solver.jump_correction='none'", "-m", "seed=1"]
+    kept, notes = retired_overrides(args)
+    assert kept == ["env=cfd", "-m", "seed=1"]
+    assert notes == ["note: env.cfd.solver.kernel=roma3 is ignored: kernel was removed from the solver (issue 40), which "
+                     "always runs kernel='roma3' now; leave it out",
+                     "note: +env.cfd.solver.jump_correction='none' is ignored: jump_correction was removed from the solver "
+                     "(issue 40), which always runs jump_correction='none' now; leave it out"]
+    assert without_retired_arguments(args) == kept and capsys.readouterr().err == "\n".join(notes) + "\n"
+    assert compose_config(["env=cfd", "env.cfd.solver.kernel=roma3"]) == compose_config(["env=cfd"])
+    with pytest.raises(ConfigError, match="^env.cfd.solver.kernel='roma3,hat' is not allowed"):
+        retired_overrides(["env.cfd.solver.kernel=roma3,hat"])

@@ -14,27 +14,12 @@ The plate of chord c is a line of markers in the grid at angle ``phi``. Two layo
 with the ``ends`` layout is the first-generation solver's setting (docs/cfd.md, *Boundary
 treatment*).
 
-Interpolation E (grid edge velocities -> marker velocities) and spreading E^T use a regularised
-delta (``kernel``), on the finest level only:
-
-* ``roma3`` (default): the 3-point delta of Roma, Peskin & Berger (1999). Besides the moment
-  conditions it keeps sum_j delta(r - j)^2 constant, so the interaction of two markers does not
-  depend on where they sit in a cell: the property a body moving across the grid needs.
-* ``hat``: the 2-point linear delta (1 - |r| on |r| < 1), the narrowest kernel with the zeroth
-  and first moment conditions. The plate never moves on the grid (the grid is the body frame),
-  so the property the 3-point kernel buys is not used. For the flight configuration (plate
-  angle 0: the plate on a node line, midpoint markers of spacing h at the v-edges) it is the
-  staggered grid's own boundary condition: the normal velocity is imposed exactly at the c/h
-  v-edges that cross the chord (no flux through the plate's cells, which span exactly the
-  chord), and the tangential velocity as the mean of the two u-edges straddling the plate.
-
-Tangential jump correction (``jump_correction="shear"``). Across the plate the tangential velocity
-is continuous but its normal derivative jumps by [du_t/dn] = -f_t / nu (the force sheet balances
-the viscous stress). E samples each velocity component at points a normal distance d_j from the
-marker with weights w_j (sum 1, first moment 0), so E u = u(0) + m [du/dn] with the kink offset
-m = 1/2 sum_j w_j |d_j| (h/4 for the tangential velocity on the flight grid, either kernel: the two
-u-rows at +-h/2). No-slip at the plate itself, u(0) = U_b, is then E u + C f = U_b with
-C = diag(m) t t^T / nu: a fixed matrix of the kernel and the marker layout, added to M.
+Interpolation E (grid edge velocities -> marker velocities) and spreading E^T use the 3-point
+regularised delta of Roma, Peskin & Berger (1999), on the finest level only. Besides the moment
+conditions it keeps sum_j delta(r - j)^2 constant, so the interaction of two markers does not
+depend on where they sit in a cell: the property a body moving across the grid needs. (A 2-point
+kernel and a tangential jump correction were solver settings up to commit 516c99b; the validation
+study keeps their results: docs/cfd.md, *Boundary treatment*.)
 
 Both act on a batch of plates at once: fields of shape (N, ...), marker values of shape (N, 2 nb)
 ordered (x-components of all markers, then y-components).
@@ -60,14 +45,6 @@ def roma_delta(r: np.ndarray) -> np.ndarray:
     return out
 
 
-def hat_delta(r: np.ndarray) -> np.ndarray:
-    """The 2-point linear delta function, in units of h."""
-    return np.maximum(0.0, 1.0 - np.abs(r))
-
-
-DELTAS = {"roma3": roma_delta, "hat": hat_delta}
-
-
 def marker_positions(chord: float, h: float, layout: str, retraction: float) -> tuple[np.ndarray, float]:
     """(arc-length positions s of the markers about mid-chord, the length ds each stands for)."""
     half = 0.5 * chord - retraction * h
@@ -84,17 +61,13 @@ def marker_positions(chord: float, h: float, layout: str, retraction: float) -> 
 class PlateMarkers:
     """Markers of one plate on the finest level of ``grid`` and their interpolation operators.
 
-    The delta's support reaches 1.5 h (``roma3``) or 1 h (``hat``) around the markers, so E and E^T are stored as dense
+    The delta's support reaches 1.5 h around the markers, so E and E^T are stored as dense
     matrices over a window of the grid around the plate: the node block ``window`` (rows i0:i1,
     columns j0:j1 of the finest level's interior nodes) whose vorticity a spread force can
     change, and the u- and v-edges around it.
     """
 
-    def __init__(self, grid: NestedGrid, chord: float, phi: float, layout: str = "midpoint", retraction: float = 0.0,
-                 kernel: str = "roma3"):
-        if kernel not in DELTAS:
-            raise ValueError(f"unknown delta kernel {kernel!r}")
-        self.delta = DELTAS[kernel]
+    def __init__(self, grid: NestedGrid, chord: float, phi: float, layout: str = "midpoint", retraction: float = 0.0):
         h = grid.h
         self.s, self.ds = marker_positions(chord, h, layout, retraction)
         self.nb = len(self.s)
@@ -117,23 +90,12 @@ class PlateMarkers:
         self.Eu = np.ascontiguousarray(wu[:, i0:i1, j0 - 1:j1].reshape(self.nb, -1))
         self.Ev = np.ascontiguousarray(wv[:, i0 - 1:i1, j0:j1].reshape(self.nb, -1))
         assert np.isclose(self.Eu.sum(), wu.sum()) and np.isclose(self.Ev.sum(), wv.sum())
-        # kink offsets m = 1/2 sum_j w_j |d_j| of the u- and v-samples (d_j: normal distance from the marker)
-        nx_, ny_ = -math.sin(phi), math.cos(phi)
-        du = nx_ * (gx[None, :, None] - self.bx[:, None, None]) + ny_ * (gy[None, None, :-1] + 0.5 * h - self.by[:, None, None])
-        dv = nx_ * (gx[None, :-1, None] + 0.5 * h - self.bx[:, None, None]) + ny_ * (gy[None, None, :] - self.by[:, None, None])
-        self.kink = 0.5 * np.concatenate([(wu * np.abs(du)).sum(axis=(1, 2)), (wv * np.abs(dv)).sum(axis=(1, 2))])
 
     def _weights(self, xe, ye):
         h = self.h
-        wx = self.delta((xe[None, :] - self.bx[:, None]) / h)
-        wy = self.delta((ye[None, :] - self.by[:, None]) / h)
+        wx = roma_delta((xe[None, :] - self.bx[:, None]) / h)
+        wy = roma_delta((ye[None, :] - self.by[:, None]) / h)
         return wx[:, :, None] * wy[:, None, :]
-
-    def jump_matrix(self, nu: float) -> np.ndarray:
-        """C = diag(m) t t^T / nu (2 nb x 2 nb): E u + C f is the velocity at the plate itself."""
-        nb, t = self.nb, (math.cos(self.phi), math.sin(self.phi))
-        T = np.block([[t[a] * t[b] * np.eye(nb) for b in range(2)] for a in range(2)])
-        return self.kink[:, None] * T / nu
 
     def velocity(self, psi0: np.ndarray) -> np.ndarray:
         """Fluid velocity at the markers, (N, 2 nb) in float64, from the finest streamfunction (N, ...)."""

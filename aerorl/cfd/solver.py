@@ -45,16 +45,16 @@ import hashlib
 import json
 import math
 import threading
-from dataclasses import asdict, dataclass
+from dataclasses import InitVar, asdict, dataclass
 
 import numpy as np
 import scipy.linalg as sla
 
-from aerorl.cfd.body import DELTAS, PlateMarkers, roma_delta  # noqa: F401  (roma_delta: part of the public API)
+from aerorl.cfd.body import PlateMarkers, roma_delta  # noqa: F401  (roma_delta: part of the public API)
 from aerorl.cfd.grid import NestedGrid
 from aerorl.cfd.grids import GRIDS, REFERENCE
 from aerorl.cfd.stepper import STEPPERS
-from aerorl.errors import require
+from aerorl.errors import ConfigError, require
 from aerorl.kinds import Choice, Integer, Number, Positive, check_fields, setting
 
 SOLVER_VERSION = 2  # bump when the discretisation changes: invalidates cached initial flows
@@ -65,6 +65,40 @@ LIMITS = {"nx": 4096, "ny": 4096, "levels": 12, "cells": 1 << 24, "cells_per_cho
 
 
 _REF = GRIDS[REFERENCE]
+
+# Settings that left the solver (issue 40: no shipped result depends on them; the validation study
+# keeps the results computed with them, each naming the solver commit that produced it): the key,
+# the value whose behaviour is the solver's own (each setting's default) and the values that left
+# with it. A parameter set written before (a run's config.yaml, a checkpoint, a JSON file, a
+# client's hello) that holds the key at that value means what the solver does now: the key is
+# dropped (:func:`retired_params`); at a value that left it is refused, naming the last commit that
+# runs it (:data:`RETIRED_LAST_COMMIT`).
+RETIRED = {"kernel": ("roma3", ("hat",)), "jump_correction": ("none", ("shear",))}
+RETIRED_LAST_COMMIT = "516c99b"  # the last commit whose solver has the settings of RETIRED
+# what the flow cache's key holds of them (CfdParams.key): the key of every flow stays the one it had
+RETIRED_KEY_VALUES = {k: kept for k, (kept, _) in RETIRED.items()}
+
+
+def retired_check(key: str, value, prefix: str = "cfd.") -> None:
+    """Accept a setting of :data:`RETIRED` at the value whose behaviour remains, refuse it (ConfigError
+    naming ``prefix + key``, the value and the last commit that runs it) at any other."""
+    kept, gone = RETIRED[key]
+    if isinstance(value, str) and value == kept:
+        return
+    said = f"{prefix}{key}={value!r} is not allowed: {key} was removed from the solver (issue 40), which always runs {key}={kept!r} now"
+    if isinstance(value, str) and value in gone:
+        raise ConfigError(f"{said}; {key}={value!r} runs at commit {RETIRED_LAST_COMMIT} and before")
+    raise ConfigError(f"{said}; only that value is accepted (from parameters written before)")
+
+
+def retired_params(values: dict, prefix: str = "cfd.") -> dict:
+    """``values`` (solver parameters from outside: a configuration, a JSON file, a client's hello)
+    without the settings of :data:`RETIRED` at the value whose behaviour remains (a copy); one at
+    another value is refused (:func:`retired_check`)."""
+    for k in RETIRED:
+        if k in values:
+            retired_check(k, values[k], prefix)
+    return {k: v for k, v in values.items() if k not in RETIRED}
 
 
 @dataclass
@@ -92,11 +126,9 @@ class CfdParams:
             (markers from edge to edge); see :mod:`aerorl.cfd.body`.
         ib_retraction: the marker span ends this many cells inside each edge (0 by default; 2
             with ``ends`` is the first-generation solver's setting).
-        kernel: the regularised delta of E and E^T, ``roma3`` (3-point) or ``hat`` (2-point); see
-            :mod:`aerorl.cfd.body`.
-        jump_correction: ``none`` (default) or ``shear``: no-slip imposed at the plate itself, not
-            at E's sample points, through the jump of the shear across the plate (C f added to
-            E u; see :mod:`aerorl.cfd.body`).
+        kernel, jump_correction: accepted at ``roma3`` and ``none`` only, and not kept: settings
+            that left the solver (:data:`RETIRED`), so that a parameter set written before still
+            builds the same parameters; their other values are refused.
         diffusion: ``explicit`` (AB2, with the diffusion-number limit
             :data:`aerorl.cfd.stepper.MAX_DIFFUSION_NUMBER`) or
             ``crank_nicolson``: the time stepper (:data:`aerorl.cfd.stepper.STEPPERS`).
@@ -125,15 +157,19 @@ class CfdParams:
     warmup_convective: float = setting(20.0, Number(0.0, 1000.0, what="c/U0"))
     markers: str = setting("midpoint", Choice("midpoint", "ends"))
     ib_retraction: float = setting(0.0, Number(0.0, what="cells, less than c/4"))
-    kernel: str = setting("roma3", Choice(*DELTAS))
-    jump_correction: str = setting("none", Choice("none", "shear"))
+    # retired (RETIRED): init-only arguments, no fields (not in asdict, flow_dict or the configuration)
+    kernel: InitVar[str | None] = None
+    jump_correction: InitVar[str | None] = None
     diffusion: str = setting(_REF["diffusion"], Choice(*STEPPERS))
     precision: str = setting("float32", Choice("float32", "float64"))
     max_cfl: float = setting(0.75, Number(0.0, 1.5, what="a Courant number; 0: always `substeps` time steps per control step"))
     max_substeps: int = setting(_REF["max_substeps"], Integer(1, LIMITS["max_substeps"], what="time steps per control step"))
 
-    def __post_init__(self):
+    def __post_init__(self, kernel, jump_correction):
         p = "cfd."
+        for k, v in (("kernel", kernel), ("jump_correction", jump_correction)):
+            if v is not None:
+                retired_check(k, v, p)
         check_fields(self, p)
         for f in dataclasses.fields(self):  # numbers as floats: the hash of a flow (flow_dict) does not depend on 1 vs 1.0
             if isinstance(f.default, float):
@@ -171,7 +207,7 @@ class CfdParams:
 
     def key(self, extra: dict | None = None) -> str:
         """Hash of everything that determines a computed flow (for the on-disk cache)."""
-        d = self.flow_dict()
+        d = {**self.flow_dict(), **RETIRED_KEY_VALUES}  # the key of every flow as before the settings left
         d["version"] = SOLVER_VERSION
         if extra:
             d.update(extra)
@@ -192,7 +228,7 @@ class Operators:
         self.p = p
         c, h = p.chord, p.h
         self.grid = NestedGrid(p.nx, p.ny, h, p.levels, (p.center_x * c, p.center_y * c))
-        self.body = PlateMarkers(self.grid, c, math.radians(p.plate_angle_deg), p.markers, p.ib_retraction, p.kernel)
+        self.body = PlateMarkers(self.grid, c, math.radians(p.plate_angle_deg), p.markers, p.ib_retraction)
         self.dtype = np.dtype(p.precision)
         self._by_n: dict[int, dict] = {}
         self._lock = threading.RLock()
@@ -254,8 +290,6 @@ class Operators:
         with self._lock:
             if key not in ops:
                 M = self.response_matrix(n).copy()
-                if self.p.jump_correction == "shear":
-                    M += self.body.jump_matrix(self.p.nu)
                 if mass is not None:
                     nb = self.body.nb
                     k = self.p.fluid_density * self.body.ds * self.dt(n) / mass
@@ -452,11 +486,8 @@ class PlateSolver:
         return self.force[:, 1] / q, self.force[:, 0] / q
 
     def slip(self) -> np.ndarray:
-        """Max |u - u_body| at the markers of each plate (~0 after a step; with the jump correction
-        u = E u + C f, the velocity at the plate itself), (N,)."""
+        """Max |u - u_body| at the markers of each plate (~0 after a step), (N,)."""
         ub = self.body.velocity(self.psi[0])
-        if self.p.jump_correction == "shear":
-            ub = ub + self.f @ self.body.jump_matrix(self.p.nu).T
         U = self.grid_velocity()
         n, om = self.body.nb, self.rate[:, None]
         du = ub[:, :n] - U[:, :1] + om * self.body.by[None, :]

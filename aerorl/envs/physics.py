@@ -158,14 +158,15 @@ def cfd_keys() -> tuple:
 def cfd_settings(plate: Plate, cfd=None) -> tuple[dict, dict]:
     """(solver parameters, connection keyword arguments) of a ``cfd`` node (see :mod:`aerorl.envs.cfd`),
     the solver's chord and speed0 those of ``plate``; checked before anything starts."""
-    from aerorl.cfd.solver import CfdParams
+    from aerorl.cfd.solver import CfdParams, retired_params
 
     cfd = config_dict(cfd, "env.cfd")
     keys = cfd_keys()
     unknown = sorted(set(cfd) - set(keys))
     require(not unknown, "env.cfd", f"keys among {list(keys)}", unknown)
     fields = sorted(f.name for f in dataclasses.fields(CfdParams))
-    solver = config_dict(cfd.pop("solver", None), "env.cfd.solver")
+    # settings that left the solver: dropped at the value that remains (a run folder written before), else refused
+    solver = retired_params(config_dict(cfd.pop("solver", None), "env.cfd.solver"), "env.cfd.solver.")
     unknown = sorted(set(solver) - set(fields))
     require(not unknown, "env.cfd.solver", f"keys among {fields}", unknown)
     solver = plate.fill(solver, "env.cfd.solver")
