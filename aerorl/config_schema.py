@@ -213,7 +213,7 @@ def retired_overrides(overrides) -> tuple[list, list]:
         if eq:
             v = value.strip()
             retired_check(k, v[1:-1] if len(v) >= 2 and v[0] == v[-1] and v[0] in "'\"" else v, SOLVER_PREFIX)
-        notes.append(f"note: {o} is ignored: {k} was removed from the solver (issue 40), which always runs "
+        notes.append(f"note: {o} is ignored: {k} was removed from the solver, which always runs "
                      f"{k}={RETIRED[k][0]!r} now; leave it out")
     return kept, notes
 

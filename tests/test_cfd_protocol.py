@@ -120,6 +120,20 @@ def test_malformed_messages_get_error_replies_and_the_connection_goes_on(server)
         assert call(s, {"type": "step", "pitch_rates": [10.0]})["status"] == ["ok"]
 
 
+def test_a_hello_of_a_client_written_before_the_retired_solver_settings_is_served(server):
+    """A client of an older aerorl sends kernel and jump_correction: at the values whose behaviour
+    remains they are accepted (the same solver), at a retired value refused naming the commit that runs it."""
+    from aerorl.cfd.solver import RETIRED_LAST_COMMIT
+
+    with raw_connect(server) as s:
+        r = call(s, {"type": "hello", "version": 2, "params": {**TINY, "kernel": "hat"}})
+        assert r["code"] == "bad_value" and f"kernel='hat' runs at commit {RETIRED_LAST_COMMIT}" in r["message"], r
+        r = call(s, {"type": "hello", "version": 2, "params": {**TINY, "jump_correction": "shear"}})
+        assert r["code"] == "bad_value" and "jump_correction='shear'" in r["message"], r
+        hello(s, {**TINY, "kernel": "roma3", "jump_correction": "none"})
+        assert call(s, {"type": "reset", "plates": [0], "states": [STATE0]})["type"] == "states"
+
+
 def test_oversized_frame_closes_only_that_connection(server):
     with raw_connect(server) as s:
         s.sendall(struct.pack(">I", P.MAX_MESSAGE_BYTES + 1))

@@ -145,7 +145,7 @@ def test_a_cfd_run_stopped_before_the_solver_settings_left_resumes_to_the_same_b
     written_before_the_solver_settings_left(hat, kernel="hat")
     p = train([f"resume={hat}"], tmp / "cache")
     assert p.returncode == 2 and p.stderr.startswith(
-        "configuration error: env.cfd.solver.kernel='hat' is not allowed: kernel was removed from the solver (issue 40), "
+        "configuration error: env.cfd.solver.kernel='hat' is not allowed: kernel was removed from the solver, "
         "which always runs kernel='roma3' now; kernel='hat' runs at commit 516c99b and before"), p.stderr[-2000:]
     assert set(os.listdir(hat)) <= {rf.CONFIG, "train.log"}  # nothing trained, no checkpoint (train.log: Hydra's)
 

@@ -337,7 +337,7 @@ def test_a_retired_setting_at_the_behaviour_that_remains_is_accepted_and_dropped
 def test_a_retired_setting_at_a_value_that_left_is_refused_naming_the_last_commit_that_runs_it(key, value):
     from aerorl.cfd.solver import RETIRED_LAST_COMMIT, retired_params
 
-    said = (f"cfd.{key}='{value}' is not allowed: {key} was removed from the solver (issue 40), which always runs "
+    said = (f"cfd.{key}='{value}' is not allowed: {key} was removed from the solver, which always runs "
             f"{key}='{RETIRED[key][0]}' now; {key}='{value}' runs at commit {RETIRED_LAST_COMMIT} and before")
     with pytest.raises(ConfigError) as err:
         CfdParams(**{**C24, key: value})

@@ -374,7 +374,7 @@ def test_a_configuration_with_a_retired_solver_setting_is_refused_naming_it(comp
     from aerorl.training.loop import resume_config
 
     old = written_before(compose_cfg("env=cfd"), **{key: value})
-    said = f"env.cfd.solver.{key}='{value}' is not allowed: {key} was removed from the solver (issue 40), which always runs"
+    said = f"env.cfd.solver.{key}='{value}' is not allowed: {key} was removed from the solver, which always runs"
     assert error_of(OmegaConf.create(old)).startswith(said)
     if value != "peskin4":
         assert error_of(OmegaConf.create(old)).endswith(f"; {key}='{value}' runs at commit 516c99b and before")
@@ -393,10 +393,10 @@ def test_a_retired_solver_setting_on_the_command_line_is_ignored_at_its_default_
     args = ["env=cfd", "env.cfd.solver.kernel=roma3", "+env.cfd.solver.jump_correction='none'", "-m", "seed=1"]
     kept, notes = retired_overrides(args)
     assert kept == ["env=cfd", "-m", "seed=1"]
-    assert notes == ["note: env.cfd.solver.kernel=roma3 is ignored: kernel was removed from the solver (issue 40), which "
+    assert notes == ["note: env.cfd.solver.kernel=roma3 is ignored: kernel was removed from the solver, which "
                      "always runs kernel='roma3' now; leave it out",
-                     "note: +env.cfd.solver.jump_correction='none' is ignored: jump_correction was removed from the solver "
-                     "(issue 40), which always runs jump_correction='none' now; leave it out"]
+                     "note: +env.cfd.solver.jump_correction='none' is ignored: jump_correction was removed from the solver, "
+                     "which always runs jump_correction='none' now; leave it out"]
     assert without_retired_arguments(args) == kept and capsys.readouterr().err == "\n".join(notes) + "\n"
     assert compose_config(["env=cfd", "env.cfd.solver.kernel=roma3"]) == compose_config(["env=cfd"])
     with pytest.raises(ConfigError, match="^env.cfd.solver.kernel='roma3,hat' is not allowed"):

@@ -40,11 +40,13 @@ import numpy as np
 
 from aerorl.cfd import protocol as P
 from aerorl.cfd.flow_cache import initial_flow
-from aerorl.cfd.solver import LIMITS, CfdParams, Operators, PlateSolver
+from aerorl.cfd.solver import LIMITS, RETIRED, CfdParams, Operators, PlateSolver
 from aerorl.errors import ConfigError
 
 log = logging.getLogger("aerorl.cfd.server")
-PARAM_FIELDS = {f.name for f in dataclasses.fields(CfdParams)}
+# the solver's parameters, and the retired ones a client written before may still send (CfdParams
+# drops them at the value whose behaviour remains and refuses the others, naming the commit that runs them)
+PARAM_FIELDS = {f.name for f in dataclasses.fields(CfdParams)} | set(RETIRED)
 # per-plate parameters of a "reset" (the plate's mass); gravity and span are per session
 PLATE_FIELDS = {"density_ratio", "thickness_ratio"}
 SERVER_NAME = "aerorl-ibpm"

@@ -85,7 +85,7 @@ def retired_check(key: str, value, prefix: str = "cfd.") -> None:
     kept, gone = RETIRED[key]
     if isinstance(value, str) and value == kept:
         return
-    said = f"{prefix}{key}={value!r} is not allowed: {key} was removed from the solver (issue 40), which always runs {key}={kept!r} now"
+    said = f"{prefix}{key}={value!r} is not allowed: {key} was removed from the solver, which always runs {key}={kept!r} now"
     if isinstance(value, str) and value in gone:
         raise ConfigError(f"{said}; {key}={value!r} runs at commit {RETIRED_LAST_COMMIT} and before")
     raise ConfigError(f"{said}; only that value is accepted (from parameters written before)")
