@@ -62,6 +62,9 @@ def compose(agent: str, members: int, episodes: int, threads: int, seed: int, hi
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
+    from aerorl.config_schema import register_configs
+
+    register_configs()  # the dataclasses' defaults, which conf/ selects
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         return hydra_compose("config", overrides=[
             f"agent={agent}", f"members={members}", f"episodes={episodes}", f"warmup_episodes={WARMUP_EPISODES}",
