@@ -214,11 +214,6 @@ class CfdParams:
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def rot(theta: float) -> np.ndarray:
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s], [s, c]])
-
-
 class Operators:
     """What all plates on one grid share: the grid, the markers, the time stepper of the diffusion
     scheme, and per time-step size the implicit-diffusion factors, M and the LU factorisations of
