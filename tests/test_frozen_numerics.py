@@ -13,7 +13,10 @@ Two kinds of stored values, under tests/data/frozen/:
   on both sides. float32 fields round at 6e-8 (their forces stay within 6e-6 of float64's), so
   their case uses ``RTOL_F32 = 1e-4``. Where this machine's CPU family has stored values every
   value must also be equal to the last bit (a reordering of the arithmetic changes a training's
-  bytes, see below).
+  bytes, see below). Each case flies in a process of its own with BLAS at one thread, as in the
+  servers the env starts: from BASIS_MIN_PLATES plates the explicit corrector is one matrix
+  product whose last bits depend on the number of threads sharing it (measured on 5 plates,
+  1 against 2 threads: 1e-14 of the forces in float64, 7e-6 in float32).
 * ``training.json``: short fixed-seed runs through the Trainer, low-order TD3 and SAC with 3
   members, a low-order Task 2 run (``env=low_order_variable``, DDPG, 2 members) and a tiny CFD
   ensemble (SAC, 2 members, a c/16 two-level grid, episodes of 10 control steps): every member's
@@ -204,6 +207,21 @@ SOLVER_CASES = {  # name: (grid and precision, warmup_convective [c/U0], pitch r
 
 
 def solver_record(case: str) -> dict:
+    """:func:`flight_record` of ``case`` in a process of its own with BLAS at the thread count of a
+    CFD server started by the env (``CfdConnection.threads``, set through OMP/OPENBLAS/MKL_NUM_THREADS
+    before numpy loads): the last bits of the batched corrector's matrix product depend on how
+    many threads split it, and the stored values are the numbers the campaign's servers compute."""
+    from aerorl.cfd.client import CfdConnection
+
+    threads = str(int(CfdConnection.threads))
+    env = {**os.environ, **{var: threads for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}}
+    out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--flight-record", case], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, f"{case}: the flight's process failed ({out.returncode}):\n{out.stderr[-4000:]}"
+    return json.loads(out.stdout)
+
+
+def flight_record(case: str) -> dict:
     """Free flight from the initial flow (computed here, not cached): per control step every plate's
     force, moment, position, velocity, pitch and time steps; at the end its time and the norm of
     its vorticity on each level."""
@@ -381,6 +399,9 @@ def test_the_family_key_and_the_provenance_mask():
 
 if __name__ == "__main__":  # python tests/test_frozen_numerics.py --update | --add [pytest arguments]
     args = sys.argv[1:]
+    if args[:1] == ["--flight-record"]:  # one solver case's record as JSON (solver_record's process)
+        print(json.dumps(flight_record(args[1])))
+        sys.exit(0)
     for flag, mode in (("--update", "1"), ("--add", "add")):
         if flag in args:
             args.remove(flag)
