@@ -14,6 +14,7 @@ import struct
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -1089,3 +1090,34 @@ def test_one_remote_address_gets_a_share_of_the_connections(guarded_server):
             assert r["code"] == "busy" and f"from one address ({me})" in r["message"]
         with raw_connect(guarded_server) as c:  # loopback is not that address
             hello(c)
+
+
+def server_thread_environment(args: list, env: dict) -> dict:
+    """The BLAS thread variables of a server started as a program with ``args`` under ``env``, read
+    from /proc once it listens (after any start again with them set)."""
+    import subprocess
+
+    from aerorl.cfd.server import THREAD_VARS
+
+    proc = subprocess.Popen([sys.executable, "-m", "aerorl.cfd.server", "--host", "127.0.0.1", "--port", "0", "--once", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
+    try:
+        line = proc.stdout.readline().decode()
+        assert line.startswith("AERORL_CFD_SERVER LISTENING"), line
+        entries = (Path(f"/proc/{proc.pid}/environ").read_bytes().split(b"\0"))
+        found = dict(e.decode().split("=", 1) for e in entries if e)
+        return {var: found.get(var) for var in THREAD_VARS}
+    finally:
+        proc.kill()
+        proc.wait(10)
+
+
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="reads a process's environment from /proc")
+def test_the_server_gives_blas_the_thread_count_it_is_asked_for():
+    from aerorl.cfd.server import THREAD_VARS
+
+    bare = {k: v for k, v in os.environ.items() if k not in THREAD_VARS}
+    # numpy is loaded before the arguments are read: the variables must be there when it loads
+    assert set(server_thread_environment([], bare).values()) == {"1"}  # the default
+    assert set(server_thread_environment([], {**bare, "OMP_NUM_THREADS": "2"}).values()) == {"2"}  # the environment's
+    assert set(server_thread_environment(["--threads", "1"], {**bare, **dict.fromkeys(THREAD_VARS, "2")}).values()) == {"1"}

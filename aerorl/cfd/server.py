@@ -666,6 +666,23 @@ def _threads(text: str) -> int:
     return v
 
 
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def with_threads(threads: int | None) -> None:
+    """Give numpy/scipy's BLAS ``threads`` threads (None: $OMP_NUM_THREADS where set, else 1) in
+    every variable of THREAD_VARS. BLAS reads them once, when numpy loads, which importing this
+    module has done: where they change, the server starts again in its own process (exec, the
+    same pid and pipes) with them set. The numbers depend on it: the batched corrector's matrix
+    product rounds differently when shared by another count of threads."""
+    want = str(threads) if threads is not None else os.environ.get("OMP_NUM_THREADS") or "1"
+    if all(os.environ.get(var) == want for var in THREAD_VARS):
+        return
+    os.environ.update({var: want for var in THREAD_VARS})
+    if os.name == "posix":
+        os.execv(sys.executable, [sys.executable, "-m", "aerorl.cfd.server", *sys.argv[1:]])
+
+
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
@@ -693,11 +710,12 @@ def main(argv=None) -> None:
                     help="close a connection that sends no valid 'hello' within this long [s] (default %(default)s)")
     ap.add_argument("--token", default=None, help=f"shared secret required in 'hello' (default ${TOKEN_ENV}; none if unset)")
     ap.add_argument("--exit-with-parent", action="store_true", help="exit when the parent process dies")
-    ap.add_argument("--threads", type=_threads, default=1, help=f"threads for numpy/scipy, 1 to {THREADS_MAX} (default 1)")
+    ap.add_argument("--threads", type=_threads, default=None,
+                    help=f"threads for numpy/scipy, 1 to {THREADS_MAX} (default: $OMP_NUM_THREADS where set, else 1)")
     ap.add_argument("--log-level", type=_log_level, default="INFO", help=f"one of {', '.join(LOG_LEVELS)} (default INFO)")
     a = ap.parse_args(argv)
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, str(a.threads))
+    if argv is None:
+        with_threads(a.threads)
     logging.basicConfig(level=a.log_level, stream=sys.stderr, format="%(asctime)s cfd-server %(levelname)s %(message)s")
     token = a.token if a.token is not None else (os.environ.get(TOKEN_ENV) or None)
     try:
