@@ -7,7 +7,11 @@ import torch
 
 
 class EpisodeMetrics:
-    """Sums and counts, per member, of the metrics of the gradient steps of its current episode."""
+    """Sums and counts, per member, of the metrics of the gradient steps of its current episode.
+
+    Kept on the host as numpy arrays: a step's metrics come over in one transfer (one stacked
+    tensor), and a few element-wise sums of E numbers cost about a microsecond each in numpy
+    against several as tensor operations (the same float32 additions, so the same sums)."""
 
     def __init__(self, members: int, device):
         self.E, self.device = members, device
@@ -15,13 +19,18 @@ class EpisodeMetrics:
 
     def add(self, metrics: dict, mask: np.ndarray) -> None:
         """Add this step's metrics of the members in ``mask`` (NaN entries: not applicable, skipped)."""
-        m = torch.as_tensor(mask, device=self.device)
-        for k, v in metrics.items():
+        if not metrics:
+            return
+        keys = list(metrics)
+        rows = torch.stack([metrics[k].detach() for k in keys]).cpu().numpy()
+        m = np.asarray(mask, dtype=bool)
+        zero = rows.dtype.type(0.0)
+        for k, v in zip(keys, rows):
             if k not in self.sums:
-                self.sums[k] = torch.zeros(self.E, device=self.device)
-                self.counts[k] = torch.zeros(self.E, device=self.device)
-            ok = m & torch.isfinite(v)
-            self.sums[k] += torch.where(ok, v.detach(), 0.0)
+                self.sums[k] = np.zeros(self.E, dtype=np.float32)
+                self.counts[k] = np.zeros(self.E, dtype=np.float32)
+            ok = m & np.isfinite(v)
+            self.sums[k] += np.where(ok, v, zero)
             self.counts[k] += ok
 
     def pop(self, e: int) -> dict:
@@ -35,8 +44,9 @@ class EpisodeMetrics:
         return out
 
     def state_dict(self) -> dict:
-        return {"sums": {k: v.cpu() for k, v in self.sums.items()}, "counts": {k: v.cpu() for k, v in self.counts.items()}}
+        return {"sums": {k: torch.from_numpy(v.copy()) for k, v in self.sums.items()},
+                "counts": {k: torch.from_numpy(v.copy()) for k, v in self.counts.items()}}
 
     def load_state_dict(self, state: dict) -> None:
-        self.sums = {k: v.to(self.device, copy=True) for k, v in state["sums"].items()}  # its own, not the state's
-        self.counts = {k: state["counts"][k].to(self.device, dtype=torch.float32, copy=True) for k in self.sums}
+        self.sums = {k: np.array(v.detach().cpu().numpy(), dtype=np.float32) for k, v in state["sums"].items()}
+        self.counts = {k: np.array(state["counts"][k].detach().cpu().numpy(), dtype=np.float32) for k in self.sums}

@@ -31,8 +31,8 @@ class StepMetrics(EpisodeMetrics):
     """Sums of the agents' metrics over windows of ``every`` gradient steps, per member.
 
     :meth:`add` returns the members whose window just completed; :meth:`pop` gives their means.
-    Only read when a window completes, so that logging costs one device sync per window. Not part
-    of a checkpoint: a resumed run starts new windows."""
+    Host-side sums (see :class:`EpisodeMetrics`), read when a window completes. Not part of a
+    checkpoint: a resumed run starts new windows."""
 
     def __init__(self, members: int, every: int, device):
         super().__init__(members, device)
