@@ -121,6 +121,15 @@ def sb3_version() -> str | None:
 
 def run_sb3(agent: str, episodes: int, seed: int) -> float:
     """Steady-state steps per second of stable-baselines3 with a per-episode deterministic evaluation."""
+    cb = learn_sb3(agent, episodes, seed)[1]
+    (t0, s0), (t1, s1) = cb.marks["start"], cb.marks["end"]
+    return (s1 - s0) / (t1 - t0)
+
+
+def learn_sb3(agent: str, episodes: int, seed: int):
+    """stable-baselines3's ``agent`` trained for ``episodes`` episodes with the settings above, one
+    deterministic evaluation episode after each; returns the model and the callback (its ``marks``:
+    (time, steps) at the first evaluation after warm-up and at the last)."""
     import gymnasium as gym
     from stable_baselines3 import DDPG, SAC, TD3
     from stable_baselines3.common.callbacks import BaseCallback
@@ -170,8 +179,7 @@ def run_sb3(agent: str, episodes: int, seed: int) -> float:
     model.learn(total_timesteps=10**9, callback=cb)
     env.close()
     eval_env.close()
-    (t0, s0), (t1, s1) = cb.marks["start"], cb.marks["end"]
-    return (s1 - s0) / (t1 - t0)
+    return model, cb
 
 
 # ----------------------------------------------------------------------------------------- report
