@@ -57,7 +57,7 @@ UNPACK_LIMIT_MEMBER_BYTES = 1 << 27  # one file of it (a carried checkpoint's bu
 UNPACK_LIMIT_MEMBERS = 20000
 TOP_FILES = (rf.CONFIG, ".hydra/overrides.yaml")
 TRIAL_FILES = (rf.RESULTS, rf.EVAL, rf.TEST_TRAJECTORY, rf.POLICY, rf.NETWORKS)
-JOB_PROVENANCE = "provenance.json"  # a CFD job's: written by experiments.reproduce when it starts the job
+JOB_PROVENANCE = "provenance.json"  # a job's: written by experiments.jobs.run_jobs when it starts the job
 RUN_FILES = (rf.CONFIG, JOB_PROVENANCE)  # of each run directory below a cell (seed_S, seeds_A-B)
 # the test sets whose trajectories an archive keeps whole (the study's figures draw them: the first
 # test set of Task 2, and Task 1's B); of the others, one row per target (compact_trajectories)
@@ -108,7 +108,7 @@ def machine_provenance() -> dict:
 def job_provenance(seeds: list[int], run_dir: Path) -> dict:
     """Where and with what a CFD job runs: machine_provenance(), the files of the solver and of the
     package that differ from the commit (none for a clean checkout), the solver's version, the job's
-    seeds and members; experiments.reproduce writes it as RUN_DIR/provenance.json when it starts the job."""
+    seeds and members; experiments.jobs.run_jobs writes it as RUN_DIR/provenance.json when it starts the job."""
     import subprocess
 
     from aerorl.cfd.solver import SOLVER_VERSION

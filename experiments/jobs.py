@@ -1,5 +1,6 @@
 """A study's runs as jobs: where each run's directory is, the commands that train them, and running
-those commands so that a signal stops every run at a checkpoint.
+those commands so that a signal stops every run at a checkpoint: one after another (:func:`execute`),
+or as jobs in parallel slots with a deadline (:func:`run_jobs`).
 
 :mod:`experiments.reproduce` (the study's tables) and :mod:`experiments.transfer` (the transfer
 study) both plan and run their trainings with these; neither imports the other's internals.
@@ -7,6 +8,7 @@ study) both plan and run their trainings with these; neither imports the other's
 
 from __future__ import annotations
 
+import json
 import os
 import shlex
 import signal
@@ -21,8 +23,8 @@ from experiments.paper import CFD_JOB_MEMBERS, CFD_OVERRIDES, CONF_DIR, ROOT
 
 @dataclass
 class Command:
-    """One Hydra multirun: presets x agents (x seeds for single runs); or one job of a CFD row
-    (``job``: its run directory, an ensemble of ``seeds``)."""
+    """One Hydra multirun: presets x agents (x seeds for single runs); or one job (``job``: its run
+    directory, an ensemble of ``seeds`` trained for ``episodes``): a CFD row's, a fine-tuning cell's."""
     presets: list
     agents: list
     seeds: list | None  # None: an ensemble of `members` seeds in each job
@@ -159,3 +161,118 @@ def execute(cmds, dry_run: bool = False, log=print) -> int:
             raise SystemExit(128 + signum)
         failed += rc != 0
     return failed
+
+
+# ------------------------------------------------------------------ jobs in slots, with a deadline
+def parse_duration(text: str) -> float:
+    """Seconds of ``2.3h``, ``90m``, ``5400s`` or ``5400`` (ValueError otherwise)."""
+    t = str(text).strip().lower()
+    scale = {"h": 3600.0, "m": 60.0, "s": 1.0}.get(t[-1:], None)
+    value = float(t[:-1] if scale else t)
+    if not (value > 0 and value < 1e7):
+        raise ValueError(f"{text!r}: a positive duration such as 2.3h, 90m or 5400s")
+    return value * (scale or 1.0)
+
+
+def job_progress(cmd: Command) -> float:
+    """The fraction of a job's training episodes already done (its members' eval.csv; a resumed
+    job continues from its last checkpoint, at most checkpoint_every episodes earlier)."""
+    n = len(cmd.seeds)
+    done = [episodes_done(rf.member_dir(cmd.job, e, n) / rf.RESULTS) for e in range(n)]
+    return min(min(done) / cmd.episodes, 1.0) if cmd.episodes else 0.0
+
+
+def run_jobs(cmds: list[Command], slots: int, deadline: float | None, projected, dry_run: bool = False, on_done=None,
+             log=print) -> int:
+    """Run jobs (Commands with a ``job`` directory and its ``seeds``), ``slots`` at a time (each on a
+    core of its own where the machine has as many), in order. With ``deadline`` (a time.time()
+    instant) a job starts only if its projected time, ``projected(cmd)`` seconds, ends before then;
+    at the deadline the running jobs are stopped (SIGTERM: each keeps its last checkpoint, taken
+    where no plate is mid-episode) and what is left is said. ``on_done(cmd)`` after each job that
+    finished. Returns the number of failed jobs."""
+    todo, running, failed, stopped, skipped = list(cmds), {}, 0, [], []
+    got = []
+    pin = (os.cpu_count() or 1) >= slots and hasattr(os, "sched_setaffinity")
+
+    def forward(signum, frame):
+        got.append(signum)
+        for _c, proc, _ in running.values():
+            try:
+                os.killpg(proc.pid, signum)
+            except ProcessLookupError:
+                pass
+
+    found = {sg: signal.signal(sg, forward) for sg in FORWARDED} if not dry_run else {}
+    clock = [time.time()] * slots  # dry run: when each slot would be free
+    try:
+        while (todo or running) and not got:
+            for slot in sorted((i for i in range(slots) if i not in running), key=lambda i: clock[i]):
+                if not todo:
+                    break
+                c = todo[0]
+                need = projected(c)
+                now = clock[slot] if dry_run else time.time()
+                if deadline is not None and now + need > deadline:  # this one and (in order) every later one wait
+                    log(f"not started: {c.agents[0]} seeds {c.seeds[0]}-{c.seeds[-1]} and the {len(todo) - 1} job(s) after "
+                        f"it: projected {need / 3600:.2f} h, {max(deadline - now, 0) / 3600:.2f} h left")
+                    skipped += todo
+                    todo = []
+                    break
+                todo.pop(0)
+                log(f"[slot {slot}] {c.agents[0]} seeds {c.seeds[0]}-{c.seeds[-1]} (projected {need / 3600:.2f} h): "
+                    f"{c.shell()}")
+                if dry_run:
+                    clock[slot] += need
+                    continue
+                pre = (lambda s=slot: os.sched_setaffinity(0, {s})) if pin else None
+                write_job_provenance(c)
+                proc = subprocess.Popen(c.argv, cwd=ROOT, start_new_session=True, preexec_fn=pre)
+                running[slot] = (c, proc, time.time())
+            if dry_run:
+                continue
+            if deadline is not None and time.time() >= deadline and running:
+                log("deadline reached: stopping the running jobs at their last checkpoint")
+                for c, proc, _ in running.values():
+                    os.killpg(proc.pid, signal.SIGTERM)
+                    stopped.append(c)
+                for _c, proc, _ in running.values():
+                    proc.wait()
+                running = {}
+                break
+            for slot, (c, proc, t0) in list(running.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                del running[slot]
+                log(f"[slot {slot}] {c.agents[0]} seeds {c.seeds[0]}-{c.seeds[-1]}: exit {rc} after {time.time() - t0:.0f} s")
+                failed += rc != 0
+                if rc == 0 and on_done is not None:
+                    on_done(c)
+            time.sleep(0.5 if running else 0)
+        for _c, proc, _ in running.values():  # a signal: the jobs stop (at their last checkpoint)
+            proc.wait()
+    finally:
+        for sg, h in found.items():
+            signal.signal(sg, h)
+    left = stopped + skipped + todo + [c for c, _, _ in running.values() if c not in stopped]
+    if left:
+        log(f"left for a later command: {len(left)} job(s) "
+            f"({', '.join(f'{c.agents[0]} {c.seeds[0]}-{c.seeds[-1]}' for c in left)}); rerun the same command to go on")
+    if got:
+        raise SystemExit(128 + got[0])
+    return failed
+
+
+def write_job_provenance(c: Command) -> None:
+    """RUN_DIR/provenance.json of a job about to start (or to resume: the earlier starts are kept)."""
+    from experiments.archive import JOB_PROVENANCE, job_provenance
+
+    c.job.mkdir(parents=True, exist_ok=True)
+    f = c.job / JOB_PROVENANCE
+    try:
+        starts = json.loads(f.read_text()).get("starts", []) if f.exists() else []
+    except (OSError, ValueError, AttributeError):
+        starts = []
+    prov = job_provenance(c.seeds, c.job)
+    f.write_text(json.dumps({**prov, "starts": [*starts, {k: prov[k] for k in ("commit", "cpu", "started", "uncommitted")}]},
+                            indent=1) + "\n")

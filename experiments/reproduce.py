@@ -29,9 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -39,8 +36,8 @@ from pathlib import Path
 from aerorl import run_format as rf
 from experiments.archive import CARRY_LIMIT_MB, DEFAULT_ARCHIVE
 from experiments.jobs import (FORWARDED, GROUP_WAIT_S, Command, cfd_jobs, episodes_done, execute,  # noqa: F401
-                             expected_results, is_cfd, job_dir, preset_value, preset_warmup, run_dir,
-                             run_forwarding_signals, short_warmup)
+                             expected_results, is_cfd, job_dir, job_progress, parse_duration, preset_value,
+                             preset_warmup, run_dir, run_forwarding_signals, run_jobs, short_warmup)
 from experiments.paper import (AGENTS, ALL_TABLES, CFD_EPISODES, CFD_JOB_MEMBERS, CFD_OVERRIDES, CFD_TABLES,
                                CFD_TRIAL_CORE_H, ROOT, table_presets)
 
@@ -203,24 +200,6 @@ def cfd_plan(tables, root, seeds: int = DEFAULT_SEEDS, episodes: int | None = No
     return cmds
 
 
-def parse_duration(text: str) -> float:
-    """Seconds of ``2.3h``, ``90m``, ``5400s`` or ``5400`` (ValueError otherwise)."""
-    t = str(text).strip().lower()
-    scale = {"h": 3600.0, "m": 60.0, "s": 1.0}.get(t[-1:], None)
-    value = float(t[:-1] if scale else t)
-    if not (value > 0 and value < 1e7):
-        raise ValueError(f"{text!r}: a positive duration such as 2.3h, 90m or 5400s")
-    return value * (scale or 1.0)
-
-
-def job_progress(cmd: Command) -> float:
-    """The fraction of a CFD job's training episodes already done (its members' eval.csv; a resumed
-    job continues from its last checkpoint, at most checkpoint_every episodes earlier)."""
-    n = len(cmd.seeds)
-    done = [episodes_done(rf.member_dir(cmd.job, e, n) / rf.RESULTS) for e in range(n)]
-    return min(min(done) / cmd.episodes, 1.0) if cmd.episodes else 0.0
-
-
 def trial_core_hours(root, preset: str) -> tuple[float, str]:
     """(core-hours of one trial of a CFD row, where the figure comes from): the median over the
     finished jobs under ``root`` of their wall time over their members (one job: one core), else the
@@ -244,102 +223,13 @@ def _members_of(job: Path) -> int:
 
 def execute_jobs(cmds: list[Command], slots: int = 1, deadline: float | None = None, root=None, dry_run: bool = False,
                  on_done=None, log=print) -> int:
-    """Run the jobs of the CFD rows, ``slots`` at a time (each on a core of its own where the machine
-    has as many), in order. With ``deadline`` (a time.time() instant) a job starts only if its
-    projected time (its trials' core-hours, see trial_core_hours, times what is left of it) ends
-    before then; at the deadline the running jobs are stopped (SIGTERM: each keeps its last
-    checkpoint, taken where no plate is mid-episode) and what is left is said. ``on_done(cmd)``
-    after each job that finished. Returns the number of failed jobs."""
-    todo, running, failed, stopped, skipped = list(cmds), {}, 0, [], []
-    got = []
-    pin = (os.cpu_count() or 1) >= slots and hasattr(os, "sched_setaffinity")
-
-    def forward(signum, frame):
-        got.append(signum)
-        for _c, proc, _ in running.values():
-            try:
-                os.killpg(proc.pid, signum)
-            except ProcessLookupError:
-                pass
-
+    """The jobs of the CFD rows through :func:`experiments.jobs.run_jobs`, each projected at its
+    trials' core-hours (:func:`trial_core_hours` under ``root``) times the part of it left."""
     def projected(c: Command) -> float:
         core_h, _ = trial_core_hours(root, c.presets[0]) if root is not None else (CFD_TRIAL_CORE_H[c.presets[0]], "")
         return 3600 * core_h * len(c.seeds) * (1.0 - job_progress(c))
 
-    found = {sg: signal.signal(sg, forward) for sg in FORWARDED} if not dry_run else {}
-    clock = [time.time()] * slots  # dry run: when each slot would be free
-    try:
-        while (todo or running) and not got:
-            for slot in sorted((i for i in range(slots) if i not in running), key=lambda i: clock[i]):
-                if not todo:
-                    break
-                c = todo[0]
-                need = projected(c)
-                now = clock[slot] if dry_run else time.time()
-                if deadline is not None and now + need > deadline:  # this one and (in order) every later one wait
-                    log(f"not started: {c.agents[0]} seeds {c.seeds[0]}-{c.seeds[-1]} and the {len(todo) - 1} job(s) after "
-                        f"it: projected {need / 3600:.2f} h, {max(deadline - now, 0) / 3600:.2f} h left")
-                    skipped += todo
-                    todo = []
-                    break
-                todo.pop(0)
-                log(f"[slot {slot}] {c.agents[0]} seeds {c.seeds[0]}-{c.seeds[-1]} (projected {need / 3600:.2f} h): "
-                    f"{c.shell()}")
-                if dry_run:
-                    clock[slot] += need
-                    continue
-                pre = (lambda s=slot: os.sched_setaffinity(0, {s})) if pin else None
-                _write_job_provenance(c)
-                proc = subprocess.Popen(c.argv, cwd=ROOT, start_new_session=True, preexec_fn=pre)
-                running[slot] = (c, proc, time.time())
-            if dry_run:
-                continue
-            if deadline is not None and time.time() >= deadline and running:
-                log("deadline reached: stopping the running jobs at their last checkpoint")
-                for c, proc, _ in running.values():
-                    os.killpg(proc.pid, signal.SIGTERM)
-                    stopped.append(c)
-                for _c, proc, _ in running.values():
-                    proc.wait()
-                running = {}
-                break
-            for slot, (c, proc, t0) in list(running.items()):
-                rc = proc.poll()
-                if rc is None:
-                    continue
-                del running[slot]
-                log(f"[slot {slot}] {c.agents[0]} seeds {c.seeds[0]}-{c.seeds[-1]}: exit {rc} after {time.time() - t0:.0f} s")
-                failed += rc != 0
-                if rc == 0 and on_done is not None:
-                    on_done(c)
-            time.sleep(0.5 if running else 0)
-        for _c, proc, _ in running.values():  # a signal: the jobs stop (at their last checkpoint)
-            proc.wait()
-    finally:
-        for sg, h in found.items():
-            signal.signal(sg, h)
-    left = stopped + skipped + todo + [c for c, _, _ in running.values() if c not in stopped]
-    if left:
-        log(f"left for a later command: {len(left)} job(s) "
-            f"({', '.join(f'{c.agents[0]} {c.seeds[0]}-{c.seeds[-1]}' for c in left)}); rerun the same command to go on")
-    if got:
-        raise SystemExit(128 + got[0])
-    return failed
-
-
-def _write_job_provenance(c: Command) -> None:
-    """RUN_DIR/provenance.json of a job about to start (or to resume: the earlier starts are kept)."""
-    from experiments.archive import JOB_PROVENANCE, job_provenance
-
-    c.job.mkdir(parents=True, exist_ok=True)
-    f = c.job / JOB_PROVENANCE
-    try:
-        starts = json.loads(f.read_text()).get("starts", []) if f.exists() else []
-    except (OSError, ValueError, AttributeError):
-        starts = []
-    prov = job_provenance(c.seeds, c.job)
-    f.write_text(json.dumps({**prov, "starts": [*starts, {k: prov[k] for k in ("commit", "cpu", "started", "uncommitted")}]},
-                            indent=1) + "\n")
+    return run_jobs(cmds, slots, deadline, projected, dry_run, on_done, log)
 
 
 def cfd_status(tables, root, seeds: int = DEFAULT_SEEDS, episodes: int | None = None, presets=None,

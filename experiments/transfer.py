@@ -530,6 +530,7 @@ def report(out: Path = OUT, kind: tuple = ZERO_SHOT) -> str:
 SOURCES = {"baseline": ("baseline", 0, 20), "tune": ("baseline", 100, 5), "bvar_lo": ("bvar_lo", 0, 20)}
 # CFD Task 1 fine-tuning (conf/experiment/transfer.yaml): label -> the source label it starts from
 FINE_TUNE = {"tune": "tune", "baseline": "baseline"}
+FINE_TUNE_PRESET = "transfer"  # conf/experiment/transfer.yaml: the fine-tuning runs' settings
 BUDGETS = (10, 25, 50)  # CFD training episodes; one run of the largest gives the others (eval after each)
 ZERO_SHOT_CELLS = ("baseline",)  # Task 1 zero-shot; bvar_lo's CFD Task 2 waits for the CFD row's cost
 ZERO_SHOT_SOLVERS = (TRAINING, REFERENCE)
@@ -597,9 +598,11 @@ def source_commands(root: Path, agents=AGENT_NAMES, labels=tuple(SOURCES), episo
 def fine_tune_commands(root: Path, label: str, agents=AGENT_NAMES, episodes: int | None = None,
                        variant: str | None = None, extra=(), out: Path | None = None,
                        python: str = sys.executable) -> list:
-    """The multirun of fine-tuning setting ``label`` over its agents not finished (nor archived in
-    out/fine_tune) whose source is finished (or archived in out/source)."""
-    from experiments.jobs import Command
+    """One job per agent of fine-tuning setting ``label`` not finished (nor archived in
+    out/fine_tune) whose source is finished (or archived in out/source): an ensemble of the
+    source's seeds in ROOT/fine_tune/LABEL[-VARIANT]/AGENT, each member starting from the source
+    member of its seed."""
+    from experiments.jobs import Command, preset_value
 
     src_label = FINE_TUNE[label]
     _, seed, members = SOURCES[src_label]
@@ -609,14 +612,42 @@ def fine_tune_commands(root: Path, label: str, agents=AGENT_NAMES, episodes: int
     arch = {k: None if out is None else Path(out) / k for k in ("source", "fine_tune")}
     todo = [a for a in agents if not _done(cells, (name, a), arch["fine_tune"])
             and _done(sources, (src_label, a), arch["source"])]
-    if not todo:
-        return []
     src = Path(root).resolve() / "source" / src_label
-    argv = [python, "-m", "aerorl.train", "-m", "+experiment=transfer", f"agent={','.join(todo)}",
-            f"members={members}", f"seed={seed}", f"init_from={src}/${{agent.name}}", *_short_run(episodes, 0),
-            "progress=false", f"hydra.sweep.dir={Path(root).resolve() / 'fine_tune' / name}",
-            "hydra.sweep.subdir=${agent.name}", *extra]
-    return [Command([name], todo, None, argv)]
+    n_episodes = preset_value(FINE_TUNE_PRESET, "episodes") if episodes is None else int(episodes)
+    cmds = []
+    for agent in todo:
+        run = Path(root).resolve() / "fine_tune" / name / agent
+        argv = [python, "-m", "aerorl.train", f"+experiment={FINE_TUNE_PRESET}", f"agent={agent}", f"members={members}",
+                f"seed={seed}", f"init_from={src}/${{agent.name}}", *_short_run(episodes, 0), "progress=false",
+                f"hydra.run.dir={run}", *extra]
+        cmds.append(Command([name], [agent], list(range(seed, seed + members)), argv, job=run, episodes=n_episodes))
+    return cmds
+
+
+def member_episode_seconds(root: Path, out: Path = OUT) -> tuple[float, str]:
+    """(seconds of a core per member and CFD episode of fine-tuning, where the figure comes from):
+    the median over the finished fine-tuning runs under ROOT/fine_tune (their results.json: wall time
+    over members and episodes) and the cells archived in OUT/fine_tune (their provenance's wall
+    time over the members of their source and the preset's episodes); with neither, the CFD row's
+    planning figure per trial over its episodes."""
+    from experiments.jobs import preset_value
+    from experiments.paper import CFD_EPISODES, CFD_TRIAL_CORE_H
+
+    per = {}  # (label, agent) -> seconds per member and episode; a run here counts before its archived cell
+    for f in sorted(Path(root).glob(f"fine_tune/*/*/{rf.MEMBER_PREFIX}00/{rf.RESULTS}")):
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError, ZeroDivisionError):
+            r = json.loads(f.read_text())
+            per[(f.parent.parent.parent.name, f.parent.parent.name)] = float(r["wall_time"]) / (int(r["members"]) * int(r["episodes"]))
+    episodes = preset_value(FINE_TUNE_PRESET, "episodes")
+    for f in sorted(Path(out).glob("fine_tune/*/*.provenance.json")):
+        key = (f.parent.name, f.name.removesuffix(".provenance.json"))
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError, ZeroDivisionError):
+            members = SOURCES[FINE_TUNE[key[0].split("-")[0]]][2]
+            per.setdefault(key, float(json.loads(f.read_text())["wall_time_s"]) / (members * episodes))
+    if per:
+        xs = sorted(per.values())
+        return xs[len(xs) // 2], f"median of {len(xs)} finished fine-tuning cell(s)"
+    return 3600 * CFD_TRIAL_CORE_H["cfd"] / CFD_EPISODES, "the CFD row's planning figure per trial and episode"
 
 
 def budget_record(run_dirs: list, budgets=BUDGETS) -> dict:
@@ -728,7 +759,7 @@ def study_status(root: Path, out: Path, agents=AGENT_NAMES, variant: str | None 
 def reproduce(argv=None) -> int:
     """``python -m experiments.reproduce transfer``: every stage of the transfer study, restartable."""
     from experiments.archive import archive_finished, restore
-    from experiments.jobs import execute
+    from experiments.jobs import execute, job_progress, parse_duration, run_jobs
 
     ap = argparse.ArgumentParser(prog="python -m experiments.reproduce transfer", description=REPRODUCE_DOC,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -742,9 +773,21 @@ def reproduce(argv=None) -> int:
     ap.add_argument("--variant", default=None, help="name of a fine-tuning variant (its runs: fine_tune/LABEL-VARIANT)")
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                     help="extra Hydra override of the fine-tuning runs (repeatable), e.g. agent.actor_lr=1e-4")
+    ap.add_argument("--jobs", type=int, default=1, metavar="N",
+                    help="fine-tuning stages: run N agents' jobs at a time, each on a core of its own (default 1)")
+    ap.add_argument("--stop-after", default=None, metavar="DURATION",
+                    help="fine-tuning stages: start only the jobs projected to end within DURATION (2.3h, 90m, 5400s) "
+                         "of this command's start, stop the running ones at their last checkpoint then, and say what is left")
     ap.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     ap.add_argument("--status", action="store_true", help="print what is finished, run nothing")
     a = ap.parse_args(argv)
+    t_start = time.time()
+    if a.jobs < 1:
+        ap.error(f"--jobs {a.jobs}: at least 1")
+    try:
+        deadline = None if a.stop_after is None else t_start + parse_duration(a.stop_after)
+    except ValueError as err:
+        ap.error(f"--stop-after {err}")
     stages = [x for x in a.stages.split(",") if x]
     agents = [x for x in a.agents.split(",") if x]
     labels = [x for x in a.sources.split(",") if x]
@@ -794,10 +837,20 @@ def reproduce(argv=None) -> int:
                                                     (FINE_TUNE[label], ag), out / "source")]
         if waiting:
             print(f"{lb} {','.join(waiting)}: waits for its source {FINE_TUNE[label]} (stage sources)")
-        failed += execute(cmds, a.dry_run)
-        if not a.dry_run:
+        per_episode, source = member_episode_seconds(root, out)
+        if cmds:
+            print(f"{lb}: {len(cmds)} job(s), projected at {per_episode:.1f} s of a core per member and CFD episode ({source})")
+
+        def projected(c, s=per_episode):
+            return s * len(c.seeds) * c.episodes * (1.0 - job_progress(c))
+
+        def archive_done(c=None, cells=cells):
             for f in archive_finished(out / "fine_tune", cells):
                 print(f"archived {f}")
+
+        failed += run_jobs(cmds, a.jobs, deadline, projected, a.dry_run, on_done=None if a.dry_run else archive_done)
+        if not a.dry_run:
+            archive_done()
     if "report" in stages and not a.dry_run:
         report(out)
         print(fine_tune_report(out))
@@ -819,6 +872,7 @@ stages:
 
     python -m experiments.reproduce transfer                       # everything
     python -m experiments.reproduce transfer --stages tune --variant lr1e4 --override agent.actor_lr=1e-4
+    python -m experiments.reproduce transfer --stages fine-tune --jobs 2 --stop-after 2.5h   # one agent per core
     python -m experiments.reproduce transfer --status
 """
 

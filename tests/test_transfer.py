@@ -203,9 +203,50 @@ def test_the_transfer_plan_trains_each_source_once_and_fine_tunes_from_finished_
     assert {"+experiment=transfer", "members=5", "seed=100", "episodes=3", "agent.actor_lr=1e-4",
             f"init_from={tmp_path.resolve() / 'source' / 'tune'}/${{agent.name}}"} <= set(ft.argv)
     assert "warmup_episodes=2" not in ft.argv  # the preset's warm-up is 0: nothing to lower
+    # one job per agent: its run directory, the members' seeds and its episodes (the deadline's projection)
+    assert ft.job == tmp_path.resolve() / "fine_tune" / "tune-lr" / "sac" and f"hydra.run.dir={ft.job}" in ft.argv
+    assert ft.seeds == [100, 101, 102, 103, 104] and ft.episodes == 3 and "-m" not in ft.argv[3:]  # a run, not a multirun
     _finish(X.fine_tune_cells(tmp_path, "tune", variant="lr"), ("tune-lr", "sac"))
     assert X.fine_tune_commands(tmp_path, "tune", variant="lr", python="py") == []
     assert len(X.fine_tune_commands(tmp_path, "tune", python="py")) == 1  # another variant: its own runs
+
+
+def test_fine_tuning_jobs_run_in_slots_within_a_deadline(tmp_path, capsys):
+    """--jobs N --stop-after D: an agent's job starts while its projection (seconds per member and CFD
+    episode x members x episodes) ends in time; the figure is the median of the finished fine-tuning
+    cells (archived provenance or runs here), else the CFD row's planning figure per trial and episode."""
+    import experiments.transfer as X
+    from experiments import reproduce as R
+    from experiments.paper import CFD_EPISODES, CFD_TRIAL_CORE_H
+
+    root, out = tmp_path / "runs", tmp_path / "out"
+    for agent in X.AGENT_NAMES:
+        _finish(X.source_cells(root), ("baseline", agent))
+    assert X.member_episode_seconds(root, out) == (3600 * CFD_TRIAL_CORE_H["cfd"] / CFD_EPISODES,
+                                                   "the CFD row's planning figure per trial and episode")
+    (out / "fine_tune" / "tune-base").mkdir(parents=True)
+    (out / "fine_tune" / "tune-base" / "ddpg.provenance.json").write_text(json.dumps({"wall_time_s": 1250.0}))
+    assert X.member_episode_seconds(root, out)[0] == 1250.0 / (5 * 50)  # 5 tuning members, 50 episodes
+    run = root / "fine_tune" / "tune-base" / "ddpg" / "member_00"  # the same cell's run here counts instead
+    run.mkdir(parents=True)
+    (run / "results.json").write_text(json.dumps({"wall_time": 1000.0, "members": 5, "episodes": 50}))
+    assert X.member_episode_seconds(root, out) == (4.0, "median of 1 finished fine-tuning cell(s)")
+
+    def plan(hours):
+        capsys.readouterr()
+        assert R.main(["transfer", "--stages", "fine-tune", "--dry-run", "--jobs", "2", "--stop-after", f"{hours}h",
+                       "--root", str(root), "--out", str(out)]) == 0
+        return [x for x in capsys.readouterr().out.splitlines() if x.startswith(("[slot", "not started", "left"))]
+
+    lines = plan(2.5)  # 20 members x 50 episodes x 4 s = 1.11 h a job: two slots, then the third ends at 2.22 h
+    assert [x.split(":")[0] for x in lines] == ["[slot 0] ddpg seeds 0-19 (projected 1.11 h)",
+                                                "[slot 1] td3 seeds 0-19 (projected 1.11 h)",
+                                                "[slot 0] sac seeds 0-19 (projected 1.11 h)"]
+    lines = plan(2.0)
+    assert lines[2].startswith("not started: sac seeds 0-19 and the 0 job(s) after it: projected 1.11 h, 0.89 h left")
+    assert lines[3].startswith("left for a later command: 1 job(s) (sac 0-19)")
+    with pytest.raises(SystemExit):
+        R.main(["transfer", "--stages", "fine-tune", "--stop-after", "soon", "--root", str(root), "--out", str(out)])
 
 
 def test_budget_statistics_read_each_members_evaluations(tmp_path):
