@@ -25,7 +25,6 @@ second (E N against N episodes). Written to benchmarks/results/process_speed.md.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import resource
@@ -39,7 +38,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from train_speed import machine, sb3_version  # noqa: E402
+from train_speed import publish, sb3_version  # noqa: E402
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
@@ -144,19 +143,10 @@ def main(argv=None) -> None:
                  f"| {med(r[3] for r in rows):.1f} ({med(r[4] for r in rows):.1f}) | "
                  f"| **{med(r[0] for r in ratios):.2f}x** | {med(r[1] for r in ratios):.2f}x | {med(r[2] for r in ratios):.2f}x |")
     table = "\n".join(lines)
-    now = datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
-    cmd = " ".join(sys.argv[1:] if argv is None else argv)
-    md = (f"# Whole training processes: {args.agent.upper()} E={E} against one stable-baselines3 process\n\n"
-          f"- date: {now}\n- machine: {machine()}\n- peer: stable-baselines3 {version}\n"
-          f"- command: `python benchmarks/process_speed.py {cmd}`\n"
-          f"- settings: {N} training episodes per process, one thread each, {args.repeats} repeats interleaved "
-          f"(median); process wall time from start to exit; total benchmark time {elapsed:.0f} s\n\n{table}\n")
-    print()
-    print(table)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(md)
-    print(f"\nwritten to {out}")
+    settings = (f"{N} training episodes per process, one thread each, {args.repeats} repeats interleaved (median); "
+                f"process wall time from start to exit; total benchmark time {elapsed:.0f} s")
+    publish(f"Whole training processes: {args.agent.upper()} E={E} against one stable-baselines3 process",
+            "process_speed.py", argv, f"stable-baselines3 {version}", settings, table, args.out)
 
 
 if __name__ == "__main__":

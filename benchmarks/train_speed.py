@@ -206,6 +206,21 @@ def ratio(xs: list[float]) -> str:
     return f"{statistics.median(xs):.2f}x" if xs else "-"
 
 
+def publish(title: str, script: str, argv, peer: str, settings: str, table: str, out) -> None:
+    """Print the table and write the report (markdown: the title, date, machine, peer, command and
+    settings, then the table) to ``out``."""
+    now = datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
+    args = " ".join(sys.argv[1:] if argv is None else argv)
+    md = (f"# {title}\n\n- date: {now}\n- machine: {machine()}\n- peer: {peer}\n"
+          f"- command: `python benchmarks/{script} {args}`\n- settings: {settings}\n\n{table}\n")
+    print()
+    print(table)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(md)
+    print(f"\nwritten to {out}")
+
+
 def hidden_sizes(text: str) -> tuple:
     """``128,128,128`` -> (128, 128, 128): the hidden layers of one network size."""
     try:
@@ -298,21 +313,12 @@ def main(argv=None) -> None:
                     row += [ratio([o / p for o, p in zip(ours[E], peer_v)]) for E in args.members]
                 lines.append("| " + " | ".join(row) + " |")
     table = "\n".join(lines)
-    now = datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
     peer_line = f"stable-baselines3 {version}" if use_peer else "peer skipped (stable-baselines3 not installed or --no-peer)"
-    md = (f"# Training speed, evaluation included\n\n"
-          f"- date: {now}\n- machine: {machine()}\n- peer: {peer_line}\n"
-          f"- command: `python benchmarks/train_speed.py {' '.join(sys.argv[1:] if argv is None else argv)}`\n"
-          f"- settings: {args.episodes} episodes per run ({WARMUP_EPISODES} warm-up), steady-state window after warm-up, "
-          f"{args.repeats} repeats (median, range in parentheses), ratios = median over repeats of ours / SB3 "
-          f"of the same repeat{' (and of ours / ours with the first network size)' if len(sizes) > 1 else ''}; total benchmark time {elapsed:.0f} s"
-          f"{' (plus the resumed measurements)' if done else ''}\n\n{table}\n")
-    print()
-    print(table)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(md)
-    print(f"\nwritten to {out}")
+    settings = (f"{args.episodes} episodes per run ({WARMUP_EPISODES} warm-up), steady-state window after warm-up, "
+                f"{args.repeats} repeats (median, range in parentheses), ratios = median over repeats of ours / SB3 "
+                f"of the same repeat{' (and of ours / ours with the first network size)' if len(sizes) > 1 else ''}; "
+                f"total benchmark time {elapsed:.0f} s{' (plus the resumed measurements)' if done else ''}")
+    publish("Training speed, evaluation included", "train_speed.py", argv, peer_line, settings, table, args.out)
 
 
 if __name__ == "__main__":
