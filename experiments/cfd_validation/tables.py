@@ -185,11 +185,11 @@ def finest_local_table() -> list[str]:
 
     n = CASES[f"{finest}_start"].params["start_substeps"]
     title = ("c/400 over the plate (c50_in400, angles computed so far): h -> 0 of c/100, c/200, c/400 at the plate, "
-             "and the default grid's distance from it and from the reference of study 1"
+             "and the reference grid's distance from it and from the uniform series' h -> 0"
              + (f" (c50_in400 at {', '.join(str(a) for a in sorted(started))} deg: c50_in400_start, its impulsive start "
                 f"resolved in {n} time steps)" if started else "") + ":")
-    return (mean_table(title, ["c50_in100", "c50_in200 (default)", "c50_in400", "order", "h->0", "c50_in200 vs h->0",
-                               "reference (study 1)", "c50_in200 vs reference", "c50_in400 vs reference", "SE (c50_in400)"], row)
+    return (mean_table(title, ["c50_in100", "c50_in200 (reference grid)", "c50_in400", "order", "h->0", "c50_in200 vs h->0",
+                               "uniform h->0", "c50_in200 vs uniform h->0", "c50_in400 vs uniform h->0", "SE (c50_in400)"], row)
             + history_convergence([res[n] for n in coarse], fine400))
 
 
@@ -353,7 +353,7 @@ def start_table() -> list[str]:
                 f"{(y['mean'] - x['mean']) / se:+.1f}" if se > 0 else "-"]
 
     return mean_table(f"The impulsive start resolved in time ({resolved}: its first control step in {n} time steps, the Courant "
-                      f"rule up to {n}) against the default grid's Courant-rule start ({base}):",
+                      f"rule up to {n}) against the reference grid's Courant-rule start ({base}):",
                       [base, resolved, "change", "change / SE"], row, [(a, qn) for a in sorted(runs) for qn in ("cL", "cD")])
 
 
@@ -388,7 +388,7 @@ def long_table() -> list[str]:
 
     return mean_table("Long runs (80 c/U0; means over the whole periods after 40 c/U0, batch-means SE in brackets) beside "
                       "the same grid's 15-35 c/U0 mean; h -> 0 of the long means of the local family (c/50, c50_in100, c50_in200) "
-                      "and of the uniform series (c/32, c/50, c/80); the default grid's (c50_in200) distance from the uniform one:",
+                      "and of the uniform series (c/32, c/50, c/80); the reference grid's (c50_in200) distance from the uniform one:",
                       [*(h for n in runs for h in (f"{n}: 40-80", "15-35")), "local order", "local h->0", "uniform order",
                        "uniform h->0", "c50_in200 vs uniform h->0"],
                       row, [(a, qn) for a in angles for qn in ("cL", "cD")]) + archived_note(f"{n}_long" for n in runs)
@@ -404,7 +404,7 @@ def impulsive_table() -> list[str]:
             continue
         g = r["grids"]
         kernel = r.get("kernel", "roma3")
-        what = (f"the uniform c/50 grid (6 levels) and the locally refined grids (c50_in200: the default; h: the finest level's), "
+        what = (f"the uniform c/50 grid (6 levels) and the locally refined grids (c50_in200: the reference grid; h: the finest level's), "
                 f"kernel {kernel}, explicit diffusion"
                 if case.grids else f"markers {r.get('markers', 'midpoint')}, retraction {r.get('ib_retraction', 0.0)} cells, kernel {kernel}"
                                    f", jump correction {r.get('jump_correction', 'none')}")
