@@ -566,7 +566,7 @@ def draw(cells: Cells, base: Cells, agents: dict, out: Path) -> list:
     records += [(BASELINE, a, budget_record([t.dir for t in base.trials[a]], ())) for a in AGENTS if base.trials[a]]
     if records:
         dest = img / "cfd_row_won_fraction.png"
-        _won_fraction_figure(records, dest)
+        _won_fraction_figure(records, dest, f"training episodes ({ROW}: on our CFD; {BASELINE}: on the low-order model)")
         made.append((f"img/{dest.name}", "fraction of the trials whose evaluation on B wins, per training episode"))
     return made
 

@@ -711,7 +711,8 @@ def fine_tune_report(out: Path = OUT, budgets=BUDGETS) -> str:
     return text
 
 
-def _won_fraction_figure(records, dest: Path) -> None:
+def _won_fraction_figure(records, dest: Path, xlabel: str = "CFD training episodes") -> None:
+    """The fraction of each record's members whose evaluation on B wins, per training episode."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -720,7 +721,7 @@ def _won_fraction_figure(records, dest: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for label, agent, rec in records:
         ax.plot(np.arange(1, rec["episodes"] + 1), rec["won_fraction"], label=f"{label}/{agent}")
-    ax.set_xlabel("CFD training episodes")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("fraction of members winning on B")
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
