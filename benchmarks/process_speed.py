@@ -59,26 +59,29 @@ def timed(cmd: list, cwd: Path) -> tuple[float, float]:
     return wall, cpu
 
 
-def run_ours(agent: str, members: int, episodes: int, seed: int) -> tuple[float, float, int]:
-    """(wall s, CPU s, training steps summed over the members) of one ``python -m aerorl.train`` process."""
+def run_ours(agent: str, members: int, episodes: int, seed: int) -> tuple[float, float, int, float]:
+    """(wall s, CPU s, training steps summed over the members, the training loop's s: results.json's
+    wall_time) of one ``python -m aerorl.train`` process."""
     with tempfile.TemporaryDirectory(prefix="aerorl_process_") as d:
         run = Path(d) / "run"
         wall, cpu = timed([sys.executable, "-m", "aerorl.train", f"agent={agent}", f"members={members}", f"episodes={episodes}",
                       "threads=1", "progress=false", f"seed={seed}", f"hydra.run.dir={run}"], ROOT)
         files = sorted(run.glob("member_*/results.json")) or [run / "results.json"]
-        steps = [json.loads(f.read_text())["steps"] for f in files]
-        if len(steps) != members:
-            sys.exit(f"{run}: {len(steps)} results.json for {members} members")
-        return wall, cpu, int(sum(steps))
+        res = [json.loads(f.read_text()) for f in files]
+        if len(res) != members:
+            sys.exit(f"{run}: {len(res)} results.json for {members} members")
+        return wall, cpu, int(sum(r["steps"] for r in res)), max(float(r["wall_time"]) for r in res)
 
 
-def run_peer(agent: str, episodes: int, seed: int) -> tuple[float, float, int]:
-    """(wall s, CPU s, training steps) of one stable-baselines3 process (this file with --peer-process)."""
+def run_peer(agent: str, episodes: int, seed: int) -> tuple[float, float, int, float]:
+    """(wall s, CPU s, training steps, seconds in ``learn``) of one stable-baselines3 process (this
+    file with --peer-process)."""
     with tempfile.TemporaryDirectory(prefix="aerorl_process_") as d:
         out = Path(d) / "steps.json"
         wall, cpu = timed([sys.executable, str(Path(__file__).resolve()), "--peer-process", agent, "--episodes", str(episodes),
                       "--seed", str(seed), "--steps-file", str(out)], ROOT)
-        return wall, cpu, int(json.loads(out.read_text())["steps"])
+        got = json.loads(out.read_text())
+        return wall, cpu, int(got["steps"]), float(got["learn_s"])
 
 
 def peer_process(agent: str, episodes: int, seed: int, steps_file: str) -> None:
@@ -90,7 +93,9 @@ def peer_process(agent: str, episodes: int, seed: int, steps_file: str) -> None:
     from train_speed import learn_sb3
 
     torch.set_num_threads(1)
+    t0 = time.perf_counter()
     model, _ = learn_sb3(agent, episodes, seed)
+    learn_s = time.perf_counter() - t0
     env = gym.make("aerorl/GliderFixedTarget-v0")
     obs, _ = env.reset(seed=seed + 20_000)
     done = False
@@ -98,7 +103,7 @@ def peer_process(agent: str, episodes: int, seed: int, steps_file: str) -> None:
         action, _ = model.predict(obs, deterministic=True)
         obs, _, term, trunc, _ = env.step(action)
         done = term or trunc
-    Path(steps_file).write_text(json.dumps({"steps": int(model.num_timesteps)}))
+    Path(steps_file).write_text(json.dumps({"steps": int(model.num_timesteps), "learn_s": learn_s}))
 
 
 def main(argv=None) -> None:
@@ -121,14 +126,16 @@ def main(argv=None) -> None:
     if version is None:
         ap.error("stable-baselines3 is not installed (pip install stable-baselines3): it is the peer of this benchmark")
 
-    rows = []  # (ours wall, ours CPU, ours steps, peer wall, peer CPU, peer steps)
+    rows, loops = [], []  # (ours wall, ours CPU, ours steps, peer wall, peer CPU, peer steps); (ours loop, peer learn)
     t_start = time.perf_counter()
     for rep in range(args.repeats):
-        ours = run_ours(args.agent, args.members, args.episodes, rep)
-        print(f"rep {rep}: ours E={args.members}: {ours[0]:.1f} s ({ours[1]:.1f} s CPU), {ours[2]:,} member-steps", flush=True)
-        peer = run_peer(args.agent, args.episodes, rep)
-        print(f"rep {rep}: SB3: {peer[0]:.1f} s ({peer[1]:.1f} s CPU), {peer[2]:,} steps", flush=True)
+        *ours, ours_loop = run_ours(args.agent, args.members, args.episodes, rep)
+        print(f"rep {rep}: ours E={args.members}: {ours[0]:.1f} s ({ours[1]:.1f} s CPU, training loop {ours_loop:.1f} s), "
+              f"{ours[2]:,} member-steps", flush=True)
+        *peer, peer_learn = run_peer(args.agent, args.episodes, rep)
+        print(f"rep {rep}: SB3: {peer[0]:.1f} s ({peer[1]:.1f} s CPU, learn {peer_learn:.1f} s), {peer[2]:,} steps", flush=True)
         rows.append((*ours, *peer))
+        loops.append((ours_loop, peer_learn))
     elapsed = time.perf_counter() - t_start
 
     E, N = args.members, args.episodes
@@ -142,6 +149,12 @@ def main(argv=None) -> None:
     lines.append(f"| median | {med(r[0] for r in rows):.1f} ({med(r[1] for r in rows):.1f}) | "
                  f"| {med(r[3] for r in rows):.1f} ({med(r[4] for r in rows):.1f}) | "
                  f"| **{med(r[0] for r in ratios):.2f}x** | {med(r[1] for r in ratios):.2f}x | {med(r[2] for r in ratios):.2f}x |")
+    ow, pw = med(r[0] for r in rows), med(r[3] for r in rows)
+    ol, pl = med(x[0] for x in loops), med(x[1] for x in loops)
+    lines += ["", "Where a process's wall time goes (medians):", "",
+              "| process | training | the rest (start-up, final test, outputs) |", "|---|---|---|", f"| ours | {ol:.1f} s ({100 * ol / ow:.0f}%; the training loop, results.json's wall_time) "
+              f"| {ow - ol:.1f} s ({100 * (ow - ol) / ow:.0f}%) |",
+              f"| SB3 | {pl:.1f} s ({100 * pl / pw:.0f}%; learn()) | {pw - pl:.1f} s ({100 * (pw - pl) / pw:.0f}%) |"]
     table = "\n".join(lines)
     settings = (f"{N} training episodes per process, one thread each, {args.repeats} repeats interleaved (median); "
                 f"process wall time from start to exit; total benchmark time {elapsed:.0f} s")
