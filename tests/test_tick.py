@@ -99,6 +99,28 @@ def test_an_episode_ends_with_its_return_length_and_metric_means_and_the_next_st
     assert members.end_episode(0)["metrics"] == {}  # the means restart with the episode
 
 
+def test_episode_metric_means_skip_nan_and_the_members_not_learning():
+    """Each member's mean over its own gradient steps: a NaN entry (TD3's actor loss between actor
+    updates) and a member outside the mask add nothing; a metric of one value counts for all;
+    float32 sums as the agents' tensors would add them; the state round-trips."""
+    from aerorl.training.metrics import EpisodeMetrics
+
+    m = EpisodeMetrics(3, "cpu")
+    m.add({"q": torch.tensor([1.0, 2.0, 3.0]), "actor_loss": torch.tensor([0.5, float("nan"), 7.0]), "alpha": 0.25},
+          np.array([True, True, False]))
+    m.add({"q": torch.tensor([0.1, 4.0, 5.0]), "actor_loss": torch.tensor([1.5, 2.5, 7.0]), "alpha": 0.75},
+          np.array([True, True, True]))
+    assert m.sums["q"].dtype == np.float32 and m.sums["q"][0] == np.float32(1.0) + np.float32(0.1)
+    state = m.state_dict()
+    again = EpisodeMetrics(3, "cpu")
+    again.load_state_dict(state)
+    for got in (m, again):
+        assert got.pop(0) == {"q": float(np.float32(1.1)) / 2, "actor_loss": 1.0, "alpha": 0.5}
+        assert got.pop(1) == {"q": 3.0, "actor_loss": 2.5, "alpha": 0.5}  # its NaN skipped
+        assert got.pop(2) == {"q": 5.0, "actor_loss": 7.0, "alpha": 0.75}  # the first step masked out
+        assert got.pop(0) == {}  # a fresh start
+
+
 def test_members_state_round_trips():
     agent, buffer, members = setup(2)
     env = LineEnv([9, 9])

@@ -18,11 +18,12 @@ class EpisodeMetrics:
         self.sums, self.counts = {}, {}
 
     def add(self, metrics: dict, mask: np.ndarray) -> None:
-        """Add this step's metrics of the members in ``mask`` (NaN entries: not applicable, skipped)."""
+        """Add this step's metrics of the members in ``mask`` (NaN entries: not applicable, skipped).
+        A metric is one value per member (E,), or one for all of them."""
         if not metrics:
             return
         keys = list(metrics)
-        rows = torch.stack([metrics[k].detach() for k in keys]).cpu().numpy()
+        rows = torch.stack([torch.broadcast_to(torch.as_tensor(metrics[k]).detach(), (self.E,)) for k in keys]).cpu().numpy()
         m = np.asarray(mask, dtype=bool)
         zero = rows.dtype.type(0.0)
         for k, v in zip(keys, rows):
