@@ -203,8 +203,12 @@ def cell_trials(cell: Path):
     """(configuration, trial directories) of an unpacked cell: an ensemble's (config.yaml at the top,
     member_XX/ below) or a CFD row's jobs' (seeds_A-B/config.yaml each, the finished members below,
     jobs in seed order: the configuration is the first job's with members = all of them; every job's
-    must be the same but for seed and members, for its policies to fly as one batch)."""
+    must be the same but for seed and members, for its policies to fly as one batch; a solver
+    setting that left the configuration since, at the value that remains, is no difference:
+    aerorl.config_schema.without_retired)."""
     from omegaconf import OmegaConf
+
+    from aerorl.config_schema import without_retired
 
     cell = Path(cell)
     if (cell / rf.CONFIG).is_file():
@@ -216,7 +220,7 @@ def cell_trials(cell: Path):
         raise FileNotFoundError(f"{cell} holds neither {rf.CONFIG} nor jobs seeds_A-B/{rf.CONFIG}")
 
     def run_of(c):
-        return {k: v for k, v in OmegaConf.to_container(c, resolve=False).items() if k not in ("seed", "members")}
+        return without_retired({k: v for k, v in OmegaConf.to_container(c, resolve=False).items() if k not in ("seed", "members")})
 
     first, trials = None, []
     for job in jobs:

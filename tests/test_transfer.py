@@ -249,6 +249,41 @@ def test_fine_tuning_jobs_run_in_slots_within_a_deadline(tmp_path, capsys):
         R.main(["transfer", "--stages", "fine-tune", "--stop-after", "soon", "--root", str(root), "--out", str(out)])
 
 
+def test_a_cells_jobs_fly_as_one_batch_across_a_retired_setting_at_its_remaining_value(tmp_path, compose_cfg):
+    """A CFD row's jobs written before a solver setting left the configuration (kernel: roma3) and
+    after it are one configuration; a retired setting at another value, or any other difference,
+    is refused naming the file."""
+    from omegaconf import OmegaConf
+
+    from experiments.transfer import cell_trials
+
+    base = OmegaConf.to_container(compose_cfg("env=cfd", "agent=sac", "members=2"), resolve=False)
+
+    def job(cell, seeds, **solver):
+        d = cell / f"seeds_{seeds}"
+        plain = {**base, "seed": int(seeds.split("-")[0]),
+                 "env": {**base["env"], "cfd": {**base["env"]["cfd"], "solver": {**base["env"]["cfd"]["solver"], **solver}}}}
+        d.mkdir(parents=True)
+        OmegaConf.save(OmegaConf.create(plain), d / "config.yaml")
+        for e in range(2):
+            (d / f"member_{e:02d}").mkdir()
+            (d / f"member_{e:02d}" / "results.json").write_text("{}")
+
+    cell = tmp_path / "cfd" / "sac"
+    job(cell, "0-1", kernel="roma3", jump_correction="none")  # as the row's first jobs wrote it
+    job(cell, "2-3")
+    cfg, trials = cell_trials(cell)
+    assert int(cfg.members) == 4 and [t.parent.name for t in trials] == ["seeds_0-1"] * 2 + ["seeds_2-3"] * 2
+    job(tmp_path / "hat", "0-1", kernel="hat")
+    job(tmp_path / "hat", "2-3")
+    with pytest.raises(ConfigError, match="kernel"):
+        cell_trials(tmp_path / "hat")
+    job(tmp_path / "other", "0-1", max_substeps=7)
+    job(tmp_path / "other", "2-3")
+    with pytest.raises(ConfigError, match="seeds_2-3/config.yaml: its configuration differs from seeds_0-1's"):
+        cell_trials(tmp_path / "other")
+
+
 def test_budget_statistics_read_each_members_evaluations(tmp_path):
     from experiments.transfer import budget_record
 
