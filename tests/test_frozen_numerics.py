@@ -211,10 +211,13 @@ def solver_record(case: str) -> dict:
     CFD server started by the env (``CfdConnection.threads``, set through OMP/OPENBLAS/MKL_NUM_THREADS
     before numpy loads): the last bits of the batched corrector's matrix product depend on how
     many threads split it, and the stored values are the numbers the campaign's servers compute."""
+    import aerorl
     from aerorl.cfd.client import CfdConnection
 
     threads = str(int(CfdConnection.threads))
     env = {**os.environ, **{var: threads for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}}
+    here = str(Path(aerorl.__file__).resolve().parent.parent)  # the aerorl this process tests, installed or not
+    env["PYTHONPATH"] = os.pathsep.join([here, *filter(None, [os.environ.get("PYTHONPATH")])])
     out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--flight-record", case], cwd=ROOT, env=env,
                          capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, f"{case}: the flight's process failed ({out.returncode}):\n{out.stderr[-4000:]}"
