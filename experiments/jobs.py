@@ -174,6 +174,16 @@ def parse_duration(text: str) -> float:
     return value * (scale or 1.0)
 
 
+def duration_arg(text: str) -> float:
+    """:func:`parse_duration` as an argparse type (``--stop-after``): a usage error otherwise."""
+    import argparse
+
+    try:
+        return parse_duration(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def job_progress(cmd: Command) -> float:
     """The fraction of a job's training episodes already done (its members' eval.csv; a resumed
     job continues from its last checkpoint, at most checkpoint_every episodes earlier)."""

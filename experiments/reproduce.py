@@ -35,7 +35,7 @@ from pathlib import Path
 
 from aerorl import run_format as rf
 from experiments.archive import CARRY_LIMIT_MB, DEFAULT_ARCHIVE
-from experiments.jobs import (FORWARDED, GROUP_WAIT_S, Command, cfd_jobs, episodes_done, execute,  # noqa: F401
+from experiments.jobs import (FORWARDED, GROUP_WAIT_S, Command, cfd_jobs, duration_arg, episodes_done, execute,  # noqa: F401
                              expected_results, is_cfd, job_dir, job_progress, parse_duration, preset_value,
                              preset_warmup, run_dir, run_forwarding_signals, run_jobs, short_warmup)
 from experiments.paper import (AGENTS, ALL_TABLES, CFD_EPISODES, CFD_JOB_MEMBERS, CFD_OVERRIDES, CFD_TABLES,
@@ -261,13 +261,6 @@ def _archive(archive, study_cells, carry_limit: float) -> None:
             print(f"carried (a run of an unfinished cell: its checkpoint, or its results once finished): {f}")
 
 
-def _duration(text: str) -> float:
-    try:
-        return parse_duration(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["transfer"]:  # the transfer study has its own stages (experiments/transfer.py)
@@ -302,7 +295,7 @@ def main(argv=None) -> int:
     ap.add_argument("--carry-limit", type=float, default=None, metavar="MB",
                     help="with --archive: also carry the checkpoints of unfinished runs up to MB each into "
                          "DIR/unfinished and restore them into a lost root (default 16: the CFD trials; 0: none)")
-    ap.add_argument("--stop-after", type=_duration, default=None, metavar="DURATION",
+    ap.add_argument("--stop-after", type=duration_arg, default=None, metavar="DURATION",
                     help="CFD rows: start only the jobs projected to end within DURATION (2.3h, 90m, 5400s), stop "
                          "the running ones at their last checkpoint then, and say what is left")
     ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",

@@ -764,7 +764,7 @@ def study_status(root: Path, out: Path, agents=AGENT_NAMES, variant: str | None 
 def reproduce(argv=None) -> int:
     """``python -m experiments.reproduce transfer``: every stage of the transfer study, restartable."""
     from experiments.archive import archive_finished, restore
-    from experiments.jobs import execute, job_progress, parse_duration, run_jobs
+    from experiments.jobs import duration_arg, execute, job_progress, run_jobs
 
     ap = argparse.ArgumentParser(prog="python -m experiments.reproduce transfer", description=REPRODUCE_DOC,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -780,7 +780,7 @@ def reproduce(argv=None) -> int:
                     help="extra Hydra override of the fine-tuning runs (repeatable), e.g. agent.actor_lr=1e-4")
     ap.add_argument("--jobs", type=int, default=1, metavar="N",
                     help="fine-tuning stages: run N agents' jobs at a time, each on a core of its own (default 1)")
-    ap.add_argument("--stop-after", default=None, metavar="DURATION",
+    ap.add_argument("--stop-after", type=duration_arg, default=None, metavar="DURATION",
                     help="fine-tuning stages: start only the jobs projected to end within DURATION (2.3h, 90m, 5400s) "
                          "of this command's start, stop the running ones at their last checkpoint then, and say what is left")
     ap.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
@@ -789,10 +789,7 @@ def reproduce(argv=None) -> int:
     t_start = time.time()
     if a.jobs < 1:
         ap.error(f"--jobs {a.jobs}: at least 1")
-    try:
-        deadline = None if a.stop_after is None else t_start + parse_duration(a.stop_after)
-    except ValueError as err:
-        ap.error(f"--stop-after {err}")
+    deadline = None if a.stop_after is None else t_start + a.stop_after
     stages = [x for x in a.stages.split(",") if x]
     agents = [x for x in a.agents.split(",") if x]
     labels = [x for x in a.sources.split(",") if x]
