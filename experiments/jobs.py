@@ -9,6 +9,7 @@ study) both plan and run their trainings with these; neither imports the other's
 from __future__ import annotations
 
 import json
+import math
 import os
 import shlex
 import signal
@@ -168,7 +169,10 @@ def parse_duration(text: str) -> float:
     """Seconds of ``2.3h``, ``90m``, ``5400s`` or ``5400`` (ValueError otherwise)."""
     t = str(text).strip().lower()
     scale = {"h": 3600.0, "m": 60.0, "s": 1.0}.get(t[-1:], None)
-    value = float(t[:-1] if scale else t)
+    try:
+        value = float(t[:-1] if scale else t)
+    except ValueError:
+        value = math.nan
     if not (value > 0 and value < 1e7):
         raise ValueError(f"{text!r}: a positive duration such as 2.3h, 90m or 5400s")
     return value * (scale or 1.0)

@@ -635,6 +635,8 @@ def test_stop_after_refuses_what_is_not_a_duration(bad, capsys):
     with pytest.raises(SystemExit):
         R.main(["table4", "--cfd", "--dry-run", "--stop-after", bad])
     assert "--stop-after" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="a positive duration such as 2.3h, 90m or 5400s"):
+        R.parse_duration(bad)
 
 
 def test_carry_takes_a_finished_job_of_an_unfinished_cfd_cell_as_its_outputs(tmp_path):
