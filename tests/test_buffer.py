@@ -136,6 +136,22 @@ def test_save_load_round_trip_partial(tmp_path):
     torch.testing.assert_close(other.data, buf.data, rtol=0, atol=0)
 
 
+def test_load_into_a_fuller_buffer_leaves_the_file_s_rings_alone(tmp_path):
+    """Rows the buffer held past the file's are cleared: the same rings as a fresh buffer's."""
+    small = ReplayBuffer(10, OBS, ACT, members=2)
+    small.add(*transition(7, 2))
+    small.save(tmp_path / "s.npz")
+    used = ReplayBuffer(10, OBS, ACT, members=2)
+    for i in range(6):
+        used.add(*transition(i, 2), mask=[True, i < 4])
+    used.load(tmp_path / "s.npz")
+    fresh = ReplayBuffer(10, OBS, ACT, members=2)
+    fresh.load(tmp_path / "s.npz")
+    torch.testing.assert_close(used.data, fresh.data, rtol=0, atol=0)
+    assert used.size.tolist() == [1, 1] and used.pos.tolist() == [1, 1]
+    assert not used.data[:, 1:].any() and used.data[:, 0].any()
+
+
 def test_file_is_plain_npz(tmp_path):
     buf = ReplayBuffer(4, OBS, ACT, members=2)
     buf.add(*transition(1, 2))

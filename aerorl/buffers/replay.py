@@ -47,6 +47,15 @@ def row_width(obs_dim: int, act_dim: int) -> int:
     return 2 * obs_dim + act_dim + 2
 
 
+def _zeros(shape: tuple, device: torch.device) -> torch.Tensor:
+    """A float32 tensor of zeros. On the CPU, memory the OS maps zeroed on first use (NumPy's
+    calloc), so a large ring costs nothing until it fills (``torch.zeros`` writes every byte:
+    about 1 s for 20 members' 500k transitions) and the process holds only the rows written."""
+    if device.type == "cpu":
+        return torch.from_numpy(np.zeros(shape, dtype=np.float32))
+    return torch.zeros(shape, device=device)
+
+
 class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, members: int = 1, device="cpu",
                  generator: torch.Generator | None = None):
@@ -55,7 +64,7 @@ class ReplayBuffer:
         self.capacity, self.obs_dim, self.act_dim, self.members = int(capacity), obs_dim, act_dim, int(members)
         self.device = torch.device(device)
         self.row = row_width(obs_dim, act_dim)
-        self.data = torch.zeros(self.members, self.capacity, self.row, device=self.device)
+        self.data = _zeros((self.members, self.capacity, self.row), self.device)
         self.pos = np.zeros(self.members, dtype=np.int64)
         self.size = np.zeros(self.members, dtype=np.int64)
         self.generator = generator if generator is not None else torch.Generator(device=self.device)
@@ -158,7 +167,9 @@ class ReplayBuffer:
         flag = data[..., self._slices["terminated"]][held]
         if not np.all((flag == 0.0) | (flag == 1.0)):
             refuse(f"terminated flags {np.unique(flag[(flag != 0.0) & (flag != 1.0)])[:5].tolist()} are not 0 or 1")
-        self.data.zero_()
+        written = int(self.size.max(initial=0))  # rows past the largest size were never written: still 0
+        if written > stored:
+            self.data[:, stored:written].zero_()
         self.data[:, :stored] = torch.from_numpy(data).to(self.device)
         self.size = size.astype(np.int64).copy()
         self.pos = pos.astype(np.int64).copy()
