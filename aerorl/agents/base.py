@@ -146,7 +146,7 @@ def polyak_update(online: torch.nn.Module, target: torch.nn.Module, tau: float, 
         E = None if mask is None or mask.numel() == 1 else mask.numel()
         src, index = _flat_params(online, E)
         tgt, _ = _flat_params(target)
-        if mask is None:
+        if mask is None or bool(mask.all()):  # tau * 1 is tau: the scalar weight, bit-identical
             tgt.lerp_(src, tau)
         else:
             w = tau * mask.to(tgt.dtype).reshape(-1)

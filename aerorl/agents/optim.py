@@ -158,15 +158,21 @@ class MemberAdam:
             self._host_t = None
             w = mask.to(self.steps.dtype).reshape(-1)
             self.steps += w
+        # every member masked in: mask * factor is the factor itself, the same for every member in
+        # the moments' weights, so those are scalars (bit-identical to the per-element weights)
+        every = w is not None and bool(mask.all())
         t = self.steps.clamp(min=1)
         step_size = -self.lr / (1 - b1 ** t)  # (E,)
         bc2_sqrt = torch.sqrt(1 - b2 ** t)
-        if w is None:
+        if w is None or every:
             factors = torch.stack([step_size, bc2_sqrt])
         else:
             factors = torch.stack([step_size * w, bc2_sqrt, w * (1 - b1), w * (1 - b2)])
         f = self._expander.expand(factors) if self.members > 1 else factors.view(-1, 1)
-        if w is not None:
+        if every:
+            m1.lerp_(g, 1 - b1)
+            v.lerp_(g * g, 1 - b2)
+        elif w is not None:
             # moment <- moment + mask * (target - moment): untouched where mask is 0
             m1.lerp_(g, f[2])
             v.lerp_(g * g, f[3])
