@@ -44,31 +44,59 @@ def plot_trajectory(ax, path, target, chord=0.01, label=None, color=None, tolera
     return line
 
 
+class RunFigure:
+    """The figure of a run: test trajectories beside the evaluation-return curve, as a PNG.
+
+    One matplotlib figure draws run after run (:meth:`save`), at fixed margins that hold the labels
+    of any run: an ensemble writes a figure per member, and making a figure and fitting its layout
+    cost more than drawing it. A context manager; :meth:`close` releases the figure."""
+
+    MARGINS = {"left": 0.07, "right": 0.985, "bottom": 0.13, "top": 0.85, "wspace": 0.19}
+
+    def __init__(self):
+        self.fig, (self.ax1, self.ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
+        self.fig.subplots_adjust(**self.MARGINS)
+
+    def save(self, path_file, paths, targets, eval_steps, eval_returns, title, chord=0.01, tolerance=None, won=None):
+        """Draw one run (paths: arrays (T, 5) to their ``targets``; ``won``: each path's outcome) and save it."""
+        ax1, ax2 = self.ax1, self.ax2
+        ax1.cla()
+        ax2.cla()
+        several = len(paths) > 1  # Task 2: path i and its target B_i share a colour and a number
+        colors = plt.get_cmap("tab10")
+        for i, (p, t) in enumerate(zip(paths, targets)):
+            outcome = None if won is None else ("won" if won[i] else "lost")
+            if several:
+                plot_trajectory(ax1, p, t, chord, tolerance=tolerance, color=colors(i % 10), target_color=None,
+                                target_label=f"B{i + 1}", label=f"to B{i + 1}" + (f": {outcome}" if outcome else ""))
+            else:
+                plot_trajectory(ax1, p, t, chord, tolerance=tolerance, label=outcome)
+        ax1.set_title("test trajectory" if not several else f"test trajectories ({len(paths)} targets; path to B_i in B_i's colour)")
+        if (won is not None or several) and len(paths) <= 12:
+            ax1.legend(fontsize=8)
+        if len(eval_returns):
+            ax2.plot(eval_steps, eval_returns, lw=1)
+        ax2.set_xlabel("control steps (environment samples)")
+        ax2.set_ylabel("evaluation return")
+        ax2.grid(alpha=0.3)
+        ax2.set_title("evaluation after each training episode")
+        self.fig.suptitle(title)
+        self.fig.savefig(path_file, dpi=110)
+
+    def close(self) -> None:
+        plt.close(self.fig)
+
+    def __enter__(self) -> "RunFigure":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def run_figure(path_file, paths, targets, eval_steps, eval_returns, title, chord=0.01, tolerance=None, won=None):
-    """The figure of a run: test trajectories beside the evaluation-return curve. Saves a PNG."""
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
-    several = len(paths) > 1  # Task 2: path i and its target B_i share a colour and a number
-    colors = plt.get_cmap("tab10")
-    for i, (p, t) in enumerate(zip(paths, targets)):
-        outcome = None if won is None else ("won" if won[i] else "lost")
-        if several:
-            plot_trajectory(ax1, p, t, chord, tolerance=tolerance, color=colors(i % 10), target_color=None,
-                            target_label=f"B{i + 1}", label=f"to B{i + 1}" + (f": {outcome}" if outcome else ""))
-        else:
-            plot_trajectory(ax1, p, t, chord, tolerance=tolerance, label=outcome)
-    ax1.set_title("test trajectory" if not several else f"test trajectories ({len(paths)} targets; path to B_i in B_i's colour)")
-    if (won is not None or several) and len(paths) <= 12:
-        ax1.legend(fontsize=8)
-    if len(eval_returns):
-        ax2.plot(eval_steps, eval_returns, lw=1)
-    ax2.set_xlabel("control steps (environment samples)")
-    ax2.set_ylabel("evaluation return")
-    ax2.grid(alpha=0.3)
-    ax2.set_title("evaluation after each training episode")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path_file, dpi=110)
-    plt.close(fig)
+    """One run's :class:`RunFigure`, saved to ``path_file``."""
+    with RunFigure() as figure:
+        figure.save(path_file, paths, targets, eval_steps, eval_returns, title, chord, tolerance, won)
 
 
 def render_frame(path, target, chord, beta, size=(480, 320)) -> np.ndarray:

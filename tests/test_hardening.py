@@ -68,7 +68,7 @@ def test_results_json_is_written_after_every_other_output(compose_cfg, tmp_path,
     def killed(*a, **k):
         raise Killed
 
-    monkeypatch.setattr(aerorl.plots, "run_figure", killed)  # a kill between the outputs
+    monkeypatch.setattr(aerorl.plots.RunFigure, "save", killed)  # a kill between the outputs
     with pytest.raises(Killed):
         Trainer(compose_cfg(*OVERRIDES), tmp_path).run()
     assert not (tmp_path / rf.RESULTS).exists()  # so the run does not look finished

@@ -328,43 +328,44 @@ class Trainer:
                 if self.records.best[e][2] is not None:
                     self.agent.load_actor_state(e, self.records.best[e][2])
         tests = self.test_policies()
-        from aerorl.plots import run_figure
+        from aerorl.plots import RunFigure
 
         results = []
-        for e in range(self.E):
-            d = self.member_dir(e)
-            rf.write_policy(d / rf.POLICY, self.agent.actor_state(e), self.cfg.agent.name, "best" if use_best else "final",
-                            self.records.best[e][1] if use_best else int(self.cfg.episodes) - 1)
-            self._write_history(e)
-            per_set = {}
-            for name, t in tests.items():
-                per_set[name] = {"won": int(t["won"][e].sum()), "total": int(t["won"].shape[1]),
-                                 "won_each": [bool(w) for w in t["won"][e]],
-                                 "all_won": bool(t["won"][e].all()), "mean_return": float(t["return"][e].mean()),
-                                 "returns": [float(x) for x in t["return"][e]]}
-            primary = list(tests)[0]
-            res = {
-                "won": per_set[primary]["all_won"], "test_return": per_set[primary]["mean_return"],
-                "test_set": primary, "tests": per_set,
-                "steps": int(self.env_steps[e]), "episodes": int(self.episode[e]), "wall_time": self.elapsed,
-                "seed": int(self.cfg.seed), "member": e, "member_seed": self.agent.member_seed(self.cfg.seed, e),
-                "members": self.E, "agent": self.cfg.agent.name, "env": self.cfg.env.name,
-                "tested_policy": "best" if use_best else "final",
-                "best_episode": int(self.records.best[e][1]), "best_eval_return": float(self.records.best[e][0]),
-                "settings": self._key_settings(),
-            }
-            if self.tensorboard.opened():
-                self.tensorboard.hparams(e, self._hparams(res), {"won": float(res["won"]), "test_return": res["test_return"],
-                            "best_eval_return": res["best_eval_return"]}, int(self.env_steps[e]))
-            rf.write_test_trajectories(d / rf.TEST_TRAJECTORY, tests, e)
-            t = tests[primary]
-            T = t["won"].shape[1]
-            h = self.records.rows(e)
-            run_figure(d / rf.RUN_FIGURE, [np.array(t["paths"][e * T + j]) for j in range(T)], t["targets"], h[:, 1], h[:, 4],
-                       f"{self.cfg.agent.name} seed {res['member_seed']}: {'WON' if res['won'] else 'LOST'} "
-                       f"(test return {res['test_return']:.2f})", self.task.cfg.chord,
-                       tolerance=self.task.cfg.won_tolerance * float(self.task.rho0(t["targets"][:1])[0]), won=t["won"][e])
-            results.append(res)
+        with RunFigure() as figure:  # one matplotlib figure draws every member's run.png
+            for e in range(self.E):
+                d = self.member_dir(e)
+                rf.write_policy(d / rf.POLICY, self.agent.actor_state(e), self.cfg.agent.name, "best" if use_best else "final",
+                                self.records.best[e][1] if use_best else int(self.cfg.episodes) - 1)
+                self._write_history(e)
+                per_set = {}
+                for name, t in tests.items():
+                    per_set[name] = {"won": int(t["won"][e].sum()), "total": int(t["won"].shape[1]),
+                                     "won_each": [bool(w) for w in t["won"][e]],
+                                     "all_won": bool(t["won"][e].all()), "mean_return": float(t["return"][e].mean()),
+                                     "returns": [float(x) for x in t["return"][e]]}
+                primary = list(tests)[0]
+                res = {
+                    "won": per_set[primary]["all_won"], "test_return": per_set[primary]["mean_return"],
+                    "test_set": primary, "tests": per_set,
+                    "steps": int(self.env_steps[e]), "episodes": int(self.episode[e]), "wall_time": self.elapsed,
+                    "seed": int(self.cfg.seed), "member": e, "member_seed": self.agent.member_seed(self.cfg.seed, e),
+                    "members": self.E, "agent": self.cfg.agent.name, "env": self.cfg.env.name,
+                    "tested_policy": "best" if use_best else "final",
+                    "best_episode": int(self.records.best[e][1]), "best_eval_return": float(self.records.best[e][0]),
+                    "settings": self._key_settings(),
+                }
+                if self.tensorboard.opened():
+                    self.tensorboard.hparams(e, self._hparams(res), {"won": float(res["won"]), "test_return": res["test_return"],
+                                "best_eval_return": res["best_eval_return"]}, int(self.env_steps[e]))
+                rf.write_test_trajectories(d / rf.TEST_TRAJECTORY, tests, e)
+                t = tests[primary]
+                T = t["won"].shape[1]
+                h = self.records.rows(e)
+                figure.save(d / rf.RUN_FIGURE, [np.array(t["paths"][e * T + j]) for j in range(T)], t["targets"], h[:, 1], h[:, 4],
+                            f"{self.cfg.agent.name} seed {res['member_seed']}: {'WON' if res['won'] else 'LOST'} "
+                            f"(test return {res['test_return']:.2f})", self.task.cfg.chord,
+                            tolerance=self.task.cfg.won_tolerance * float(self.task.rho0(t["targets"][:1])[0]), won=t["won"][e])
+                results.append(res)
         if self.recorder is not None:
             self._write_training_record(tests[primary], results[0])
         for e, res in enumerate(results):  # last: results.json marks a finished run (a kill before it resumes)
