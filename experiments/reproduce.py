@@ -265,8 +265,9 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["transfer"]:  # the transfer study has its own stages (experiments/transfer.py)
         from experiments.transfer import reproduce
+        from experiments.transfer_page import study_page
 
-        return reproduce(argv[1:])
+        return reproduce(argv[1:], pages=(study_page,))
     ap = argparse.ArgumentParser(prog="python -m experiments.reproduce", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("table", choices=list(ALL_TABLES) + ["all", "transfer"],

@@ -56,6 +56,7 @@ from aerorl.cfd.grids import GRIDS, REFERENCE, TRAINING  # noqa: E402
 from aerorl.errors import ConfigError, FileFormatError  # noqa: E402
 from experiments import stats  # noqa: E402
 from experiments.archive import cell_archive, machine_provenance, unpack  # noqa: E402
+from experiments.figures import CHORD  # noqa: E402
 from experiments.paper import AGENTS as AGENT_NAMES  # noqa: E402
 
 OUT = ROOT / "docs" / "results" / "transfer"
@@ -281,7 +282,7 @@ def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dic
         cfg = cfd_config(cell_cfg, solver)
         task, agent = load_members(cfg, trials)
         targets = task.check_target(eval_set("fixed", task), "fixed").reshape(-1, 2)
-        lo_paths = _low_order_paths(trials)
+        lo_paths = test_paths(trials)
         machine = machine_provenance()  # the code that flies them: at the start
         log(f"{cell}: {members} policies on the CFD ({solver} solver), one batched solver")
         t0 = time.perf_counter()
@@ -367,11 +368,35 @@ def save_task2(data: dict, out: Path = OUT) -> Path:
     return f
 
 
+def task2_metrics(r: dict, paper: dict) -> list:
+    """One Task 2 zero-shot result file (zero_shot_task2/*.json) in the paper's metrics: eval4 and
+    random100 count a trial that reaches every target of the set (Table 5's won_eval, won_random100),
+    ood each of Table B1's points (won_ood_LABEL); per metric the trials, won on the low-order model
+    and on the CFD, the paper's Bvar^CFD count (experiments.paper.load_paper's, or None) with
+    Fisher's p, and the targets reached over all trials."""
+    from experiments.paper import OOD_LABELS
+
+    t = r["trials"]
+    n = len(t)
+    agent = r["cell"].split("/")[1]
+    metrics = ([(f"won_ood_{lb}", [j]) for j, lb in enumerate(OOD_LABELS)] if r["test_set"] == "ood" else
+               [("won_eval" if r["test_set"] == "eval4" else "won_random100", list(range(len(r["targets"]))))])
+    out = []
+    for metric, js in metrics:
+        cf = sum(all(x["cfd_won"][j] for j in js) for x in t)
+        ref = paper.get(("tableB1" if metric.startswith("won_ood") else "table5", "bvar_cfd", agent, metric))
+        out.append({"metric": metric, "n": n, "cfd_won": cf, "paper": ref,
+                    "low_order_won": sum(bool(x["low_order_won"]) and all(x["low_order_won"][j] for j in js) for x in t),
+                    "fisher_p": stats.fisher_p(cf, n, ref[0], ref[1]) if ref else None,
+                    "reached": sum(bool(x["cfd_won"][j]) for x in t for j in js), "targets": n * len(js)})
+    return out
+
+
 def task2_report(out: Path = OUT) -> str:
     """docs/results/transfer/zero_shot_task2.md: Bvar^LO's policies on CFD Task 2, counted as the
     paper's Table 5 (won_eval: every eval4 point; won_random100: every one of the 100) and Table B1
     (each ood point), beside the paper's Bvar^CFD rows (trained on its CFD) with Fisher's test."""
-    from experiments.paper import OOD_LABELS, load_paper
+    from experiments.paper import load_paper
 
     out = Path(out)
     paper = load_paper()
@@ -385,29 +410,22 @@ def task2_report(out: Path = OUT) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for f in sorted((out / "zero_shot_task2").glob("*.json")):
         r = json.loads(f.read_text())
-        t = r["trials"]
-        n = len(t)
-        preset, agent = r["cell"].split("/")
-        metrics = ([(f"won_ood_{lb}", [j]) for j, lb in enumerate(OOD_LABELS)] if r["test_set"] == "ood" else
-                   [("won_eval" if r["test_set"] == "eval4" else "won_random100", list(range(len(r["targets"]))))])
-        for metric, js in metrics:
-            lo = sum(bool(x["low_order_won"]) and all(x["low_order_won"][j] for j in js) for x in t)
-            cf = sum(all(x["cfd_won"][j] for j in js) for x in t)
-            ref = paper.get(("tableB1" if metric.startswith("won_ood") else "table5", "bvar_cfd", agent, metric))
+        for m in task2_metrics(r, paper):
+            n, cf, ref = m["n"], m["cfd_won"], m["paper"]
             ci = stats.wilson(cf, n)
             ref_txt = f"{ref[0]}/{ref[1]}" if ref else "-"
-            p_txt = f"{stats.fisher_p(cf, n, ref[0], ref[1]):.3f}" if ref else "-"
-            reached = sum(x["cfd_won"][j] for x in t for j in js)
-            lines.append(f"| {r['cell']} | {r['solver']} | {metric} | {lo}/{n} | {cf}/{n} [{ci[0]:.2f}, {ci[1]:.2f}] | "
-                         f"{ref_txt} | {p_txt} | {reached}/{n * len(js)} | {r['commit']} | {r['cpu']} | {r['date']} | "
-                         f"{r['wall_s']:.0f} s |")
+            p_txt = f"{m['fisher_p']:.3f}" if ref else "-"
+            lines.append(f"| {r['cell']} | {r['solver']} | {m['metric']} | {m['low_order_won']}/{n} | {cf}/{n} "
+                         f"[{ci[0]:.2f}, {ci[1]:.2f}] | {ref_txt} | {p_txt} | {m['reached']}/{m['targets']} | {r['commit']} | "
+                         f"{r['cpu']} | {r['date']} | {r['wall_s']:.0f} s |")
     text = "\n".join(lines) + "\n"
     (out / "zero_shot_task2.md").write_text(text)
     return text
 
 
-def _low_order_paths(trials: list[Path]) -> list:
-    """Each trial's archived low-order test trajectory on B (x, y), or None."""
+def test_paths(trials: list[Path]) -> list:
+    """Each trial's archived test trajectory on B (x, y) (its test_trajectory.csv: a low-order
+    source's, or a CFD run's), or None."""
     out = []
     for t in trials:
         f = t / rf.TEST_TRAJECTORY
@@ -462,11 +480,11 @@ def figure(results: list[dict], dest: Path) -> None:
         for t in r["trials"]:
             col = "tab:blue" if t["cfd_won"] else "tab:red"
             if t["low_order_path"]:
-                lo = np.asarray(t["low_order_path"]) / 0.01
+                lo = np.asarray(t["low_order_path"]) / CHORD
                 ax.plot(lo[:, 0], lo[:, 1], "--", color="0.6", lw=0.7)
-            cf = np.asarray(t["cfd_path"]) / 0.01
+            cf = np.asarray(t["cfd_path"]) / CHORD
             ax.plot(cf[:, 0], cf[:, 1], "-", color=col, lw=0.8)
-        ax.plot([r["target"][0] / 0.01], [r["target"][1] / 0.01], "k*", ms=9)
+        ax.plot([r["target"][0] / CHORD], [r["target"][1] / CHORD], "k*", ms=9)
         ax.set_title(f"{r['cell']} on the {r['solver']} CFD solver (dashed: low-order)", fontsize=8)
         ax.set_xlabel("x / c")
         ax.set_ylabel("y / c")
@@ -486,6 +504,28 @@ ZERO_SHOT = ("zero_shot", "# Low-order policies on the CFD, zero-shot (generated
              "zero_shot.md")
 
 
+def flight_summary(r: dict) -> dict:
+    """The counts and margins of one zero-shot or re-test result file (zero_shot/*.json, retest/*.json):
+    trials, won before (on the low-order model, or where the policy trained) and on the CFD, CFD
+    winners among the earlier winners and their mean absolute return change, the misses' final
+    distance to B [c], the CFD winners' closest approach to B as a fraction of the tolerance, the
+    median largest gap between the two paths [c]."""
+    t = r["trials"]
+    both = [x for x in t if x["low_order_won"]]
+    return {"n": len(t), "low_order_won": sum(bool(x["low_order_won"]) for x in t),
+            "cfd_won": sum(bool(x["cfd_won"]) for x in t), "both": len(both), "kept": sum(bool(x["cfd_won"]) for x in both),
+            "return_change": float(np.mean([abs(x["cfd_return"] - x["low_order_return"]) for x in both])) if both else float("nan"),
+            "miss_c": sorted(x["cfd_distance_to_B"] / CHORD for x in t if not x["cfd_won"]),
+            "closest": [closest_approach(x["cfd_path"], r["target"]) / r["tolerance"] for x in t if x["cfd_won"]],
+            "path_gap_c": float(np.nanmedian([path_gap(x) for x in t])) / CHORD if t else float("nan")}
+
+
+def spread(v, fmt: str = "{:.2f}") -> str:
+    """median [min, max] of ``v``, or '-' when it is empty."""
+    v = [x for x in v if x is not None]
+    return f"{fmt.format(np.median(v))} [{fmt.format(min(v))}, {fmt.format(max(v))}]" if v else "-"
+
+
 def report(out: Path = OUT, kind: tuple = ZERO_SHOT) -> str:
     out = Path(out)
     folder, title, what, source, page = kind
@@ -500,22 +540,13 @@ def report(out: Path = OUT, kind: tuple = ZERO_SHOT) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     results = [json.loads(f.read_text()) for f in files]
     for r in results:
-        t = r["trials"]
-        n = len(t)
-        lo = sum(x["low_order_won"] for x in t)
-        cf = sum(x["cfd_won"] for x in t)
-        both = [x for x in t if x["low_order_won"]]
-        kept = sum(x["cfd_won"] for x in both)
-        dret = np.mean([abs(x["cfd_return"] - x["low_order_return"]) for x in both]) if both else float("nan")
-        chord = 0.01
-        miss = sorted(x["cfd_distance_to_B"] / chord for x in t if not x["cfd_won"])
-        miss_txt = ", ".join(f"{m:.3f}" for m in miss) if miss else "-"
-        near = [closest_approach(x["cfd_path"], r["target"]) / r["tolerance"] for x in t if x["cfd_won"]]
-        near_txt = f"{np.median(near):.2f} [{min(near):.2f}, {max(near):.2f}]" if near else "-"
+        z = flight_summary(r)
+        n, lo, cf = z["n"], z["low_order_won"], z["cfd_won"]
+        miss_txt = ", ".join(f"{m:.3f}" for m in z["miss_c"]) if z["miss_c"] else "-"
         lo_ci, cf_ci = stats.wilson(lo, n), stats.wilson(cf, n)
         lines.append(f"| {r['cell']} | {r['solver']} | {lo}/{n} [{lo_ci[0]:.2f}, {lo_ci[1]:.2f}] | {cf}/{n} "
-                     f"[{cf_ci[0]:.2f}, {cf_ci[1]:.2f}] | {kept}/{len(both)} | {dret:.3f} | {miss_txt} | {near_txt} | "
-                     f"{np.nanmedian([path_gap(x) for x in t]) / chord:.3f} | {r['commit']} | "
+                     f"[{cf_ci[0]:.2f}, {cf_ci[1]:.2f}] | {z['kept']}/{z['both']} | {z['return_change']:.3f} | {miss_txt} | "
+                     f"{spread(z['closest'])} | {z['path_gap_c']:.3f} | {r['commit']} | "
                      f"{r['cpu']} | {r['date']} | {r['wall_s']:.0f} s |")
     for cell in sorted({r["cell"] for r in results}):
         res = [r for r in results if r["cell"] == cell]
@@ -673,10 +704,29 @@ def budget_record(run_dirs: list, budgets=BUDGETS) -> dict:
             "won_fraction": won.mean(axis=0).round(4).tolist()}
 
 
-def fine_tune_report(out: Path = OUT, budgets=BUDGETS) -> str:
-    """docs/results/transfer/fine_tune.md from the archived fine-tuning cells (out/fine_tune) alone."""
+def fine_tune_records(out: Path = OUT, budgets=BUDGETS) -> list:
+    """[(label, agent, record)] of the fine-tuning cells archived in out/fine_tune (LABEL/AGENT.tar.xz),
+    in file order: each its budget_record, its members' final test paths on B (``test_paths``) and
+    verdicts (``final_won``), and its provenance."""
     from experiments.archive import read_provenance
 
+    arch = Path(out) / "fine_tune"
+    records = []
+    for f in sorted(arch.glob("*/*.tar.xz")):
+        label, agent = f.parent.name, f.name.removesuffix(".tar.xz")
+        with tempfile.TemporaryDirectory() as tmp:
+            unpack(f, Path(tmp))
+            dirs = sorted({p.parent for p in Path(tmp).rglob(rf.EVAL)})
+            rec = budget_record(dirs, budgets)
+            rec["test_paths"] = test_paths(dirs)
+            rec["final_won"] = [bool(rf.read_results(d / rf.RESULTS)["won"]) for d in dirs]
+        rec["provenance"] = read_provenance(arch, label, agent)
+        records.append((label, agent, rec))
+    return records
+
+
+def fine_tune_report(out: Path = OUT, budgets=BUDGETS) -> str:
+    """docs/results/transfer/fine_tune.md from the archived fine-tuning cells (out/fine_tune) alone."""
     out = Path(out)
     arch = out / "fine_tune"
     lines = ["# Low-order to CFD fine-tuning (generated by `python -m experiments.reproduce transfer`)", "",
@@ -687,15 +737,9 @@ def fine_tune_report(out: Path = OUT, budgets=BUDGETS) -> str:
              "| setting | agent | members | " + " | ".join(f"won after {b}" for b in budgets)
              + " | steps to first win | commit | CPU | date |",
              "|---|---|---|" + "---|" * len(budgets) + "---|---|---|---|"]
-    records = []
-    for f in sorted(arch.glob("*/*.tar.xz")):
-        label, agent = f.parent.name, f.name.removesuffix(".tar.xz")
-        with tempfile.TemporaryDirectory() as tmp:
-            unpack(f, Path(tmp))
-            dirs = sorted({p.parent for p in Path(tmp).rglob(rf.EVAL)})
-            rec = budget_record(dirs, budgets)
-        prov = read_provenance(arch, label, agent)
-        records.append((label, agent, rec))
+    records = fine_tune_records(out, budgets)
+    for label, agent, rec in records:
+        prov = rec["provenance"]
         cells = []
         for b in budgets:
             k = rec["won_after"].get(str(b))
@@ -761,8 +805,11 @@ def study_status(root: Path, out: Path, agents=AGENT_NAMES, variant: str | None 
     return "\n".join(lines)
 
 
-def reproduce(argv=None) -> int:
-    """``python -m experiments.reproduce transfer``: every stage of the transfer study, restartable."""
+def reproduce(argv=None, pages=()) -> int:
+    """``python -m experiments.reproduce transfer``: every stage of the transfer study, restartable.
+    ``pages``: callables of the results folder writing further pages at the report stage (the study's
+    one page, experiments.transfer_page, which reads this module and the CFD row's: it is handed in
+    from above, never imported here)."""
     from experiments.archive import archive_finished, restore
     from experiments.jobs import duration_arg, execute, job_progress, run_jobs
 
@@ -856,6 +903,8 @@ def reproduce(argv=None) -> int:
     if "report" in stages and not a.dry_run:
         report(out)
         print(fine_tune_report(out))
+        for page in pages:
+            print(page(out))
     return 1 if failed else 0
 
 
@@ -870,7 +919,8 @@ stages:
   tune       fine-tune on CFD Task 1 from the tuning seeds' networks (+experiment=transfer; --variant and
              --override name and set a variant of the recipe), archived in OUT/fine_tune/tune[-VARIANT]
   fine-tune  the same recipe from the 20 baseline seeds (OUT/fine_tune/baseline[-VARIANT])
-  report     OUT/zero_shot.md and OUT/fine_tune.md with their figures, from the archive alone
+  report     OUT/transfer.md (the study on one page, beside the CFD row from scratch: experiments.transfer_page),
+             OUT/zero_shot.md and OUT/fine_tune.md with their figures, from the archives alone
 
     python -m experiments.reproduce transfer                       # everything
     python -m experiments.reproduce transfer --stages tune --variant lr1e4 --override agent.actor_lr=1e-4
