@@ -802,6 +802,12 @@ def study_status(root: Path, out: Path, agents=AGENT_NAMES, variant: str | None 
                 state = f"{sum(p.exists() for p in res)}/{len(res)} members finished, " \
                         f"slowest at episode {min(episodes_done(p) for p in res)}"
             lines.append(f"  fine-tune {name}/{a}: {state}")
+        shown = fine_tune_label(lb, variant)
+        for d in sorted((out / "fine_tune").glob(f"{lb}-*")):  # the label's other variants, archived
+            if d.is_dir() and d.name != shown:
+                got = [a for a in agents if cell_archive(out / "fine_tune", d.name, a).exists()]
+                lines.append(f"  fine-tune {d.name} (variant {d.name.removeprefix(lb + '-')}): archived "
+                             f"{', '.join(got) or 'none'} of {', '.join(agents)}")
     return "\n".join(lines)
 
 

@@ -433,3 +433,17 @@ def test_the_results_folder_keeps_its_size_rule():
     results = Path(__file__).resolve().parent.parent / "docs" / "results"
     total = sum(f.stat().st_size for f in results.rglob("*") if f.is_file())
     assert total < 60 * 2 ** 20, f"docs/results holds {total / 2 ** 20:.1f} MB"
+
+
+def test_the_status_names_the_archived_variants_of_a_fine_tuning_label(tmp_path):
+    from experiments.transfer import study_status
+
+    out = tmp_path / "out"
+    for a in ("ddpg", "sac"):
+        f = out / "fine_tune" / "tune-base" / f"{a}.tar.xz"
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_bytes(b"")
+    text = study_status(tmp_path / "runs", out)
+    assert "fine-tune tune-base (variant base): archived ddpg, sac of ddpg, td3, sac" in text
+    assert "fine-tune tune/td3: 0/5 members finished" in text  # the label without a variant: not run
+    assert "tune-base (variant" not in study_status(tmp_path / "runs", out, variant="base")  # shown as the cell itself
