@@ -60,6 +60,7 @@ from experiments.figures import CHORD  # noqa: E402
 from experiments.paper import AGENTS as AGENT_NAMES  # noqa: E402
 
 OUT = ROOT / "docs" / "results" / "transfer"
+RUNS = ROOT / "runs" / "transfer"  # the study's run folder (experiments.reproduce transfer --root's default)
 # the low-order cells retrained with their policies and networks (the study's archive of Tables
 # 2-4 predates policy.pt): the transfer study's sources, archived like the study's cells
 ARCHIVE = OUT / "source"
@@ -314,16 +315,26 @@ def task2_path(cell: str, solver: str, test_set: str, out: Path = OUT) -> Path:
     return Path(out) / "zero_shot_task2" / f"{preset}.{agent}.{solver}.{test_set}.json"
 
 
-def zero_shot_task2(cell: str, solver: str, test_set: str, archive: Path = ARCHIVE, log=print) -> dict:
+def zero_shot_task2(cell: str, solver: str, test_set: str, archive: Path = ARCHIVE, log=print,
+                    partial: Path | None = None, deadline: float | None = None) -> dict | None:
     """Every trial's tested policy (Task 2: the best one) of archived cell ``cell`` on CFD Task 2's
     targets of ``test_set`` (the low-order run's own test set, point for point), one deterministic
-    episode each, all trials batched (in chunks of targets: aerorl.training.rollout.test_policy).
-    Per trial: the low-order and the CFD verdict and return on each target, the CFD final
-    distances; the CFD paths of the small sets (not of random100: 2,000 paths)."""
+    episode each, all trials batched, in chunks of consecutive targets (as
+    aerorl.training.rollout.test_policy chunks them: CFD_TEST_PLATES plates at most, each chunk on a
+    solver of its own). Per trial: the low-order and the CFD verdict and return on each target, the
+    CFD final distances and closest approaches; the CFD paths of the small sets (not of random100:
+    2,000 paths).
+
+    ``partial``: a file keeping each finished chunk (task2_partial_path; a rerun flies only the
+    chunks it lacks, so a large set may take several working periods: every chunk is flown as it
+    would be in one go). ``deadline`` (time.time()): start a chunk only if a chunk's time (the last
+    one's; before the first, the mean of those kept) still fits before it; stopped early, the
+    chunks so far stay in ``partial`` and None is returned."""
     from omegaconf import OmegaConf
 
     from aerorl.envs.task import eval_set
     from aerorl.training import test_policy
+    from aerorl.training.rollout import test_plates_cap
 
     if test_set not in TASK2_SETS:
         raise ConfigError(f"test set {test_set!r} is not allowed: one of {', '.join(TASK2_SETS)}")
@@ -335,28 +346,92 @@ def zero_shot_task2(cell: str, solver: str, test_set: str, archive: Path = ARCHI
         cfg = cfd_config(cell_cfg, solver)
         task, agent = load_members(cfg, trials)
         targets = task.check_target(eval_set(test_set, task), test_set).reshape(-1, 2)
+        T = len(targets)
+        chunk = max(1, min(T, test_plates_cap(cfg.env) // members))
+        keep_paths = test_set != "random100"
+        key = {"cell": cell, "solver": solver, "test_set": test_set, "members": members, "chunk": chunk,
+               "targets": np.asarray(targets).tolist()}
+        done = _read_partial(partial, key)
         machine = machine_provenance()  # the code that flies them: at the start
-        log(f"{cell}: {members} policies x {len(targets)} {test_set} targets on the CFD ({solver}), in chunks")
-        t0 = time.perf_counter()
-        test = test_policy(agent, task, cfg.env, {test_set: targets}, np.random.default_rng(0))[test_set]
-        wall = time.perf_counter() - t0
-    T = len(targets)
+        part = {"commit": machine["commit"], "cpu": machine["cpu"], "date": time.strftime("%Y-%m-%d"), "wall_s": 0.0,
+                "chunks": []}
+        todo = [j0 for j0 in range(0, T, chunk) if str(j0) not in done["chunks"]]
+        log(f"{cell}: {members} policies x {T} {test_set} targets on the CFD ({solver}), {len(todo)} of "
+            f"{-(-T // chunk)} chunks of {chunk} targets to fly")
+        flown = [(q["wall_s"], len(q["chunks"])) for q in done["parts"] if q.get("chunks")]
+        last = sum(w for w, _ in flown) / sum(k for _, k in flown) if flown else None  # a chunk's time, so far
+        for j0 in todo:
+            if deadline is not None and last is not None and time.time() + last > deadline:
+                log(f"{cell} {test_set}: stopped before the deadline, {len(done['chunks'])} of {-(-T // chunk)} chunks "
+                    f"kept in {partial}; rerun the same command to go on")
+                return None
+            js = np.arange(j0, min(j0 + chunk, T))
+            t0 = time.perf_counter()
+            test = test_policy(agent, task, cfg.env, {test_set: targets[js]}, np.random.default_rng(0))[test_set]
+            last = time.perf_counter() - t0
+            paths = [[np.asarray(test["paths"][e * len(js) + k])[:, :2] for k in range(len(js))] for e in range(members)]
+            done["chunks"][str(j0)] = {
+                "won": test["won"].tolist(), "returns": test["return"].tolist(),
+                "distance": [[float(np.hypot(*(p[-1] - targets[j]))) for p, j in zip(pe, js)] for pe in paths],
+                "closest": [[closest_approach(p, targets[j]) for p, j in zip(pe, js)] for pe in paths],
+                "paths": [[np.round(p, 7).tolist() for p in pe] for pe in paths] if keep_paths else None}
+            part["wall_s"] += last
+            part["chunks"].append(int(j0))
+            if partial is not None:
+                _write_partial(partial, key, done, part)
+            log(f"{cell} {test_set}: targets {j0}-{js[-1]} flown in {last:.0f} s ({len(done['chunks'])} of "
+                f"{-(-T // chunk)} chunks)")
+        parts = done["parts"] + ([part] if part["chunks"] else [])
+    starts = sorted(int(j) for j in done["chunks"])
+
+    def cat(k, e):  # member e's values of key k over every target, in target order
+        return [v for j0 in starts for v in done["chunks"][str(j0)][k][e]]
+
     rows = []
     for e in range(members):
         lo_set = lo[e].get("tests", {}).get(test_set, {})
-        paths = [np.asarray(test["paths"][e * T + j])[:, :2] for j in range(T)]
         row = {"member_seed": lo[e]["member_seed"], "low_order_won": [bool(w) for w in lo_set.get("won_each", [])],
                "low_order_returns": [float(r) for r in lo_set.get("returns", [])],
-               "cfd_won": [bool(w) for w in test["won"][e]], "cfd_returns": [float(r) for r in test["return"][e]],
-               "cfd_distance_to_B": [float(np.hypot(*(p[-1] - targets[j]))) for j, p in enumerate(paths)],
-               "cfd_closest_to_B": [closest_approach(p, targets[j]) for j, p in enumerate(paths)]}
-        if test_set != "random100":
-            row["cfd_paths"] = [np.round(p, 7).tolist() for p in paths]
+               "cfd_won": [bool(w) for w in cat("won", e)], "cfd_returns": [float(r) for r in cat("returns", e)],
+               "cfd_distance_to_B": cat("distance", e), "cfd_closest_to_B": cat("closest", e)}
+        if keep_paths:
+            row["cfd_paths"] = cat("paths", e)
         rows.append(row)
     return {"cell": cell, "solver": solver, "test_set": test_set, "targets": targets.tolist(),
             "solver_settings": OmegaConf.to_container(cfg.env.cfd.solver, resolve=True),
             "tolerances": [float(x) for x in task.cfg.won_tolerance * task.rho0(targets)], "trials": rows,
-            "commit": machine["commit"], "cpu": machine["cpu"], "date": time.strftime("%Y-%m-%d"), "wall_s": round(wall, 1)}
+            "commit": "+".join(dict.fromkeys(p["commit"] for p in parts)),
+            "cpu": "+".join(dict.fromkeys(p["cpu"] for p in parts)), "date": parts[-1]["date"],
+            "wall_s": round(sum(p["wall_s"] for p in parts), 1), "parts": parts}
+
+
+def task2_partial_path(cell: str, solver: str, test_set: str, root: Path) -> Path:
+    """Where a Task 2 zero-shot test keeps its finished chunks until it is whole: a run folder, not the results."""
+    preset, agent = cell.split("/")
+    return Path(root) / "zero_shot_task2" / f"{preset}.{agent}.{solver}.{test_set}.partial.json"
+
+
+def _read_partial(path: Path | None, key: dict) -> dict:
+    """The chunks kept in ``path`` for the test ``key`` names ({"chunks": {first target: record}, "parts":
+    [provenance of each working period]}); none when there is no file. FileFormatError naming the file
+    when it is unreadable or kept for another test (other targets, members or chunks: delete it)."""
+    if path is None or not Path(path).is_file():
+        return {"chunks": {}, "parts": []}
+    got = rf.read_json_object(path, "a Task 2 zero-shot test's finished chunks")
+    differ = [k for k, v in key.items() if got.get(k) != v]
+    if differ:
+        raise FileFormatError(path, f"kept for another test ({', '.join(differ)} differ): delete it to start over")
+    if not isinstance(got.get("chunks"), dict) or not isinstance(got.get("parts"), list):
+        raise FileFormatError(path, "not a Task 2 zero-shot test's finished chunks (no 'chunks' mapping or 'parts' list)")
+    return {"chunks": got["chunks"], "parts": got["parts"]}
+
+
+def _write_partial(path: Path, key: dict, done: dict, part: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({**key, "chunks": done["chunks"], "parts": [*done["parts"], part]}, separators=(",", ":")))
+    os.replace(tmp, path)
 
 
 def save_task2(data: dict, out: Path = OUT) -> Path:
@@ -855,7 +930,7 @@ def reproduce(argv=None, pages=()) -> int:
         ap.error(f"--episodes {a.episodes}: at least 1")
     if a.variant is not None and not a.variant.replace("_", "").isalnum():
         ap.error(f"--variant {a.variant!r}: letters, digits and _ only (it names a directory)")
-    root = (a.root or ROOT / "runs" / ("transfer" if a.episodes is None else f"transfer_e{a.episodes}")).resolve()
+    root = (a.root or (RUNS if a.episodes is None else RUNS.with_name(f"transfer_e{a.episodes}"))).resolve()
     out = (a.out or (OUT if a.episodes is None else root / "results")).resolve()
     if a.status:
         print(study_status(root, out, agents, a.variant))
@@ -935,6 +1010,8 @@ stages:
 """
 
 def main(argv=None) -> int:
+    from experiments.jobs import duration_arg
+
     ap = argparse.ArgumentParser(prog="python -m experiments.transfer", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="action", required=True)
     s = sub.add_parser("archive-source", help="archive a finished low-order ensemble run as a transfer source")
@@ -948,6 +1025,12 @@ def main(argv=None) -> int:
     z.add_argument("--solver", choices=sorted(SOLVERS), action="append", help="CFD solver settings (repeatable; default: both)")
     z.add_argument("--archive", type=Path, default=ARCHIVE)
     z.add_argument("--force", action="store_true", help="recompute results that exist")
+    z.add_argument("--stop-after", type=duration_arg, default=None, metavar="DURATION",
+                   help="Task 2: start a chunk of targets only if it is projected to end within DURATION (2h, 90m) of "
+                        "this command's start (the last chunk's time); the chunks flown are kept (--runs) and a rerun "
+                        "flies the rest. Exit status 3 when stopped so")
+    z.add_argument("--runs", type=Path, default=RUNS,
+                   help="Task 2: where the finished chunks of a test wait until it is whole (default runs/transfer)")
     rt = sub.add_parser("retest", help="re-test the policies of archived CFD-trained cells (fine-tuned: LABEL/AGENT) on a grid")
     rt.add_argument("cells", nargs="+", help="archived cells LABEL/AGENT, e.g. tune-base/sac")
     rt.add_argument("--solver", choices=sorted(SOLVERS), default=REFERENCE)
@@ -956,6 +1039,7 @@ def main(argv=None) -> int:
     rt.add_argument("--force", action="store_true", help="recompute results that exist")
     sub.add_parser("report", help="write docs/results/transfer/zero_shot.md and fine_tune.md from the result files")
     a = ap.parse_args(argv)
+    t_start = time.time()
     if a.action == "archive-source":
         try:
             print(f"written: {archive_source(a.run_dir, a.cell, a.commit)}")
@@ -986,7 +1070,15 @@ def main(argv=None) -> int:
                         if task2_path(cell, solver, test_set).exists() and not a.force:
                             print(f"{cell} on {test_set} on the {solver} solver: done ({task2_path(cell, solver, test_set)})")
                             continue
-                        print(f"written: {save_task2(zero_shot_task2(cell, solver, test_set, a.archive))}", flush=True)
+                        partial = task2_partial_path(cell, solver, test_set, a.runs)
+                        if a.force:
+                            partial.unlink(missing_ok=True)
+                        deadline = None if a.stop_after is None else t_start + a.stop_after
+                        got = zero_shot_task2(cell, solver, test_set, a.archive, partial=partial, deadline=deadline)
+                        if got is None:
+                            return 3
+                        print(f"written: {save_task2(got)}", flush=True)
+                        partial.unlink(missing_ok=True)
             for solver in (a.solver or list(ZERO_SHOT_SOLVERS)) if not a.task2 else []:
                 for cell in a.cells:
                     if result_path(cell, solver).exists() and not a.force:

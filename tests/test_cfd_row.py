@@ -99,6 +99,10 @@ D = [EPISODES - 1]
 
 @pytest.fixture
 def archive(tmp_path):
+    return row_archive(tmp_path)
+
+
+def row_archive(tmp_path):
     """docs/results/study/archive-like folder: cfd/sac.tar.xz (every SAC trial of 3 jobs), ddpg's first
     job carried in unfinished/ (finished; plus a carried checkpoint of its next job, not a result),
     no TD3; and baseline/sac.tar.xz, an ensemble of 5 low-order members."""

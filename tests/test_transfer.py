@@ -447,3 +447,47 @@ def test_the_status_names_the_archived_variants_of_a_fine_tuning_label(tmp_path)
     assert "fine-tune tune-base (variant base): archived ddpg, sac of ddpg, td3, sac" in text
     assert "fine-tune tune/td3: 0/5 members finished" in text  # the label without a variant: not run
     assert "tune-base (variant" not in study_status(tmp_path / "runs", out, variant="base")  # shown as the cell itself
+
+
+def test_a_task2_zero_shot_test_stopped_at_its_deadline_resumes_with_the_same_results(tmp_path, compose_cfg, monkeypatch):
+    """Two untrained Task 2 policies on eval4 on a tiny grid, 4 plates at a time (2 chunks of 2
+    targets): flown whole, then stopped after its first chunk (a deadline already past) and rerun
+    from the kept chunk, the two give the same verdicts, returns, distances and paths; the kept
+    chunks of another test are refused naming the file."""
+    from omegaconf import OmegaConf
+
+    from aerorl.agents import AGENTS
+    from aerorl.envs import make_task
+    from aerorl.tensorfile import save_tensors
+    from aerorl.training import agent_kwargs, rollout
+    from experiments import transfer
+    from tests.test_cfd_row import TINY, pack_cell, results
+
+    monkeypatch.setenv("AERORL_CFD_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setitem(transfer.SOLVERS, "tiny", dict(TINY))
+    monkeypatch.setattr(rollout, "CFD_TEST_PLATES", 4)
+    cfg = compose_cfg("env=low_order_variable", "agent=td3", "members=2", "seed=0", "env.task.max_steps=6")
+    cell = tmp_path / "runs" / "bvar_lo" / "td3"
+    cell.mkdir(parents=True)
+    (cell / rf.CONFIG).write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    task = make_task(cfg.env)
+    agent = AGENTS["td3"](task.obs_dim, task.act_dim, seed=3, **agent_kwargs(cfg))
+    for e in range(2):
+        m = rf.member_dir(cell, e, 2)
+        m.mkdir()
+        rf.write_results(m / rf.RESULTS, results("td3", e, False, 50.0, env="low_order", grid=None, episodes=2))
+        save_tensors({"actor": agent.actor_state(e), "algo": "td3", "policy": "best", "episode": 1}, m / rf.POLICY)
+    arch = tmp_path / "archive"
+    pack_cell(cell, arch / "bvar_lo" / "td3.tar.xz")
+
+    whole = transfer.zero_shot_task2("bvar_lo/td3", "tiny", "eval4", arch, log=lambda *_: None)
+    part = tmp_path / "kept.partial.json"
+    assert transfer.zero_shot_task2("bvar_lo/td3", "tiny", "eval4", arch, log=lambda *_: None, partial=part,
+                                    deadline=0.0) is None
+    assert list(json.loads(part.read_text())["chunks"]) == ["0"]  # the first chunk always flies, then the deadline
+    resumed = transfer.zero_shot_task2("bvar_lo/td3", "tiny", "eval4", arch, log=lambda *_: None, partial=part)
+    assert resumed["trials"] == whole["trials"] and len(whole["trials"][0]["cfd_won"]) == 4
+    assert [p["chunks"] for p in resumed["parts"]] == [[0], [2]] and [p["chunks"] for p in whole["parts"]] == [[0, 2]]
+    assert not np.allclose(whole["trials"][0]["cfd_returns"], whole["trials"][1]["cfd_returns"])  # members apart
+    with pytest.raises(FileFormatError, match="kept for another test"):
+        transfer.zero_shot_task2("bvar_lo/td3", "tiny", "ood", arch, log=lambda *_: None, partial=part)

@@ -9,7 +9,7 @@ import pytest
 
 from aerorl import run_format as rf
 from experiments import stats
-from tests.test_cfd_row import archive, first_win_history, pack_cell, results, trajectory  # noqa: F401  (the row's fixture)
+from tests.test_cfd_row import first_win_history, pack_cell, results, row_archive, trajectory
 
 B = [-0.02, 0.002]  # the synthetic trajectories' target (tests.test_cfd_row.trajectory)
 TOL = 0.0002
@@ -60,10 +60,10 @@ def rows(text: str, agent: str) -> list:
     return [[c.strip() for c in line.strip("|").split("|")] for line in text.splitlines() if line.startswith(f"| {agent} |")]
 
 
-def test_the_page_counts_fine_tuned_zero_shot_and_from_scratch_at_the_same_budgets(study, archive):
+def test_the_page_counts_fine_tuned_zero_shot_and_from_scratch_at_the_same_budgets(study, tmp_path):
     from experiments.transfer_page import PAGE, write
 
-    text = write(study, archive)
+    text = write(study, row_archive(tmp_path))
     assert (study / PAGE).read_text() == text
     zero, _, tuned, margins = rows(text, "sac")[:4]
     # Task 1 zero-shot: 3/4 on c50, the winners' closest approach 0.25, 0.5, 0.75 of the tolerance
