@@ -335,19 +335,21 @@ def main(argv=None) -> int:
             print(cfd_status(tables, root, args.seeds, args.episodes, presets, agents))
         return 0
     failed = 0
-    if not args.analyse_only:
-        cmds = plan(tables, root, args.seeds, args.single, args.episodes, args.cfd, args.launcher, args.jobs,
-                    presets, agents, args.override)
-        if not cmds:
-            print(f"nothing to run: every run of {args.table} under {root} is finished")
-        jobs = [c for c in cmds if c.job is not None]
-        failed = execute([c for c in cmds if c.job is None], args.dry_run)
-        if jobs:
-            deadline = None if args.stop_after is None else time.time() + args.stop_after
-            done = (lambda c: _archive(args.archive, study_cells, carry_limit)) if args.archive is not None else None
-            failed += execute_jobs(jobs, args.jobs or 1, deadline, root, args.dry_run, on_done=done)
-    if args.archive is not None and not args.dry_run:
-        _archive(args.archive, study_cells, carry_limit)
+    try:
+        if not args.analyse_only:
+            cmds = plan(tables, root, args.seeds, args.single, args.episodes, args.cfd, args.launcher, args.jobs,
+                        presets, agents, args.override)
+            if not cmds:
+                print(f"nothing to run: every run of {args.table} under {root} is finished")
+            jobs = [c for c in cmds if c.job is not None]
+            failed = execute([c for c in cmds if c.job is None], args.dry_run)
+            if jobs:
+                deadline = None if args.stop_after is None else time.time() + args.stop_after
+                done = (lambda c: _archive(args.archive, study_cells, carry_limit)) if args.archive is not None else None
+                failed += execute_jobs(jobs, args.jobs or 1, deadline, root, args.dry_run, on_done=done)
+    finally:  # also when a signal stops the jobs (SystemExit): what they kept is archived and carried
+        if args.archive is not None and not args.dry_run:
+            _archive(args.archive, study_cells, carry_limit)
     if args.dry_run or args.no_analyse:
         return 1 if failed else 0
     from experiments.report import analyse

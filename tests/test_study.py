@@ -1037,3 +1037,21 @@ def test_a_cfd_row_says_which_solver_and_grid_each_trial_used(tmp_path):
     fresh = T.table_rows([t for t in trials if t.agent != "td3"], "table4", presets=["cfd"])
     T.keep_earlier_rows(fresh, prev)
     assert [r["cfd_physics"] for r in fresh if r["agent"] == "td3"] == [T.EARLIER_CFD]
+
+
+def test_jobs_stopped_by_a_signal_still_have_their_checkpoints_carried(tmp_path, monkeypatch):
+    """A signal to the command (the end of a working period) stops its jobs at their checkpoints and
+    raises SystemExit; the archive step still runs after them, so the checkpoints are carried."""
+    events = []
+
+    def stopped(*a, **k):
+        events.append("jobs")
+        raise SystemExit(143)
+
+    monkeypatch.setattr(R, "execute_jobs", stopped)
+    monkeypatch.setattr(R, "_archive", lambda *a, **k: events.append("archive"))
+    with pytest.raises(SystemExit) as got:
+        R.main(["table4", "--cfd", "--presets", "cfd", "--agents", "sac", "--seeds", "2", "--root", str(tmp_path / "study"),
+                "--archive", str(tmp_path / "archive"), "--no-analyse"])
+    assert got.value.code == 143
+    assert events == ["archive", "jobs", "archive"]  # cells finished earlier; the jobs; what they kept
