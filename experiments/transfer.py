@@ -283,7 +283,7 @@ def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dic
         cfg = cfd_config(cell_cfg, solver)
         task, agent = load_members(cfg, trials)
         targets = task.check_target(eval_set("fixed", task), "fixed").reshape(-1, 2)
-        lo_paths = test_paths(trials)
+        lo_paths = final_test_paths(trials)
         machine = machine_provenance()  # the code that flies them: at the start
         log(f"{cell}: {members} policies on the CFD ({solver} solver), one batched solver")
         t0 = time.perf_counter()
@@ -498,7 +498,7 @@ def task2_report(out: Path = OUT) -> str:
     return text
 
 
-def test_paths(trials: list[Path]) -> list:
+def final_test_paths(trials: list[Path]) -> list:
     """Each trial's archived test trajectory on B (x, y) (its test_trajectory.csv: a low-order
     source's, or a CFD run's), or None."""
     out = []
@@ -781,7 +781,7 @@ def budget_record(run_dirs: list, budgets=BUDGETS) -> dict:
 
 def fine_tune_records(out: Path = OUT, budgets=BUDGETS) -> list:
     """[(label, agent, record)] of the fine-tuning cells archived in out/fine_tune (LABEL/AGENT.tar.xz),
-    in file order: each its budget_record, its members' final test paths on B (``test_paths``) and
+    in file order: each its budget_record, its members' final test paths on B (``final_test_paths``) and
     verdicts (``final_won``), and its provenance."""
     from experiments.archive import read_provenance
 
@@ -793,7 +793,7 @@ def fine_tune_records(out: Path = OUT, budgets=BUDGETS) -> list:
             unpack(f, Path(tmp))
             dirs = sorted({p.parent for p in Path(tmp).rglob(rf.EVAL)})
             rec = budget_record(dirs, budgets)
-            rec["test_paths"] = test_paths(dirs)
+            rec["final_test_paths"] = final_test_paths(dirs)
             rec["final_won"] = [bool(rf.read_results(d / rf.RESULTS)["won"]) for d in dirs]
         rec["provenance"] = read_provenance(arch, label, agent)
         records.append((label, agent, rec))

@@ -152,7 +152,7 @@ def task1_fine_tuning(out: Path, tuned: dict, scratch: dict) -> list:
         near = "-"
         if rec and zs:
             near = spread([closest_approach(p, zs["target"]) / zs["tolerance"]
-                           for p, w in zip(rec["test_paths"], rec["final_won"]) if p and w])
+                           for p, w in zip(rec["final_test_paths"], rec["final_won"]) if p and w])
         rt = _json(result_path(f"{FINE_TUNED}/{a}", REFERENCE, out, "retest"))
         z = flight_summary(rt) if rt else None
         lines.append(f"| {a} | {_first_wins(rec, horizon)} | {_first_wins(sc, horizon)} | {near} | "
@@ -245,7 +245,7 @@ def trajectory_figure(out: Path, tuned: dict, dest: Path) -> Path | None:
         trials = (zs[a] or {}).get("trials", [])
         groups = [([t["low_order_path"] for t in trials], "--", "0.6", "low-order"),
                   ([t["cfd_path"] for t in trials], "-", "tab:blue", f"zero-shot on {TRAINING}"),
-                  (tuned.get(a, {}).get("test_paths", []), "-", "tab:orange", f"fine-tuned on {TRAINING}")]
+                  (tuned.get(a, {}).get("final_test_paths", []), "-", "tab:orange", f"fine-tuned on {TRAINING}")]
         for paths, style, colour, label in groups:
             for k, xy in enumerate(q for q in paths if q):
                 xy = np.asarray(xy) / CHORD
