@@ -43,6 +43,7 @@ import re
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -638,14 +639,37 @@ def report(out: Path = OUT, kind: tuple = ZERO_SHOT) -> str:
 # The low-order runs the CFD runs start from: label -> (preset, seed, members). ``tune``: the
 # tuning seeds 100-104 on which the fine-tuning recipe is fixed before the 20-seed runs.
 SOURCES = {"baseline": ("baseline", 0, 20), "tune": ("baseline", 100, 5), "bvar_lo": ("bvar_lo", 0, 20)}
-# CFD Task 1 fine-tuning (conf/experiment/transfer.yaml): label -> the source label it starts from
-FINE_TUNE = {"tune": "tune", "baseline": "baseline"}
-FINE_TUNE_PRESET = "transfer"  # conf/experiment/transfer.yaml: the fine-tuning runs' settings
-BUDGETS = (10, 25, 50)  # CFD training episodes; one run of the largest gives the others (eval after each)
-ZERO_SHOT_CELLS = ("baseline",)  # Task 1 zero-shot; bvar_lo's CFD Task 2 waits for the CFD row's cost
+
+
+@dataclass(frozen=True)
+class FineTuning:
+    """A fine-tuning setting of the study: the source label it starts from (SOURCES), its preset
+    (conf/experiment/PRESET.yaml: the recipe and the task), the CFD training episodes it is reported
+    after (one run of the largest gives the others: an evaluation after each episode), and how many
+    members one job trains (None: every member of the source in one process)."""
+
+    source: str
+    preset: str
+    budgets: tuple
+    job_members: int | None = None
+
+
+BUDGETS = (10, 25, 50)  # Task 1's CFD training episodes
+TASK2_BUDGETS = (10, 25, 50, 100)  # Task 2's: at most 100 CFD episodes
+# label -> its setting. Task 1 (transfer.yaml): the tuning seeds, then the 20 Baseline seeds. Task 2
+# (transfer_task2.yaml: the same recipe on CFD Task 2 with the 4-point evaluation): 20 Bvar^LO seeds,
+# 5 a job (a 20-member cell is 6-7 h of a core; a job of 5 ends within a working period)
+FINE_TUNE = {"tune": FineTuning("tune", "transfer", BUDGETS), "baseline": FineTuning("baseline", "transfer", BUDGETS),
+             "bvar_lo": FineTuning("bvar_lo", "transfer_task2", TASK2_BUDGETS, job_members=5)}
+ZERO_SHOT_CELLS = ("baseline",)  # Task 1 zero-shot (Task 2's: python -m experiments.transfer zero-shot --task2)
 ZERO_SHOT_SOLVERS = (TRAINING, REFERENCE)
-STAGES = ("sources", "zero-shot", "tune", "fine-tune", "report")
-STAGE_LABEL = {"tune": "tune", "fine-tune": "baseline"}  # fine-tuning stage -> its FINE_TUNE label
+STAGES = ("sources", "zero-shot", "tune", "fine-tune", "fine-tune-task2", "report")
+STAGE_LABEL = {"tune": "tune", "fine-tune": "baseline", "fine-tune-task2": "bvar_lo"}  # fine-tuning stage -> its FINE_TUNE label
+
+
+def setting_of(name: str) -> FineTuning:
+    """The FineTuning of a fine-tuning cell's label, with or without its variant (tune-base: tune's)."""
+    return FINE_TUNE[name.split("-")[0]]
 
 
 def _cells(base: Path, labels, agents, members_of) -> dict:
@@ -665,10 +689,28 @@ def fine_tune_label(label: str, variant: str | None) -> str:
     return label if not variant else f"{label}-{variant}"
 
 
+def fine_tune_jobs(label: str) -> list[tuple[int, int]] | None:
+    """(first seed, last seed) of each job of a fine-tuning setting trained in jobs, in seed order; None
+    for one trained as a whole ensemble."""
+    ft = FINE_TUNE[label]
+    if ft.job_members is None:
+        return None
+    _, seed, members = SOURCES[ft.source]
+    return [(s, min(s + ft.job_members, seed + members) - 1) for s in range(seed, seed + members, ft.job_members)]
+
+
 def fine_tune_cells(root: Path, label: str, agents=AGENT_NAMES, variant: str | None = None) -> dict:
-    """{(label[-variant], agent): (run directory, [results.json of each member])} of a fine-tuning setting."""
-    return _cells(Path(root) / "fine_tune", [fine_tune_label(label, variant)], agents,
-                  lambda _: SOURCES[FINE_TUNE[label]][2])
+    """{(label[-variant], agent): (run directory, [results.json of each member])} of a fine-tuning
+    setting: an ensemble ROOT/fine_tune/NAME/AGENT/member_XX, or, trained in jobs,
+    ROOT/fine_tune/NAME/AGENT/seeds_A-B/member_XX (the CFD row's layout)."""
+    from experiments.jobs import job_dir
+
+    name, jobs = fine_tune_label(label, variant), fine_tune_jobs(label)
+    base = Path(root) / "fine_tune"
+    if jobs is None:
+        return _cells(base, [name], agents, lambda _: SOURCES[FINE_TUNE[label].source][2])
+    return {(name, a): (base / name / a, [rf.member_dir(job_dir(base, name, a, f, last), s - f, last - f + 1) / rf.RESULTS
+                                         for f, last in jobs for s in range(f, last + 1)]) for a in agents}
 
 
 def _short_run(episodes: int | None, warmup: int) -> list[str]:
@@ -708,13 +750,15 @@ def source_commands(root: Path, agents=AGENT_NAMES, labels=tuple(SOURCES), episo
 def fine_tune_commands(root: Path, label: str, agents=AGENT_NAMES, episodes: int | None = None,
                        variant: str | None = None, extra=(), out: Path | None = None,
                        python: str = sys.executable) -> list:
-    """One job per agent of fine-tuning setting ``label`` not finished (nor archived in
-    out/fine_tune) whose source is finished (or archived in out/source): an ensemble of the
-    source's seeds in ROOT/fine_tune/LABEL[-VARIANT]/AGENT, each member starting from the source
-    member of its seed."""
-    from experiments.jobs import Command, preset_value
+    """The jobs of fine-tuning setting ``label`` for each agent whose cell is not finished (nor
+    archived in out/fine_tune) and whose source is finished (or archived in out/source): an ensemble
+    of the source's seeds in ROOT/fine_tune/LABEL[-VARIANT]/AGENT, or, for a setting trained in jobs,
+    one ensemble per unfinished job in .../AGENT/seeds_A-B (in (job, agent) order, as the CFD row's);
+    each member starts from the source member of its seed."""
+    from experiments.jobs import Command, job_dir, preset_value
 
-    src_label = FINE_TUNE[label]
+    ft = FINE_TUNE[label]
+    src_label = ft.source
     _, seed, members = SOURCES[src_label]
     sources = source_cells(root, agents, (src_label,))
     cells = fine_tune_cells(root, label, agents, variant)
@@ -723,54 +767,74 @@ def fine_tune_commands(root: Path, label: str, agents=AGENT_NAMES, episodes: int
     todo = [a for a in agents if not _done(cells, (name, a), arch["fine_tune"])
             and _done(sources, (src_label, a), arch["source"])]
     src = Path(root).resolve() / "source" / src_label
-    n_episodes = preset_value(FINE_TUNE_PRESET, "episodes") if episodes is None else int(episodes)
+    n_episodes = preset_value(ft.preset, "episodes") if episodes is None else int(episodes)
+    base = Path(root).resolve() / "fine_tune"
+    jobs = fine_tune_jobs(label) or [(seed, seed + members - 1)]
     cmds = []
-    for agent in todo:
-        run = Path(root).resolve() / "fine_tune" / name / agent
-        argv = [python, "-m", "aerorl.train", f"+experiment={FINE_TUNE_PRESET}", f"agent={agent}", f"members={members}",
-                f"seed={seed}", f"init_from={src}/${{agent.name}}", *_short_run(episodes, 0), "progress=false",
-                f"hydra.run.dir={run}", *extra]
-        cmds.append(Command([name], [agent], list(range(seed, seed + members)), argv, job=run, episodes=n_episodes))
+    for first, last in jobs:
+        for agent in todo:
+            run = base / name / agent if fine_tune_jobs(label) is None else job_dir(base, name, agent, first, last)
+            k = last - first + 1
+            if all((rf.member_dir(run, e, k) / rf.RESULTS).exists() for e in range(k)):
+                continue
+            argv = [python, "-m", "aerorl.train", f"+experiment={ft.preset}", f"agent={agent}", f"members={k}",
+                    f"seed={first}", f"init_from={src}/${{agent.name}}", *_short_run(episodes, 0), "progress=false",
+                    f"hydra.run.dir={run}", *extra]
+            cmds.append(Command([name], [agent], list(range(first, last + 1)), argv, job=run, episodes=n_episodes))
     return cmds
 
 
-def member_episode_seconds(root: Path, out: Path = OUT) -> tuple[float, str]:
-    """(seconds of a core per member and CFD episode of fine-tuning, where the figure comes from):
-    the median over the finished fine-tuning runs under ROOT/fine_tune (their results.json: wall time
-    over members and episodes) and the cells archived in OUT/fine_tune (their provenance's wall
-    time over the members of their source and the preset's episodes); with neither, the CFD row's
-    planning figure per trial over its episodes."""
+def member_episode_seconds(root: Path, out: Path = OUT, preset: str = "transfer") -> tuple[float, str]:
+    """(seconds of a core per member and CFD training episode of fine-tuning with ``preset``, its
+    evaluation included; where the figure comes from): the median over that preset's finished
+    fine-tuning runs under ROOT/fine_tune (their results.json: wall time over members and episodes;
+    a job's or the whole ensemble's) and its cells archived in OUT/fine_tune (their provenance's wall
+    time, that of their longest run, over that run's members and the preset's episodes); with
+    neither, the planning figure of the CFD row of the same task per trial over its episodes."""
     from experiments.jobs import preset_value
     from experiments.paper import CFD_EPISODES, CFD_TRIAL_CORE_H
 
-    per = {}  # (label, agent) -> seconds per member and episode; a run here counts before its archived cell
-    for f in sorted(Path(root).glob(f"fine_tune/*/*/{rf.MEMBER_PREFIX}00/{rf.RESULTS}")):
-        with contextlib.suppress(OSError, ValueError, KeyError, TypeError, ZeroDivisionError):
-            r = json.loads(f.read_text())
-            per[(f.parent.parent.parent.name, f.parent.parent.name)] = float(r["wall_time"]) / (int(r["members"]) * int(r["episodes"]))
-    episodes = preset_value(FINE_TUNE_PRESET, "episodes")
+    def ours(label: str) -> bool:
+        with contextlib.suppress(KeyError):
+            return setting_of(label).preset == preset
+        return False
+
+    per = {}  # (label, agent, run) -> seconds per member and episode; a run here counts before its archived cell
+    for pattern in (f"fine_tune/*/*/{rf.MEMBER_PREFIX}00/{rf.RESULTS}", f"fine_tune/*/*/seeds_*/{rf.MEMBER_PREFIX}00/{rf.RESULTS}"):
+        for f in sorted(Path(root).glob(pattern)):
+            rel = f.relative_to(Path(root) / "fine_tune").parts
+            if not ours(rel[0]):
+                continue
+            with contextlib.suppress(OSError, ValueError, KeyError, TypeError, ZeroDivisionError):
+                r = json.loads(f.read_text())
+                per[rel[:-2]] = float(r["wall_time"]) / (int(r["members"]) * int(r["episodes"]))
+    episodes = preset_value(preset, "episodes")
     for f in sorted(Path(out).glob("fine_tune/*/*.provenance.json")):
-        key = (f.parent.name, f.name.removesuffix(".provenance.json"))
+        label, agent = f.parent.name, f.name.removesuffix(".provenance.json")
+        if not ours(label) or any(k[:2] == (label, agent) for k in per):
+            continue
         with contextlib.suppress(OSError, ValueError, KeyError, TypeError, ZeroDivisionError):
-            members = SOURCES[FINE_TUNE[key[0].split("-")[0]]][2]
-            per.setdefault(key, float(json.loads(f.read_text())["wall_time_s"]) / (members * episodes))
+            ft = setting_of(label)
+            members = ft.job_members or SOURCES[ft.source][2]
+            per[(label, agent)] = float(json.loads(f.read_text())["wall_time_s"]) / (members * episodes)
     if per:
         xs = sorted(per.values())
-        return xs[len(xs) // 2], f"median of {len(xs)} finished fine-tuning cell(s)"
-    return 3600 * CFD_TRIAL_CORE_H["cfd"] / CFD_EPISODES, "the CFD row's planning figure per trial and episode"
+        return xs[len(xs) // 2], f"median of {len(xs)} finished fine-tuning run(s) of {preset}"
+    row, name = ("bvar_cfd", "Bvar^CFD") if preset == FINE_TUNE["bvar_lo"].preset else ("cfd", "CFD")
+    return 3600 * CFD_TRIAL_CORE_H[row] / CFD_EPISODES, f"the {name} row's planning figure per trial and episode"
 
 
 def budget_record(run_dirs: list, budgets=BUDGETS) -> dict:
     """The fine-tuning statistics of one cell from its members' eval.csv: won after each budget (the
-    deterministic evaluation on B after exactly that many CFD training episodes, the final test's
-    episode), CFD training steps to the first winning evaluation and its training episodes (1 for
+    deterministic evaluation after exactly that many CFD training episodes reached every target it
+    flies, B on Task 1, the 4 evaluation points on Task 2; Task 1's final test is that episode), CFD training steps to the first winning evaluation and its training episodes (1 for
     the evaluation after the first episode), and the per-episode won fraction."""
     evals = [rf.read_eval(Path(d) / rf.EVAL) for d in run_dirs]
     n_ep = min(len(ev["episode"]) for ev in evals)
-    won = np.array([ev["eval_won"][:n_ep] > 0.5 for ev in evals])
+    won = np.array([ev["eval_won"][:n_ep] >= 1.0 for ev in evals])  # every evaluation target reached
     first, first_ep = [], []
     for ev in evals:
-        hit = np.flatnonzero(ev["eval_won"] > 0.5)
+        hit = np.flatnonzero(ev["eval_won"] >= 1.0)
         first.append(int(ev["steps"][hit[0]]) if hit.size else None)
         first_ep.append(int(hit[0]) + 1 if hit.size else None)
     return {"members": len(evals), "episodes": int(n_ep),
@@ -779,10 +843,10 @@ def budget_record(run_dirs: list, budgets=BUDGETS) -> dict:
             "won_fraction": won.mean(axis=0).round(4).tolist()}
 
 
-def fine_tune_records(out: Path = OUT, budgets=BUDGETS) -> list:
+def fine_tune_records(out: Path = OUT, budgets=None) -> list:
     """[(label, agent, record)] of the fine-tuning cells archived in out/fine_tune (LABEL/AGENT.tar.xz),
-    in file order: each its budget_record, its members' final test paths on B (``final_test_paths``) and
-    verdicts (``final_won``), and its provenance."""
+    in file order: each its budget_record (over ``budgets``, default its setting's), its members' final
+    test paths on B (``final_test_paths``) and verdicts (``final_won``), and its provenance."""
     from experiments.archive import read_provenance
 
     arch = Path(out) / "fine_tune"
@@ -792,7 +856,7 @@ def fine_tune_records(out: Path = OUT, budgets=BUDGETS) -> list:
         with tempfile.TemporaryDirectory() as tmp:
             unpack(f, Path(tmp))
             dirs = sorted({p.parent for p in Path(tmp).rglob(rf.EVAL)})
-            rec = budget_record(dirs, budgets)
+            rec = budget_record(dirs, setting_of(label).budgets if budgets is None else budgets)
             rec["final_test_paths"] = final_test_paths(dirs)
             rec["final_won"] = [bool(rf.read_results(d / rf.RESULTS)["won"]) for d in dirs]
         rec["provenance"] = read_provenance(arch, label, agent)
@@ -800,32 +864,40 @@ def fine_tune_records(out: Path = OUT, budgets=BUDGETS) -> list:
     return records
 
 
-def fine_tune_report(out: Path = OUT, budgets=BUDGETS) -> str:
-    """docs/results/transfer/fine_tune.md from the archived fine-tuning cells (out/fine_tune) alone."""
+def fine_tune_report(out: Path = OUT) -> str:
+    """docs/results/transfer/fine_tune.md from the archived fine-tuning cells (out/fine_tune) alone: a
+    table per task (its budgets), the won fraction per CFD training episode."""
     out = Path(out)
     arch = out / "fine_tune"
+    records = fine_tune_records(out)
+    if not records:
+        return f"no fine-tuning cell archived in {arch} yet (stages tune, fine-tune and fine-tune-task2)"
     lines = ["# Low-order to CFD fine-tuning (generated by `python -m experiments.reproduce transfer`)", "",
              "Each member starts from its low-order networks (init_from) and trains on CFD Task 1. Won after b "
              "episodes: the deterministic evaluation on B after exactly b CFD training episodes (95% Wilson "
              "intervals); one CFD evaluation episode is spent per training episode. Steps: CFD training control "
-             "steps to the first winning evaluation, median [min, max] over the members that won one.", "",
-             "| setting | agent | members | " + " | ".join(f"won after {b}" for b in budgets)
-             + " | steps to first win | commit | CPU | date |",
-             "|---|---|---|" + "---|" * len(budgets) + "---|---|---|---|"]
-    records = fine_tune_records(out, budgets)
-    for label, agent, rec in records:
-        prov = rec["provenance"]
-        cells = []
-        for b in budgets:
-            k = rec["won_after"].get(str(b))
-            lo, hi = stats.wilson(k, rec["members"]) if k is not None else (float("nan"), float("nan"))
-            cells.append("-" if k is None else f"{k}/{rec['members']} [{lo:.2f}, {hi:.2f}]")
-        wins = [x for x in rec["steps_to_first_win"] if x is not None]
-        steps = f"{int(np.median(wins))} [{min(wins)}, {max(wins)}] ({len(wins)})" if wins else "-"
-        lines.append(f"| {label} | {agent} | {rec['members']} | " + " | ".join(cells)
-                     + f" | {steps} | {prov['commit']} | {prov['cpu']} | {prov['date']} |")
-    if not records:
-        return f"no fine-tuning cell archived in {arch} yet (stages tune and fine-tune)"
+             "steps to the first winning evaluation, median [min, max] over the members that won one."]
+    for task, budgets in (("Task 1", BUDGETS), ("Task 2", TASK2_BUDGETS)):
+        rows = [(lb, a, r) for lb, a, r in records if setting_of(lb).budgets == budgets]
+        if not rows:
+            continue
+        if task == "Task 2":
+            lines += ["", "## Task 2", "", "From the Bvar^LO networks, on CFD Task 2: won after b episodes, the "
+                      "evaluation after exactly b CFD training episodes reached all 4 evaluation points (Table 5's "
+                      "won_eval); four CFD evaluation episodes are spent per training episode."]
+        lines += ["", "| setting | agent | members | " + " | ".join(f"won after {b}" for b in budgets)
+                  + " | steps to first win | commit | CPU | date |", "|---|---|---|" + "---|" * len(budgets) + "---|---|---|---|"]
+        for label, agent, rec in rows:
+            prov = rec["provenance"]
+            cells = []
+            for b in budgets:
+                k = rec["won_after"].get(str(b))
+                lo, hi = stats.wilson(k, rec["members"]) if k is not None else (float("nan"), float("nan"))
+                cells.append("-" if k is None else f"{k}/{rec['members']} [{lo:.2f}, {hi:.2f}]")
+            wins = [x for x in rec["steps_to_first_win"] if x is not None]
+            steps = f"{int(np.median(wins))} [{min(wins)}, {max(wins)}] ({len(wins)})" if wins else "-"
+            lines.append(f"| {label} | {agent} | {rec['members']} | " + " | ".join(cells)
+                         + f" | {steps} | {prov['commit']} | {prov['cpu']} | {prov['date']} |")
     dest = out / "img" / "fine_tune_won_fraction.png"
     _won_fraction_figure(records, dest)
     lines.append(f"\n![fraction of members whose evaluation on B wins, per CFD training episode](img/{dest.name})")
@@ -891,7 +963,7 @@ def reproduce(argv=None, pages=()) -> int:
     ``pages``: callables of the results folder writing further pages at the report stage (the study's
     one page, experiments.transfer_page, which reads this module and the CFD row's: it is handed in
     from above, never imported here)."""
-    from experiments.archive import archive_finished, restore
+    from experiments.archive import archive_finished, carry, restore, restore_unfinished
     from experiments.jobs import duration_arg, execute, job_progress, run_jobs
 
     ap = argparse.ArgumentParser(prog="python -m experiments.reproduce transfer", description=REPRODUCE_DOC,
@@ -937,7 +1009,7 @@ def reproduce(argv=None, pages=()) -> int:
         return 0
     failed = 0
     srcs = source_cells(root, agents, labels)
-    needed = [*labels, *(FINE_TUNE[STAGE_LABEL[st]] for st in STAGE_LABEL if st in stages)]
+    needed = [*labels, *(FINE_TUNE[STAGE_LABEL[st]].source for st in STAGE_LABEL if st in stages)]
     if not a.dry_run:  # archived sources need no training and serve init_from
         restore(out / "source", source_cells(root, agents, tuple(dict.fromkeys(needed))))
     if "sources" in stages:
@@ -959,28 +1031,36 @@ def reproduce(argv=None, pages=()) -> int:
     for lb, label in STAGE_LABEL.items():
         if lb not in stages:
             continue
+        ft = FINE_TUNE[label]
         cells = fine_tune_cells(root, label, agents, a.variant)
         if not a.dry_run:
             restore(out / "fine_tune", cells)
+            if ft.job_members is not None:  # a lost machine: the jobs resume from their carried checkpoints
+                for d in restore_unfinished(out / "fine_tune", cells):
+                    print(f"restored the checkpoint of an unfinished job: {d} (it resumes from there)")
         cmds = fine_tune_commands(root, label, agents, a.episodes, a.variant, a.override, out)
-        waiting = [ag for ag in agents if not _done(source_cells(root, [ag], (FINE_TUNE[label],)),
-                                                    (FINE_TUNE[label], ag), out / "source")]
+        waiting = [ag for ag in agents if not _done(source_cells(root, [ag], (ft.source,)), (ft.source, ag), out / "source")]
         if waiting:
-            print(f"{lb} {','.join(waiting)}: waits for its source {FINE_TUNE[label]} (stage sources)")
-        per_episode, source = member_episode_seconds(root, out)
+            print(f"{lb} {','.join(waiting)}: waits for its source {ft.source} (stage sources)")
+        per_episode, source = member_episode_seconds(root, out, ft.preset)
         if cmds:
             print(f"{lb}: {len(cmds)} job(s), projected at {per_episode:.1f} s of a core per member and CFD episode ({source})")
 
         def projected(c, s=per_episode):
             return s * len(c.seeds) * c.episodes * (1.0 - job_progress(c))
 
-        def archive_done(c=None, cells=cells):
+        def archive_done(c=None, cells=cells, jobs=ft.job_members is not None):
             for f in archive_finished(out / "fine_tune", cells):
                 print(f"archived {f}")
+            if jobs:  # finished jobs of an unfinished cell, and the checkpoints of stopped ones
+                for f in carry(out / "fine_tune", cells):
+                    print(f"carried (a job of an unfinished cell: its checkpoint, or its results once finished): {f}")
 
-        failed += run_jobs(cmds, a.jobs, deadline, projected, a.dry_run, on_done=None if a.dry_run else archive_done)
-        if not a.dry_run:
-            archive_done()
+        try:
+            failed += run_jobs(cmds, a.jobs, deadline, projected, a.dry_run, on_done=None if a.dry_run else archive_done)
+        finally:  # also when a signal stops the jobs (SystemExit)
+            if not a.dry_run:
+                archive_done()
     if "report" in stages and not a.dry_run:
         report(out)
         print(fine_tune_report(out))
@@ -1000,6 +1080,12 @@ stages:
   tune       fine-tune on CFD Task 1 from the tuning seeds' networks (+experiment=transfer; --variant and
              --override name and set a variant of the recipe), archived in OUT/fine_tune/tune[-VARIANT]
   fine-tune  the same recipe from the 20 baseline seeds (OUT/fine_tune/baseline[-VARIANT])
+  fine-tune-task2
+             the same recipe on CFD Task 2 (+experiment=transfer_task2: 100 episodes, the 4-point
+             evaluation) from the 20 Bvar^LO seeds, in jobs of 5 seeds (ROOT/fine_tune/bvar_lo/AGENT/
+             seeds_A-B), each finished job carried in OUT/fine_tune/unfinished and the cell archived
+             whole once its 4 jobs finished; a stopped job's checkpoint is carried too, so it resumes
+             on another machine
   report     OUT/transfer.md (the study on one page, beside the CFD row from scratch: experiments.transfer_page),
              OUT/zero_shot.md and OUT/fine_tune.md with their figures, from the archives alone
 

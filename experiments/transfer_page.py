@@ -41,7 +41,7 @@ from experiments import stats
 from experiments.archive import DEFAULT_ARCHIVE
 from experiments.figures import CHORD, COLORS
 from experiments.paper import AGENTS
-from experiments.transfer import (BUDGETS, OUT, SOURCES, TASK2_SETS, ZERO_SHOT_CELLS, budget_record, closest_approach,
+from experiments.transfer import (BUDGETS, OUT, SOURCES, TASK2_BUDGETS, TASK2_SETS, ZERO_SHOT_CELLS, budget_record, closest_approach,
                                   fine_tune_records, flight_summary, result_path, spread, task2_metrics, task2_path)
 
 PAGE = "transfer.md"
@@ -190,10 +190,13 @@ def task2_fine_tuning(records: list) -> list:
     task2 = [(lb, a, r) for lb, a, r in records if lb.split("-")[0] == TASK2_SOURCE]
     if not task2:
         return lines + ["No fine-tuning cell from the Bvar^LO networks is archived (fine_tune/bvar_lo/AGENT.tar.xz)."]
-    lines += ["| agent | members | " + " | ".join(f"won after {x}" for x in task2[0][2]["won_after"]) + " |",
-              "|---|---|" + "---|" * len(task2[0][2]["won_after"])]
+    lines += ["Won after N: the evaluation after exactly N CFD training episodes reached all 4 evaluation points "
+              "(Table 5's won_eval).", "",
+              "| agent | members | " + " | ".join(f"won after {x}" for x in TASK2_BUDGETS) + " | steps to first win |",
+              "|---|---|" + "---|" * len(TASK2_BUDGETS) + "---|"]
     for _, a, r in task2:
-        lines.append(f"| {a} | {r['members']} | " + " | ".join(_count(k, r["members"]) for k in r["won_after"].values()) + " |")
+        lines.append(f"| {a} | {r['members']} | " + " | ".join(_count(r["won_after"].get(str(x)), r["members"])
+                                                             for x in TASK2_BUDGETS) + f" | {_first_wins(r, max(TASK2_BUDGETS))} |")
     return lines
 
 

@@ -230,7 +230,17 @@ def test_fine_tuning_jobs_run_in_slots_within_a_deadline(tmp_path, capsys):
     run = root / "fine_tune" / "tune-base" / "ddpg" / "member_00"  # the same cell's run here counts instead
     run.mkdir(parents=True)
     (run / "results.json").write_text(json.dumps({"wall_time": 1000.0, "members": 5, "episodes": 50}))
-    assert X.member_episode_seconds(root, out) == (4.0, "median of 1 finished fine-tuning cell(s)")
+    assert X.member_episode_seconds(root, out) == (4.0, "median of 1 finished fine-tuning run(s) of transfer")
+    # Task 2's preset: none of those counts; its own planning figure, then its finished jobs (5 members each)
+    assert X.member_episode_seconds(root, out, "transfer_task2") == (3600 * CFD_TRIAL_CORE_H["bvar_cfd"] / CFD_EPISODES,
+                                                                     "the Bvar^CFD row's planning figure per trial and episode")
+    (out / "fine_tune" / "bvar_lo").mkdir(parents=True)
+    (out / "fine_tune" / "bvar_lo" / "sac.provenance.json").write_text(json.dumps({"wall_time_s": 6000.0}))
+    assert X.member_episode_seconds(root, out, "transfer_task2")[0] == 6000.0 / (5 * 100)
+    job = root / "fine_tune" / "bvar_lo" / "td3" / "seeds_5-9" / "member_00"
+    job.mkdir(parents=True)
+    (job / "results.json").write_text(json.dumps({"wall_time": 4000.0, "members": 5, "episodes": 100}))
+    assert X.member_episode_seconds(root, out, "transfer_task2") == (12.0, "median of 2 finished fine-tuning run(s) of transfer_task2")  # the upper of two
 
     def plan(hours):
         capsys.readouterr()
@@ -491,3 +501,68 @@ def test_a_task2_zero_shot_test_stopped_at_its_deadline_resumes_with_the_same_re
     assert not np.allclose(whole["trials"][0]["cfd_returns"], whole["trials"][1]["cfd_returns"])  # members apart
     with pytest.raises(FileFormatError, match="kept for another test"):
         transfer.zero_shot_task2("bvar_lo/td3", "tiny", "ood", arch, log=lambda *_: None, partial=part)
+
+
+def test_task2_fine_tuning_runs_in_jobs_of_five_seeds_from_the_bvar_lo_sources(tmp_path):
+    """Task 2's setting (transfer_task2: CFD Task 2, 100 episodes) trains each agent's 20 Bvar^LO seeds
+    in 4 jobs of 5 (the CFD row's layout seeds_A-B/member_XX), in (job, agent) order, each member
+    from the source member of its seed; a finished job is not run again."""
+    import experiments.transfer as X
+
+    assert X.fine_tune_jobs("bvar_lo") == [(0, 4), (5, 9), (10, 14), (15, 19)] and X.fine_tune_jobs("baseline") is None
+    for agent in ("td3", "sac"):
+        _finish(X.source_cells(tmp_path), ("bvar_lo", agent))
+    cmds = X.fine_tune_commands(tmp_path, "bvar_lo", ["td3", "sac"], python="py")
+    assert [(c.agents[0], c.seeds[0], c.seeds[-1]) for c in cmds] == [(a, f, f + 4) for f in (0, 5, 10, 15) for a in ("td3", "sac")]
+    c = cmds[3]  # sac, seeds 5-9
+    assert c.job == tmp_path.resolve() / "fine_tune" / "bvar_lo" / "sac" / "seeds_5-9" and c.episodes == 100
+    assert {"+experiment=transfer_task2", "members=5", "seed=5", f"hydra.run.dir={c.job}",
+            f"init_from={tmp_path.resolve() / 'source' / 'bvar_lo'}/${{agent.name}}"} <= set(c.argv)
+    cells = X.fine_tune_cells(tmp_path, "bvar_lo", ["sac"])
+    results = cells[("bvar_lo", "sac")][1]
+    assert len(results) == 20 and results[7] == c.job / "member_02" / "results.json"
+    for p in results[5:10]:  # the job of seeds 5-9 finished
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text("{}")
+    left = X.fine_tune_commands(tmp_path, "bvar_lo", ["sac"], python="py")
+    assert [c.seeds[0] for c in left] == [0, 10, 15]
+
+
+def test_the_task2_preset_is_the_task1_recipe_on_cfd_task2(compose_cfg):
+    t1 = compose_cfg("+experiment=transfer", "agent=sac", "init_from=/src")
+    t2 = compose_cfg("+experiment=transfer_task2", "agent=sac", "init_from=/src")
+    assert (t2.env.name, t2.env.task.target, t2.env.eval_set, t2.env.physics_model, t2.episodes) == \
+        ("cfd_variable", "variable", "eval4", "cfd", 100)
+    same = ("warmup_episodes", "checkpoint_every", "init_from", "agent")
+    assert all(t1[k] == t2[k] for k in same) and t1.env.cfd == t2.env.cfd
+    assert list(t2.env.test_sets) == ["eval4", "fixed"]  # the final test: B and the 4 evaluation points
+
+
+def test_reproduce_transfer_task2_fine_tuning_tiny_in_jobs_end_to_end(tmp_path, capsys, monkeypatch):
+    """The real entry point on Task 2: a 4-member Bvar^LO source (2 low-order episodes), fine-tuned on
+    a tiny CFD grid in 2 jobs of 2 members (2 CFD episodes, the 4-point evaluation after each),
+    archived whole once both jobs finished, and reported in fine_tune.md's Task 2 table."""
+    from experiments import reproduce as R
+    from experiments import transfer as X
+
+    monkeypatch.setitem(X.SOURCES, "bvar_lo", ("bvar_lo", 0, 4))
+    monkeypatch.setitem(X.FINE_TUNE, "bvar_lo", X.FineTuning("bvar_lo", "transfer_task2", X.TASK2_BUDGETS, job_members=2))
+    tiny = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5,
+            "center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}
+    over = [f"--override=env.cfd.solver.{k}={v}" for k, v in tiny.items()]
+    over += [f"--override=env.cfd.cache_dir={tmp_path / 'cache'}", "--override=env.task.max_steps=5"]
+    root, out = tmp_path / "runs", tmp_path / "out"
+    args = ["transfer", "--stages", "sources,fine-tune-task2,report", "--sources", "bvar_lo", "--agents", "sac",
+            "--episodes", "2", "--root", str(root), "--out", str(out), *over]
+    assert R.main(args) == 0
+    assert (out / "fine_tune" / "bvar_lo" / "sac.tar.xz").is_file()
+    cell = root / "fine_tune" / "bvar_lo" / "sac"
+    assert [d.name for d in sorted(cell.glob("seeds_*"))] == ["seeds_0-1", "seeds_2-3"]
+    res = [rf.read_results(p) for p in sorted(cell.glob("seeds_*/member_*/results.json"))]
+    assert [r["member_seed"] for r in res] == [0, 1, 2, 3]
+    assert all(r["env"] == "cfd_variable" and set(r["tests"]) == {"eval4", "fixed"} for r in res)
+    table = (out / "fine_tune.md").read_text()
+    assert "## Task 2" in table and "| bvar_lo | sac | 4 |" in table
+    capsys.readouterr()
+    assert R.main(args) == 0
+    assert "aerorl.train" not in capsys.readouterr().out  # nothing retrained
