@@ -25,7 +25,11 @@ with the solver settings of ``--solver``:
 Each (cell, solver) writes ``docs/results/transfer/zero_shot/PRESET.AGENT.SOLVER.json`` when it
 finishes (rerunning skips it; ``--force`` recomputes): per trial the low-order verdict and return
 (the archived results.json), the CFD verdict, return, final distance to B and both trajectories;
-provenance (commit, CPU, date, wall time, the solver settings). A trajectory's closest approach
+provenance (commit, CPU, date, wall time, the solver settings). A Task 2 test (``--task2 SET``)
+flies its targets in chunks (at most 200 plates at once); each finished chunk is kept in
+``docs/results/transfer/unfinished/zero_shot_task2/`` until the test is whole, so ``--stop-after
+DURATION`` stops it between chunks and the same command goes on, here or on another machine once
+that folder is committed. A trajectory's closest approach
 to B is the distance from B to the path between control steps (linear between them): an episode
 ends at the first control step inside the tolerance, so the end point alone says little of the margin. ``report`` writes
 ``docs/results/transfer/zero_shot.md`` from those files alone, and ``fine_tune.md`` from the archived
@@ -62,6 +66,9 @@ from experiments.paper import AGENTS as AGENT_NAMES  # noqa: E402
 
 OUT = ROOT / "docs" / "results" / "transfer"
 RUNS = ROOT / "runs" / "transfer"  # the study's run folder (experiments.reproduce transfer --root's default)
+# what an unfinished test keeps (a Task 2 zero-shot test's finished chunks), committed beside the results so
+# that it resumes on another machine, as the study's carried checkpoints are (experiments.archive.UNFINISHED)
+UNFINISHED = OUT / "unfinished"
 # the low-order cells retrained with their policies and networks (the study's archive of Tables
 # 2-4 predates policy.pt): the transfer study's sources, archived like the study's cells
 ARCHIVE = OUT / "source"
@@ -406,10 +413,10 @@ def zero_shot_task2(cell: str, solver: str, test_set: str, archive: Path = ARCHI
             "wall_s": round(sum(p["wall_s"] for p in parts), 1), "parts": parts}
 
 
-def task2_partial_path(cell: str, solver: str, test_set: str, root: Path) -> Path:
-    """Where a Task 2 zero-shot test keeps its finished chunks until it is whole: a run folder, not the results."""
+def task2_partial_path(cell: str, solver: str, test_set: str, folder: Path = UNFINISHED) -> Path:
+    """Where a Task 2 zero-shot test keeps its finished chunks until it is whole (deleted then)."""
     preset, agent = cell.split("/")
-    return Path(root) / "zero_shot_task2" / f"{preset}.{agent}.{solver}.{test_set}.partial.json"
+    return Path(folder) / "zero_shot_task2" / f"{preset}.{agent}.{solver}.{test_set}.partial.json"
 
 
 def _read_partial(path: Path | None, key: dict) -> dict:
@@ -1113,10 +1120,11 @@ def main(argv=None) -> int:
     z.add_argument("--force", action="store_true", help="recompute results that exist")
     z.add_argument("--stop-after", type=duration_arg, default=None, metavar="DURATION",
                    help="Task 2: start a chunk of targets only if it is projected to end within DURATION (2h, 90m) of "
-                        "this command's start (the last chunk's time); the chunks flown are kept (--runs) and a rerun "
+                        "this command's start (the last chunk's time); the chunks flown are kept (--unfinished) and a rerun "
                         "flies the rest. Exit status 3 when stopped so")
-    z.add_argument("--runs", type=Path, default=RUNS,
-                   help="Task 2: where the finished chunks of a test wait until it is whole (default runs/transfer)")
+    z.add_argument("--unfinished", type=Path, default=UNFINISHED,
+                   help="Task 2: where the finished chunks of a test wait until it is whole (default "
+                        "docs/results/transfer/unfinished: commit it, and the test resumes on another machine)")
     rt = sub.add_parser("retest", help="re-test the policies of archived CFD-trained cells (fine-tuned: LABEL/AGENT) on a grid")
     rt.add_argument("cells", nargs="+", help="archived cells LABEL/AGENT, e.g. tune-base/sac")
     rt.add_argument("--solver", choices=sorted(SOLVERS), default=REFERENCE)
@@ -1156,7 +1164,7 @@ def main(argv=None) -> int:
                         if task2_path(cell, solver, test_set).exists() and not a.force:
                             print(f"{cell} on {test_set} on the {solver} solver: done ({task2_path(cell, solver, test_set)})")
                             continue
-                        partial = task2_partial_path(cell, solver, test_set, a.runs)
+                        partial = task2_partial_path(cell, solver, test_set, a.unfinished)
                         if a.force:
                             partial.unlink(missing_ok=True)
                         deadline = None if a.stop_after is None else t_start + a.stop_after
