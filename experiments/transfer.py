@@ -26,7 +26,7 @@ Each (cell, solver) writes ``docs/results/transfer/zero_shot/PRESET.AGENT.SOLVER
 finishes (rerunning skips it; ``--force`` recomputes): per trial the low-order verdict and return
 (the archived results.json), the CFD verdict, return, final distance to B and both trajectories;
 provenance (commit, CPU, date, wall time, the solver settings). A Task 2 test (``--task2 SET``)
-flies its targets in chunks (at most 200 plates at once); each finished chunk is kept in
+flies its targets in chunks (aerorl.training.rollout.CFD_TEST_PLATES plates at most); each finished chunk is kept in
 ``docs/results/transfer/unfinished/zero_shot_task2/`` until the test is whole, so ``--stop-after
 DURATION`` stops it between chunks and the same command goes on, here or on another machine once
 that folder is committed. A trajectory's closest approach
