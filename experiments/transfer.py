@@ -301,8 +301,9 @@ def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dic
     rows = []
     for e in range(members):
         path = np.asarray(test["paths"][e])
-        rows.append({"member_seed": lo[e]["member_seed"], "low_order_won": bool(lo[e]["won"]),
-                     "low_order_return": float(lo[e]["test_return"]), "cfd_won": bool(test["won"][e, 0]),
+        on_b = lo[e].get("tests", {}).get("fixed") or {"all_won": lo[e]["won"], "mean_return": lo[e]["test_return"]}
+        rows.append({"member_seed": lo[e]["member_seed"], "low_order_won": bool(on_b["all_won"]),  # its own test on B
+                     "low_order_return": float(on_b["mean_return"]), "cfd_won": bool(test["won"][e, 0]),
                      "cfd_return": float(test["return"][e, 0]),
                      "cfd_distance_to_B": float(np.hypot(*(path[-1, :2] - targets[0]))), "cfd_steps": int(len(path) - 1),
                      "cfd_closest_to_B": closest_approach(path[:, :2], targets[0]),
@@ -314,13 +315,16 @@ def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dic
 
 
 # ------------------------------------------------------------------ Task 2 (targets in the ring), zero-shot
-TASK2_SETS = ("eval4", "ood", "random100")  # Table 5's evaluation points and random targets, Table B1's points
+TASK2_SETS = ("eval4", "ood", "random100")
+RETEST_TASK2 = "retest_task2"  # OUT/retest_task2: fine-tuned Task 2 cells re-tested on their 4 evaluation points  # Table 5's evaluation points and random targets, Table B1's points
 TASK2_CELLS = ("bvar_lo",)
 
 
-def task2_path(cell: str, solver: str, test_set: str, out: Path = OUT) -> Path:
+def task2_path(cell: str, solver: str, test_set: str, out: Path = OUT, folder: str = "zero_shot_task2") -> Path:
+    """OUT/FOLDER/PRESET.AGENT.SOLVER.SET.json: a Task 2 test's result (zero-shot; retest_task2: a
+    fine-tuned cell's re-test)."""
     preset, agent = cell.split("/")
-    return Path(out) / "zero_shot_task2" / f"{preset}.{agent}.{solver}.{test_set}.json"
+    return Path(out) / folder / f"{preset}.{agent}.{solver}.{test_set}.json"
 
 
 def zero_shot_task2(cell: str, solver: str, test_set: str, archive: Path = ARCHIVE, log=print,
@@ -442,8 +446,8 @@ def _write_partial(path: Path, key: dict, done: dict, part: dict) -> None:
     os.replace(tmp, path)
 
 
-def save_task2(data: dict, out: Path = OUT) -> Path:
-    f = task2_path(data["cell"], data["solver"], data["test_set"], out)
+def save_task2(data: dict, out: Path = OUT, folder: str = "zero_shot_task2") -> Path:
+    f = task2_path(data["cell"], data["solver"], data["test_set"], out, folder)
     f.parent.mkdir(parents=True, exist_ok=True)
     tmp = f.with_suffix(".tmp")
     tmp.write_text(json.dumps(data, separators=(",", ":")) + "\n")
@@ -659,6 +663,7 @@ class FineTuning:
     preset: str
     budgets: tuple
     job_members: int | None = None
+    task: int = 1  # 1: target B; 2: targets in the ring (re-tested on B and the 4 evaluation points)
 
 
 BUDGETS = (10, 25, 50)  # Task 1's CFD training episodes
@@ -667,7 +672,7 @@ TASK2_BUDGETS = (10, 25, 50, 100)  # Task 2's: at most 100 CFD episodes
 # (transfer_task2.yaml: the same recipe on CFD Task 2 with the 4-point evaluation): 20 Bvar^LO seeds,
 # 5 a job (a 20-member cell is 6-7 h of a core; a job of 5 ends within a working period)
 FINE_TUNE = {"tune": FineTuning("tune", "transfer", BUDGETS), "baseline": FineTuning("baseline", "transfer", BUDGETS),
-             "bvar_lo": FineTuning("bvar_lo", "transfer_task2", TASK2_BUDGETS, job_members=5)}
+             "bvar_lo": FineTuning("bvar_lo", "transfer_task2", TASK2_BUDGETS, job_members=5, task=2)}
 ZERO_SHOT_CELLS = ("baseline",)  # Task 1 zero-shot (Task 2's: python -m experiments.transfer zero-shot --task2)
 ZERO_SHOT_SOLVERS = (TRAINING, REFERENCE)
 STAGES = ("sources", "zero-shot", "tune", "fine-tune", "fine-tune-task2", "report")
@@ -677,6 +682,11 @@ STAGE_LABEL = {"tune": "tune", "fine-tune": "baseline", "fine-tune-task2": "bvar
 def setting_of(name: str) -> FineTuning:
     """The FineTuning of a fine-tuning cell's label, with or without its variant (tune-base: tune's)."""
     return FINE_TUNE[name.split("-")[0]]
+
+
+def is_task2_fine_tuning(label: str) -> bool:
+    """Whether ``label`` names a fine-tuning setting of Task 2 (bvar_lo, bvar_lo-VARIANT)."""
+    return label.split("-")[0] in FINE_TUNE and setting_of(label).task == 2
 
 
 def _cells(base: Path, labels, agents, members_of) -> dict:
@@ -884,11 +894,11 @@ def fine_tune_report(out: Path = OUT) -> str:
              "episodes: the deterministic evaluation on B after exactly b CFD training episodes (95% Wilson "
              "intervals); one CFD evaluation episode is spent per training episode. Steps: CFD training control "
              "steps to the first winning evaluation, median [min, max] over the members that won one."]
-    for task, budgets in (("Task 1", BUDGETS), ("Task 2", TASK2_BUDGETS)):
-        rows = [(lb, a, r) for lb, a, r in records if setting_of(lb).budgets == budgets]
+    for task, budgets in ((1, BUDGETS), (2, TASK2_BUDGETS)):
+        rows = [(lb, a, r) for lb, a, r in records if setting_of(lb).task == task]
         if not rows:
             continue
-        if task == "Task 2":
+        if task == 2:
             lines += ["", "## Task 2", "", "From the Bvar^LO networks, on CFD Task 2: won after b episodes, the "
                       "evaluation after exactly b CFD training episodes reached all 4 evaluation points (Table 5's "
                       "won_eval); four CFD evaluation episodes are spent per training episode."]
@@ -1093,6 +1103,8 @@ stages:
              seeds_A-B), each finished job carried in OUT/fine_tune/unfinished and the cell archived
              whole once its 4 jobs finished; a stopped job's checkpoint is carried too, so it resumes
              on another machine
+             (re-test: python -m experiments.transfer retest bvar_lo/AGENT flies B and the 4 evaluation
+             points on c50_in200: OUT/retest, OUT/retest_task2)
   report     OUT/transfer.md (the study on one page, beside the CFD row from scratch: experiments.transfer_page),
              OUT/zero_shot.md and OUT/fine_tune.md with their figures, from the archives alone
 
@@ -1146,8 +1158,14 @@ def main(argv=None) -> int:
             for cell in a.cells:
                 if result_path(cell, a.solver, a.out, "retest").exists() and not a.force:
                     print(f"{cell} on {a.solver}: done ({result_path(cell, a.solver, a.out, 'retest')})")
-                    continue
-                print(f"written: {save(cell, a.solver, zero_shot(cell, a.solver, a.archive), a.out, 'retest')}", flush=True)
+                else:
+                    print(f"written: {save(cell, a.solver, zero_shot(cell, a.solver, a.archive), a.out, 'retest')}", flush=True)
+                if is_task2_fine_tuning(cell.split("/")[0]):  # Task 2: B above, and the 4 evaluation points
+                    if task2_path(cell, a.solver, "eval4", a.out, RETEST_TASK2).exists() and not a.force:
+                        print(f"{cell} on eval4 on {a.solver}: done ({task2_path(cell, a.solver, 'eval4', a.out, RETEST_TASK2)})")
+                        continue
+                    got = zero_shot_task2(cell, a.solver, "eval4", a.archive)
+                    print(f"written: {save_task2(got, a.out, RETEST_TASK2)}", flush=True)
         except (FileNotFoundError, FileFormatError, ConfigError) as err:
             print(f"error: {err}", file=sys.stderr)
             return 2

@@ -566,3 +566,34 @@ def test_reproduce_transfer_task2_fine_tuning_tiny_in_jobs_end_to_end(tmp_path, 
     capsys.readouterr()
     assert R.main(args) == 0
     assert "aerorl.train" not in capsys.readouterr().out  # nothing retrained
+
+
+def test_a_task2_cell_is_retested_on_b_and_on_its_4_evaluation_points(tmp_path, monkeypatch):
+    """retest: a fine-tuned Task 2 cell (bvar_lo/AGENT) flies B (OUT/retest, as a Task 1 cell) and its
+    4 evaluation points (OUT/retest_task2); a Task 1 cell flies B alone; a done re-test is kept."""
+    from experiments import transfer as X
+
+    flown = []
+
+    def b(cell, solver, archive):
+        flown.append((cell, "fixed"))
+        path = [[0.0, 0.0], [-0.02, 0.002]]
+        return {"cell": cell, "solver": solver, "tolerance": 1e-4, "target": [-0.02, 0.002], "commit": "abc", "cpu": "x",
+                "date": "d", "wall_s": 1.0, "trials": [{"member_seed": 0, "low_order_won": True, "low_order_return": 1.0,
+                                                        "cfd_won": True, "cfd_return": 1.0, "cfd_distance_to_B": 0.0,
+                                                        "cfd_path": path, "low_order_path": path}]}
+
+    def eval4(cell, solver, test_set, archive):
+        flown.append((cell, test_set))
+        return {"cell": cell, "solver": solver, "test_set": test_set, "trials": []}
+
+    monkeypatch.setattr(X, "zero_shot", b)
+    monkeypatch.setattr(X, "zero_shot_task2", eval4)
+    args = ["retest", "bvar_lo/sac", "tune-base/td3", "--archive", str(tmp_path / "ft"), "--out", str(tmp_path)]
+    assert X.main(args) == 0
+    assert flown == [("bvar_lo/sac", "fixed"), ("bvar_lo/sac", "eval4"), ("tune-base/td3", "fixed")]
+    assert (tmp_path / "retest" / "bvar_lo.sac.c50_in200.json").is_file()
+    assert (tmp_path / "retest_task2" / "bvar_lo.sac.c50_in200.eval4.json").is_file()
+    assert not (tmp_path / "retest_task2" / "tune-base.td3.c50_in200.eval4.json").exists()
+    flown.clear()
+    assert X.main(args) == 0 and flown == []
