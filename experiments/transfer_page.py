@@ -41,8 +41,9 @@ from experiments import stats
 from experiments.archive import DEFAULT_ARCHIVE
 from experiments.figures import CHORD, COLORS
 from experiments.paper import AGENTS
-from experiments.transfer import (BUDGETS, OUT, SOURCES, TASK2_BUDGETS, TASK2_SETS, ZERO_SHOT_CELLS, budget_record, closest_approach,
-                                  fine_tune_records, flight_summary, result_path, spread, task2_metrics, task2_path)
+from experiments.transfer import (BUDGETS, OUT, RETEST_TASK2, SOURCES, TASK2_BUDGETS, TASK2_SETS, ZERO_SHOT_CELLS,
+                                  budget_record, closest_approach, fine_tune_records, flight_summary, is_task2_fine_tuning,
+                                  result_path, spread, task2_metrics, task2_path)
 
 PAGE = "transfer.md"
 FINE_TUNED = "baseline"  # the fine-tuning label of the 20-seed Task 1 cells (experiments.transfer.FINE_TUNE)
@@ -185,18 +186,27 @@ def task2_zero_shot(out: Path) -> list:
     return lines
 
 
-def task2_fine_tuning(records: list) -> list:
+def task2_fine_tuning(out: Path, records: list) -> list:
+    from experiments.paper import load_paper
+
     lines = ["## Task 2, fine-tuning from the Bvar^LO networks", ""]
-    task2 = [(lb, a, r) for lb, a, r in records if lb.split("-")[0] == TASK2_SOURCE]
+    task2 = [(lb, a, r) for lb, a, r in records if is_task2_fine_tuning(lb)]
     if not task2:
         return lines + ["No fine-tuning cell from the Bvar^LO networks is archived (fine_tune/bvar_lo/AGENT.tar.xz)."]
+    paper = load_paper()
     lines += ["Won after N: the evaluation after exactly N CFD training episodes reached all 4 evaluation points "
-              "(Table 5's won_eval).", "",
-              "| agent | members | " + " | ".join(f"won after {x}" for x in TASK2_BUDGETS) + " | steps to first win |",
-              "|---|---|" + "---|" * len(TASK2_BUDGETS) + "---|"]
-    for _, a, r in task2:
-        lines.append(f"| {a} | {r['members']} | " + " | ".join(_count(r["won_after"].get(str(x)), r["members"])
-                                                             for x in TASK2_BUDGETS) + f" | {_first_wins(r, max(TASK2_BUDGETS))} |")
+              f"(Table 5's won_eval); re-tested once on {REFERENCE}, on the 4 evaluation points and on B.", "",
+              "| setting | agent | members | " + " | ".join(f"won after {x}" for x in TASK2_BUDGETS)
+              + f" | steps to first win | re-test on {REFERENCE}: eval4 | on B |",
+              "|---|---|---|" + "---|" * len(TASK2_BUDGETS) + "---|---|---|"]
+    for lb, a, r in task2:
+        ev = _json(task2_path(f"{lb}/{a}", REFERENCE, "eval4", out, RETEST_TASK2))
+        ev_txt = _count(task2_metrics(ev, paper)[0]["cfd_won"], len(ev["trials"])) if ev else "not run"
+        on_b = _json(result_path(f"{lb}/{a}", REFERENCE, out, "retest"))
+        b_txt = _count(flight_summary(on_b)["cfd_won"], len(on_b["trials"])) if on_b else "not run"
+        lines.append(f"| {lb} | {a} | {r['members']} | " + " | ".join(_count(r["won_after"].get(str(x)), r["members"])
+                                                                     for x in TASK2_BUDGETS)
+                     + f" | {_first_wins(r, max(TASK2_BUDGETS))} | {ev_txt} | {b_txt} |")
     return lines
 
 
@@ -281,7 +291,7 @@ def write(out: Path = OUT, row_archive: Path | None = DEFAULT_ARCHIVE, figures: 
              ". Per-file provenance: zero_shot.md, fine_tune.md, retest.md, zero_shot_task2.md; from scratch: "
              "../cfd_row/cfd_row.md.", ""]
     lines += task1_zero_shot(out) + [""] + task1_fine_tuning(out, tuned, scratch) + [""]
-    lines += task2_zero_shot(out) + [""] + task2_fine_tuning(records)
+    lines += task2_zero_shot(out) + [""] + task2_fine_tuning(out, records)
     if figures:
         p = won_fraction_figure(tuned, scratch, out / "img" / "transfer_won_fraction.png")
         if p is not None:

@@ -104,3 +104,30 @@ def test_a_bad_result_file_is_refused_naming_it(study, capsys):
     bad.write_text(json.dumps({"trials": "all of them"}))
     assert main(["--out", str(study), "--row-archive", str(study / "none"), "--no-figures"]) == 2
     assert "a list 'trials'" in capsys.readouterr().err
+
+
+def test_the_task2_fine_tuning_table_counts_an_evaluation_won_on_all_4_points(tmp_path):
+    """Task 2's table: won after N counts a member whose evaluation after N episodes reached all 4
+    points (an eval_won of 0.75 is no win); its re-test on the reference grid, on eval4 and on B."""
+    from experiments.transfer_page import write
+
+    out = tmp_path / "out"
+    cell = tmp_path / "runs" / "fine_tune" / "bvar_lo" / "td3" / "seeds_0-1"
+    cell.mkdir(parents=True)
+    (cell / rf.CONFIG).write_text("seed: 0\nmembers: 2\n")
+    # member 0: all 4 points from episode 5 on; member 1: 3 of 4 until episode 60, then all 4
+    for e, won in enumerate([lambda k: 1.0 if k >= 4 else 0.5, lambda k: 1.0 if k >= 59 else 0.75]):
+        m = rf.member_dir(cell, e, 2)
+        m.mkdir()
+        rf.write_results(m / rf.RESULTS, results("td3", e, True, 100.0, env="cfd_variable", episodes=100))
+        rf.write_eval(m / rf.EVAL, [(k, 120 * (k + 1), 80.0, 120, 100.0, won(k)) for k in range(100)])
+    pack_cell(cell.parent, out / "fine_tune" / "bvar_lo" / "td3.tar.xz")
+    retest = {"cell": "bvar_lo/td3", "solver": "c50_in200", "test_set": "eval4", "targets": [[0, 0]] * 4,
+              "trials": [{"low_order_won": [True] * 4, "cfd_won": [True] * 4}, {"low_order_won": [True] * 4,
+                                                                                "cfd_won": [True, False, True, True]}]}
+    (out / "retest_task2").mkdir(parents=True)
+    (out / "retest_task2" / "bvar_lo.td3.c50_in200.eval4.json").write_text(json.dumps(retest))
+    (row,) = [r for r in rows(write(out, None, figures=False), "bvar_lo") if r[1] == "td3"]
+    assert row[2] == "2" and [c.split(" ")[0] for c in row[3:7]] == ["1/2", "1/2", "1/2", "2/2"]
+    assert row[7] == "3900 [600, 7200] (2/2)"  # first wins on all 4 after episodes 5 and 60: 600 and 7200 steps
+    assert row[8].startswith("1/2") and row[9] == "not run"
