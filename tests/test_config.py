@@ -108,8 +108,8 @@ def test_every_key_of_conf_is_in_the_schema_and_its_defaults_pass(compose_cfg, a
 
 @pytest.mark.parametrize("preset", presets())
 def test_every_preset_passes_the_schema(compose_cfg, preset):
-    # transfer's mandatory init_from (its refusal without it: test_transfer.py)
-    cfg = compose_cfg(f"+experiment={preset}", *(["init_from=/a/run"] if preset == "transfer" else []))
+    # the transfer presets' mandatory init_from (its refusal without it: test_transfer.py)
+    cfg = compose_cfg(f"+experiment={preset}", *(["init_from=/a/run"] if preset in ("transfer", "transfer_task2") else []))
     assert unlisted(OmegaConf.to_container(cfg, resolve=True)) == []
     validate(cfg)
 

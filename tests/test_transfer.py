@@ -542,11 +542,13 @@ def test_reproduce_transfer_task2_fine_tuning_tiny_in_jobs_end_to_end(tmp_path, 
     """The real entry point on Task 2: a 4-member Bvar^LO source (2 low-order episodes), fine-tuned on
     a tiny CFD grid in 2 jobs of 2 members (2 CFD episodes, the 4-point evaluation after each),
     archived whole once both jobs finished, and reported in fine_tune.md's Task 2 table."""
+    import dataclasses
+
     from experiments import reproduce as R
     from experiments import transfer as X
 
     monkeypatch.setitem(X.SOURCES, "bvar_lo", ("bvar_lo", 0, 4))
-    monkeypatch.setitem(X.FINE_TUNE, "bvar_lo", X.FineTuning("bvar_lo", "transfer_task2", X.TASK2_BUDGETS, job_members=2))
+    monkeypatch.setitem(X.FINE_TUNE, "bvar_lo", dataclasses.replace(X.FINE_TUNE["bvar_lo"], job_members=2))
     tiny = {"cells_per_chord": 16, "nx": 64, "ny": 32, "levels": 2, "substeps": 1, "warmup_convective": 0.5,
             "center_x": 0.75, "diffusion": "explicit", "max_substeps": 24}
     over = [f"--override=env.cfd.solver.{k}={v}" for k, v in tiny.items()]
