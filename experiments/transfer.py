@@ -1080,6 +1080,8 @@ def reproduce(argv=None, pages=()) -> int:
                 archive_done()
     if "report" in stages and not a.dry_run:
         report(out)
+        report(out, RETEST)
+        task2_report(out)
         print(fine_tune_report(out))
         for page in pages:
             print(page(out))
@@ -1106,7 +1108,8 @@ stages:
              (re-test: python -m experiments.transfer retest bvar_lo/AGENT flies B and the 4 evaluation
              points on c50_in200: OUT/retest, OUT/retest_task2)
   report     OUT/transfer.md (the study on one page, beside the CFD row from scratch: experiments.transfer_page),
-             OUT/zero_shot.md and OUT/fine_tune.md with their figures, from the archives alone
+             OUT/zero_shot.md, retest.md, zero_shot_task2.md and fine_tune.md with their figures, from the
+             archives alone
 
     python -m experiments.reproduce transfer                       # everything
     python -m experiments.reproduce transfer --stages tune --variant lr1e4 --override agent.actor_lr=1e-4
