@@ -786,11 +786,11 @@ def fine_tune_commands(root: Path, label: str, agents=AGENT_NAMES, episodes: int
     src = Path(root).resolve() / "source" / src_label
     n_episodes = preset_value(ft.preset, "episodes") if episodes is None else int(episodes)
     base = Path(root).resolve() / "fine_tune"
-    jobs = fine_tune_jobs(label) or [(seed, seed + members - 1)]
+    jobs = fine_tune_jobs(label)
     cmds = []
-    for first, last in jobs:
+    for first, last in jobs or [(seed, seed + members - 1)]:
         for agent in todo:
-            run = base / name / agent if fine_tune_jobs(label) is None else job_dir(base, name, agent, first, last)
+            run = base / name / agent if jobs is None else job_dir(base, name, agent, first, last)
             k = last - first + 1
             if all((rf.member_dir(run, e, k) / rf.RESULTS).exists() for e in range(k)):
                 continue
