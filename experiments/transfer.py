@@ -438,21 +438,22 @@ def _read_partial(path: Path | None, key: dict) -> dict:
     return {"chunks": got["chunks"], "parts": got["parts"]}
 
 
-def _write_partial(path: Path, key: dict, done: dict, part: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({**key, "chunks": done["chunks"], "parts": [*done["parts"], part]}, separators=(",", ":")))
-    os.replace(tmp, path)
-
-
-def save_task2(data: dict, out: Path = OUT, folder: str = "zero_shot_task2") -> Path:
-    f = task2_path(data["cell"], data["solver"], data["test_set"], out, folder)
+def _write_json(f: Path, data: dict) -> Path:
+    """``data`` as compact JSON in ``f``, written whole or not at all (beside it, then renamed)."""
+    f = Path(f)
     f.parent.mkdir(parents=True, exist_ok=True)
     tmp = f.with_suffix(".tmp")
     tmp.write_text(json.dumps(data, separators=(",", ":")) + "\n")
     os.replace(tmp, f)
     return f
+
+
+def _write_partial(path: Path, key: dict, done: dict, part: dict) -> None:
+    _write_json(path, {**key, "chunks": done["chunks"], "parts": [*done["parts"], part]})
+
+
+def save_task2(data: dict, out: Path = OUT, folder: str = "zero_shot_task2") -> Path:
+    return _write_json(task2_path(data["cell"], data["solver"], data["test_set"], out, folder), data)
 
 
 def task2_metrics(r: dict, paper: dict) -> list:
@@ -525,12 +526,7 @@ def final_test_paths(trials: list[Path]) -> list:
 
 
 def save(cell: str, solver: str, data: dict, out: Path = OUT, folder: str = "zero_shot") -> Path:
-    f = result_path(cell, solver, out, folder)
-    f.parent.mkdir(parents=True, exist_ok=True)
-    tmp = f.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, separators=(",", ":")) + "\n")
-    os.replace(tmp, f)
-    return f
+    return _write_json(result_path(cell, solver, out, folder), data)
 
 
 def closest_approach(path, target) -> float:
