@@ -37,7 +37,9 @@ CFD_EPISODES = 500
 # job of that size, used to plan jobs before a deadline (--stop-after) until trials of the row
 # itself are measured.
 CFD_JOB_MEMBERS = {"cfd": 2, "bvar_cfd": 1}
-CFD_TRIAL_CORE_H = {"cfd": 1.12, "bvar_cfd": 3.0}  # bvar_cfd: 295,000 plate steps (4 evaluation episodes each), at 1 member
+# bvar_cfd: 270,066 plate control steps (500 episodes of 103 steps, 4 evaluation episodes after each, the
+# final test) at 24.5 ms each in a job of 1 (benchmarks/results/cfd_job_size_bvar_cfd.json)
+CFD_TRIAL_CORE_H = {"cfd": 1.12, "bvar_cfd": 1.84}
 ALL_TABLES = ("table2", "table3", "table4", "table5", "tableB1")
 
 # metric of each table: how a trial counts as won (see analysis.trial_metric)
