@@ -229,11 +229,12 @@ def _resume(learner: Learner, d: Path, args: dict) -> None:
     checkpoint.restore(d, plain, learner, learner.buffer, learner.agent.device, "a learn() checkpoint of this agent")
 
 
-def learn(agent, total_steps: int, *, callback: Callback | Sequence[Callback] | None = None, eval_env: Any = None,
-          eval_freq: int = 0, n_eval_episodes: int = 5, learning_starts: int = 1000, buffer_size: int = 100_000,
-          progress_bar: bool = False, tensorboard_log=None, log_interval: int = 100, checkpoint_dir=None,
-          checkpoint_freq: int = 10_000, resume: bool = False) -> Learner:
+def learn(agent, total_steps: int, *, callback: Callback | Sequence[Callback] | None, eval_env: Any, eval_freq: int,
+          n_eval_episodes: int, learning_starts: int, buffer_size: int, progress_bar: bool, tensorboard_log,
+          log_interval: int, checkpoint_dir, checkpoint_freq: int, resume: bool) -> Learner:
     """Train ``agent`` for ``total_steps`` more environment steps per member (see the module's text).
+    Every option is given: its default is :meth:`aerorl.agents.base.OffPolicyAgent.learn`'s, the one
+    public signature.
 
     ``eval_env``: an env, or a factory (one env per member; required for members > 1); default: a
     new env of the training env's Gymnasium id (``gymnasium.make(env.spec)``) when ``eval_freq`` > 0.
