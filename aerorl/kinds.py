@@ -327,6 +327,18 @@ def setting(default, kind: Check, in_conf: bool = True):
     return dataclasses.field(default=default, metadata={KIND: kind, IN_CONF: in_conf})
 
 
+def members_setting():
+    """The ``members`` field (E independent members trained side by side), declared once for the
+    agents' configuration and the run's top level, which sets the agent's (``members=``)."""
+    return setting(1, Integer(1, what="independent members of an ensemble"))
+
+
+def device_setting():
+    """The ``device`` field (a torch device), declared once for the agents' configuration and the
+    run's top level, which sets the agent's (``device=``)."""
+    return setting("cpu", Device())
+
+
 def _nested(f: dataclasses.Field):
     """The configuration dataclass of a field that holds one (a node of its own), else None."""
     factory = f.default_factory

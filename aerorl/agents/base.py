@@ -29,7 +29,7 @@ import torch
 from aerorl.agents.networks import Critics, EnsembleMLP, layer_params, mlp_backward, mlp_forward_saving
 from aerorl.agents.optim import MemberAdam
 from aerorl.errors import ConfigError, require
-from aerorl.kinds import Device, Integer, Number, Positive, Sizes, check_fields, setting
+from aerorl.kinds import Integer, Number, Positive, Sizes, check_fields, device_setting, members_setting, setting
 
 if TYPE_CHECKING:
     import gymnasium as gym
@@ -117,8 +117,8 @@ class AgentConfig:
     gamma: float = setting(0.99, Number(0.0, 1.0, hi_open=True, what="a discount factor"))
     tau: float = setting(0.005, Number(0.0, 1.0, lo_open=True, what="a Polyak coefficient"))
     batch_size: int = setting(64, Integer(1, what="transitions per gradient step"))
-    members: int = setting(1, Integer(1, what="independent members of an ensemble"))
-    device: str = setting("cpu", Device())
+    members: int = members_setting()
+    device: str = device_setting()
 
     # fields that the training configuration sets at its top level (members=, device=), not under agent.
     run_level = ("members", "device")

@@ -8,7 +8,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from aerorl.buffers.replay import BufferConfig
-from aerorl.kinds import CPUS, Boolean, Device, Integer, Optional, Text, check_fields, setting
+from aerorl.kinds import CPUS, Boolean, Integer, Optional, Text, check_fields, device_setting, members_setting, setting
 
 SEED_MAX = 2 ** 32 - 1
 
@@ -39,8 +39,8 @@ class TrainConfig:
     """
 
     seed: int = setting(0, Integer(0, SEED_MAX))
-    members: int = setting(1, Integer(1, what="independent members of an ensemble"))
-    device: str = setting("cpu", Device())
+    members: int = members_setting()
+    device: str = device_setting()
     threads: int = setting(1, Integer(0, CPUS, what="torch threads; 0 keeps torch's default; at most this machine's CPUs",
                                          hi_doc="CPUs"))
     episodes: int = setting(1000, Integer(1, what="training episodes per member"))
