@@ -236,8 +236,8 @@ def learn(agent, total_steps: int, *, callback: Callback | Sequence[Callback] | 
     Every option is given: its default is :meth:`aerorl.agents.base.OffPolicyAgent.learn`'s, the one
     public signature.
 
-    ``eval_env``: an env, or a factory (one env per member; required for members > 1); default: a
-    new env of the training env's Gymnasium id (``gymnasium.make(env.spec)``) when ``eval_freq`` > 0.
+    ``eval_env``: an env, or a factory (one env per member; required for members > 1); None: a new
+    env of the training env's Gymnasium id (``gymnasium.make(env.spec)``) when ``eval_freq`` > 0.
     ``log_interval``: gradient steps per ``updates/*`` TensorBoard point (0: none).
     """
     total_steps = _as_int(total_steps, "total_steps", 0)
