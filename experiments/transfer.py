@@ -315,8 +315,8 @@ def zero_shot(cell: str, solver: str, archive: Path = ARCHIVE, log=print) -> dic
 
 
 # ------------------------------------------------------------------ Task 2 (targets in the ring), zero-shot
-TASK2_SETS = ("eval4", "ood", "random100")
-RETEST_TASK2 = "retest_task2"  # OUT/retest_task2: fine-tuned Task 2 cells re-tested on their 4 evaluation points  # Table 5's evaluation points and random targets, Table B1's points
+TASK2_SETS = ("eval4", "ood", "random100")  # Table 5's evaluation points and random targets, Table B1's points
+RETEST_TASK2 = "retest_task2"  # OUT/retest_task2: fine-tuned Task 2 cells re-tested on their 4 evaluation points
 TASK2_CELLS = ("bvar_lo",)
 
 
@@ -1155,14 +1155,17 @@ def main(argv=None) -> int:
     if a.action == "retest":
         try:
             for cell in a.cells:
-                if result_path(cell, a.solver, a.out, "retest").exists() and not a.force:
-                    print(f"{cell} on {a.solver}: done ({result_path(cell, a.solver, a.out, 'retest')})")
+                on_b = result_path(cell, a.solver, a.out, RETEST[0])
+                if on_b.exists() and not a.force:
+                    print(f"{cell} on {a.solver}: done ({on_b})")
                 else:
-                    print(f"written: {save(cell, a.solver, zero_shot(cell, a.solver, a.archive), a.out, 'retest')}", flush=True)
-                if is_task2_fine_tuning(cell.split("/")[0]):  # Task 2: B above, and the 4 evaluation points
-                    if task2_path(cell, a.solver, "eval4", a.out, RETEST_TASK2).exists() and not a.force:
-                        print(f"{cell} on eval4 on {a.solver}: done ({task2_path(cell, a.solver, 'eval4', a.out, RETEST_TASK2)})")
-                        continue
+                    print(f"written: {save(cell, a.solver, zero_shot(cell, a.solver, a.archive), a.out, RETEST[0])}", flush=True)
+                if not is_task2_fine_tuning(cell.split("/")[0]):
+                    continue
+                eval4 = task2_path(cell, a.solver, "eval4", a.out, RETEST_TASK2)  # Task 2: also its 4 evaluation points
+                if eval4.exists() and not a.force:
+                    print(f"{cell} on eval4 on {a.solver}: done ({eval4})")
+                else:
                     got = zero_shot_task2(cell, a.solver, "eval4", a.archive)
                     print(f"written: {save_task2(got, a.out, RETEST_TASK2)}", flush=True)
         except (FileNotFoundError, FileFormatError, ConfigError) as err:
