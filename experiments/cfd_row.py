@@ -199,9 +199,9 @@ def retest_of(agent: str, trials, out: Path) -> dict | None:
     """The re-test on the reference grid of an agent's trials (OUT/retest/cfd.AGENT.c50_in200.json,
     written by ``python -m experiments.transfer retest``), matched to the row's trials by member
     seed and by the verdict and return of their own final test; None if it has not been run."""
-    from experiments.transfer import result_path
+    from experiments.transfer import RETEST_DIR, result_path
 
-    f = result_path(f"{ROW}/{agent}", RETEST_GRID, out, "retest")
+    f = result_path(f"{ROW}/{agent}", RETEST_GRID, out, RETEST_DIR)
     if not f.is_file():
         return None
     data = rf.read_json_object(f, "a re-test record")
@@ -335,7 +335,7 @@ def retest_plan(cells: Cells, archive: Path | None, out: Path = OUT) -> list[dic
     state (to run; done; stale: rerun with --force), its projected time, its command, where its
     result goes (``archive`` None: the trials are in a study root, to be archived first)."""
     from experiments.report import _rel
-    from experiments.transfer import result_path
+    from experiments.transfer import RETEST_DIR, result_path
 
     ms = ACCURACY[RETEST_GRID]["ms_per_plate_step"]
     plan = []
@@ -358,7 +358,7 @@ def retest_plan(cells: Cells, archive: Path | None, out: Path = OUT) -> list[dic
                    f"--archive {_rel(archive)} --out {_rel(out)}" + (" --force" if state.startswith("stale") else ""))
         plan.append({"agent": a, "policies": len(ts), "state": state, "episode_steps": steps,
                      "projected_s": len(ts) * steps * ms / 1000 + REFERENCE_INITIAL_FLOW_S,
-                     "result": _rel(result_path(f"{ROW}/{a}", RETEST_GRID, out, "retest")), "command": cmd})
+                     "result": _rel(result_path(f"{ROW}/{a}", RETEST_GRID, out, RETEST_DIR)), "command": cmd})
     return plan
 
 

@@ -41,7 +41,7 @@ from experiments import stats
 from experiments.archive import DEFAULT_ARCHIVE
 from experiments.figures import CHORD, COLORS
 from experiments.paper import AGENTS
-from experiments.transfer import (BUDGETS, OUT, RETEST_TASK2, SOURCES, STAGE_LABEL, TASK2_BUDGETS, TASK2_CELLS, TASK2_SETS,
+from experiments.transfer import (BUDGETS, OUT, RETEST_DIR, RETEST_TASK2, SOURCES, STAGE_LABEL, TASK2_BUDGETS, TASK2_CELLS, TASK2_SETS,
                                   ZERO_SHOT_CELLS,
                                   budget_record, closest_approach, fine_tune_records, flight_summary, is_task2_fine_tuning,
                                   result_path, spread, task2_metrics, task2_path)
@@ -149,7 +149,7 @@ def task1_fine_tuning(out: Path, tuned: dict, scratch: dict, zero: dict) -> list
         if rec and zs:
             near = spread([closest_approach(p, zs["target"]) / zs["tolerance"]
                            for p, w in zip(rec["final_test_paths"], rec["final_won"]) if p and w])
-        rt = _json(result_path(f"{FINE_TUNED}/{a}", REFERENCE, out, "retest"))
+        rt = _json(result_path(f"{FINE_TUNED}/{a}", REFERENCE, out, RETEST_DIR))
         z = flight_summary(rt) if rt else None
         lines.append(f"| {a} | {_first_wins(rec, horizon)} | {_first_wins(sc, horizon)} | {near} | "
                      f"{_count(z['cfd_won'], z['n']) if z else 'not run'} | {spread(z['closest']) if z else '-'} |")
@@ -197,7 +197,7 @@ def task2_fine_tuning(out: Path, records: list) -> list:
     for lb, a, r in task2:
         ev = _json(task2_path(f"{lb}/{a}", REFERENCE, "eval4", out, RETEST_TASK2))
         ev_txt = _count(task2_metrics(ev, paper)[0]["cfd_won"], len(ev["trials"])) if ev else "not run"
-        on_b = _json(result_path(f"{lb}/{a}", REFERENCE, out, "retest"))
+        on_b = _json(result_path(f"{lb}/{a}", REFERENCE, out, RETEST_DIR))
         b_txt = _count(flight_summary(on_b)["cfd_won"], len(on_b["trials"])) if on_b else "not run"
         lines.append(f"| {lb} | {a} | {r['members']} | " + " | ".join(_count(r["won_after"].get(str(x)), r["members"])
                                                                      for x in TASK2_BUDGETS)
