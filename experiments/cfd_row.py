@@ -26,7 +26,9 @@ episodes reported apart and left out); the cost (core-hours per trial and per ro
 wall times, beside the paper's "1,200 times" a low-order trial and our low-order trial's); which
 grid, solver generation, commit and CPU each job used; and the figures: Figure 14 (test
 trajectories, actions and action PDFs of the row over the Baseline's, per agent), the per-episode
-fraction of winning evaluations, Figure A1 where ``vorticity`` has drawn it.
+fraction of winning evaluations, Figure A1 where ``vorticity`` has drawn it. Into the default OUT, it
+also rewrites the row's paragraph in docs/results.md (its generated section: ``summary`` of
+cfd_row.json; experiments.results_doc).
 
 ``retest-plan`` lays out the re-test on c50_in200 as jobs, one per agent (every archived final
 policy of the agent flies one deterministic episode, all of them batched on one solver: the
@@ -62,6 +64,7 @@ from aerorl.errors import ConfigError, FileFormatError  # noqa: E402
 from experiments import stats  # noqa: E402
 from experiments.archive import DEFAULT_ARCHIVE, JOB_PROVENANCE  # noqa: E402
 from experiments.paper import AGENTS, CFD_EPISODES, load_paper  # noqa: E402
+from experiments.results_doc import RESULTS_MD, paragraph, splice  # noqa: E402
 
 ROW, TABLE, METRIC, BASELINE = "cfd", "table4", "won", "baseline"
 SEEDS = 20  # trials per agent (experiments.reproduce.DEFAULT_SEEDS)
@@ -199,6 +202,7 @@ def retest_of(agent: str, trials, out: Path) -> dict | None:
     """The re-test on the reference grid of an agent's trials (OUT/retest/cfd.AGENT.c50_in200.json,
     written by ``python -m experiments.transfer retest``), matched to the row's trials by member
     seed and by the verdict and return of their own final test; None if it has not been run."""
+    from experiments.report import _rel
     from experiments.transfer import RETEST_DIR, result_path
 
     f = result_path(f"{ROW}/{agent}", RETEST_GRID, out, RETEST_DIR)
@@ -214,7 +218,7 @@ def retest_of(agent: str, trials, out: Path) -> dict | None:
             per[t.seed] = bool(r["cfd_won"])
     won = sum(per.values())
     lo, hi = stats.wilson(won, len(per))
-    return {"file": str(f), "grid": data.get("solver"), "tested": len(per), "won": won, "ci": [lo, hi] if per else None,
+    return {"file": _rel(f), "grid": data.get("solver"), "tested": len(per), "won": won, "ci": [lo, hi] if per else None,
             "untested": len(trials) - len(per), "per_seed": per,
             "lost_there": sum(1 for t in trials if t.seed in per and t.won and not per[t.seed]),
             "won_there": sum(1 for t in trials if t.seed in per and not t.won and per[t.seed]),
@@ -422,6 +426,54 @@ def markdown(rep: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+COMMAND = "python -m experiments.cfd_row report"  # the command that writes docs/results.md's section on the row
+
+
+def _series(parts: list) -> str:
+    """'a, b and c'."""
+    return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " and " + parts[-1]
+
+
+def summary(rec: dict) -> str:
+    """docs/results.md's paragraph on the row (its generated section, experiments.results_doc), from the
+    record that ``report`` writes to OUT/cfd_row.json: trials so far, won on the training grid beside the
+    paper with Fisher's p, the re-test's verdicts, the sample-efficiency test, the cost per trial."""
+    ag, grid, ref = rec["agents"], rec["grid"], rec["retest_grid"]
+    run = [a for a in AGENTS if ag[a]["n"]]
+    if not run:
+        return paragraph(f"No trial of the row has finished yet (0 of its {len(AGENTS) * rec['seeds']}).")
+    n = sum(ag[a]["n"] for a in AGENTS)
+    named = (lambda a: "") if len(run) == len(AGENTS) else (lambda a: f"{a.upper()} ")  # noqa: E731
+    won = _series([f"{a.upper()} " + ("wins " if i == 0 else "") + (f"{ag[a]['won']}/{ag[a]['n']}" if ag[a]["n"] else "none yet")
+                   for i, a in enumerate(AGENTS)])
+    flagged = [a.upper() for a in run if ag[a]["flag"]]
+    text = ((f"The row, all {n} trials" if all(ag[a]["complete"] for a in AGENTS)
+             else f"So far, {n} of its {len(AGENTS) * rec['seeds']} trials")
+            + f": {won} on {grid} (the paper " + ", ".join(f"{named(a)}{ag[a]['paper_won']}/{ag[a]['paper_of']}" for a in run)
+            + "; Fisher p " + ", ".join(f"{named(a)}{_f(ag[a]['fisher_p'], '{:.3f}')}" for a in run)
+            + (f": {_series(flagged)} below the paper at 5%" if flagged else "") + ")")
+    rts = {a: ag[a]["retest"] for a in run}
+    if all(rt is None for rt in rts.values()):
+        text += f", not re-tested on {ref} yet"
+    elif all(rt and not rt["untested"] and not rt["lost_there"] and not rt["won_there"] for rt in rts.values()):
+        text += f", and every verdict stands when re-tested on {ref}"
+    else:
+        text += f"; re-tested on {ref}: " + _series([
+            f"{a.upper()} not yet" if rt is None else
+            f"{a.upper()} {rt['won']}/{rt['tested']}" + (f" ({rt['untested']} not re-tested)" if rt["untested"] else "")
+            for a, rt in rts.items()])
+    se = rec["sample_efficiency"]["agents"]
+    differ = [a.upper() for a in run if se[a]["significant"]]
+    text += ("; the steps to the first win " + (f"differ from the Baseline's for {_series(differ)}" if differ
+                                                 else "do not differ from the Baseline's")
+             + " (Mann-Whitney p " + ", ".join(f"{named(a)}{_f(se[a]['test']['p'], '{:.2f}')}" for a in run) + ")")
+    q, c = rec["cost"]["core_h_per_trial"], rec["cost"]
+    if q:
+        text += (f"; a trial costs {q['median']:.2f} core-hours (median of {q['n']} job{'s' if q['n'] != 1 else ''}), "
+                 f"as much as {_f(c['ratio'], '{:,.0f}')} low-order trials (the paper: {c['paper']['ratio']:,})")
+    return paragraph(text + ".")
+
+
 def _retest_lines(rep: dict) -> list:
     lines = ["", f"## Re-test on the reference grid {RETEST_GRID}", "",
              "One job per agent: every archived final policy of the agent flies one deterministic episode on "
@@ -526,6 +578,8 @@ def report(archive=None, root=None, baseline=DEFAULT_ARCHIVE, out: Path = OUT, f
     out.mkdir(parents=True, exist_ok=True)
     (out / "cfd_row.md").write_text(markdown(rep))
     (out / "cfd_row.json").write_text(json.dumps(_plain(rep), indent=1, allow_nan=True) + "\n")
+    if out.resolve() == OUT.resolve():  # the row's own report: its paragraph in docs/results.md follows it
+        splice(COMMAND, summary(json.loads((out / "cfd_row.json").read_text())), RESULTS_MD)
     return rep
 
 
@@ -633,7 +687,8 @@ def main(argv=None) -> int:
     try:
         if a.action == "report":
             rep = report(a.archive, a.root, a.baseline, a.out, not a.no_figures)
-            print(f"written: {a.out / 'cfd_row.md'}, {a.out / 'cfd_row.json'}")
+            print(f"written: {a.out / 'cfd_row.md'}, {a.out / 'cfd_row.json'}"
+                  + (f" and the row's section of {RESULTS_MD}" if a.out.resolve() == OUT.resolve() else ""))
             print(", ".join(f"{x} {rep['agents'][x]['finished']}/{SEEDS} trials, won {rep['agents'][x]['won']}"
                             for x in AGENTS))
         elif a.action == "retest-plan":

@@ -340,3 +340,47 @@ def test_the_in_process_replay_flies_as_the_server_and_keeps_the_vorticity(tiny_
     assert (rec["seed"], rec["steps"], rec["trial"]) == (0, [0, last], "cfd/sac/seeds_0-1/member_00")
     assert (tmp_path / "out" / "img" / "cfd_row_vorticity_sac_seed0.png").is_file()
     assert json.loads((tmp_path / "out" / "vorticity_sac_seed0.json").read_text())["episode_steps"] == last
+
+
+def test_the_rows_own_report_rewrites_its_paragraph_in_the_results_page(archive, tmp_path, monkeypatch):
+    """Into OUT, the report rewrites docs/results.md's section on the row (experiments.results_doc) from the
+    cfd_row.json it wrote; into another folder it leaves the page alone."""
+    from experiments import cfd_row, results_doc
+
+    out, doc = tmp_path / "out", tmp_path / "results.md"
+    text = f"# Results\n\nBy hand.\n\n{results_doc.begin(cfd_row.COMMAND)}stale figures\n{results_doc.END}\n\nBy hand too.\n"
+    doc.write_text(text)
+    monkeypatch.setattr(cfd_row, "RESULTS_MD", doc)
+    cfd_row.report(archive=archive, baseline=archive, out=tmp_path / "elsewhere", figures=False)
+    assert doc.read_text() == text
+    monkeypatch.setattr(cfd_row, "OUT", out)
+    cfd_row.report(archive=archive, baseline=archive, out=out, figures=False)
+    body = results_doc.section(cfd_row.COMMAND, doc)
+    assert doc.read_text() == text.replace("stale figures\n", body)
+    assert body == cfd_row.summary(json.loads((out / "cfd_row.json").read_text()))
+    # the fixture's row, by hand: DDPG 0/2 (Fisher p 1/231 against 20/20), no TD3, SAC 3/4 (p 5781/10626
+    # against 17/20); nothing re-tested; SAC's Mann-Whitney p 0.7 (DDPG has no win: no test); jobs of
+    # 1.0 core-hour per trial, 20 low-order trials
+    assert " ".join(body.split()) == (
+        "So far, 6 of its 60 trials: DDPG wins 0/2, TD3 none yet and SAC 3/4 on c50 (the paper DDPG 20/20, SAC "
+        f"17/20; Fisher p DDPG {1 / 231:.3f}, SAC {5781 / 10626:.3f}: DDPG below the paper at 5%), not re-tested on "
+        "c50_in200 yet; the steps to the first win do not differ from the Baseline's (Mann-Whitney p DDPG -, "
+        "SAC 0.70); a trial costs 1.00 core-hours (median of 3 jobs), as much as 20 low-order trials (the paper: 1,200).")
+
+
+def test_the_rows_paragraph_names_each_verdict_the_reference_grid_changes():
+    """summary() on a record whose SAC re-test lost one trial and left one untested, with every agent's
+    20 trials: the paragraph says so instead of 'every verdict stands'."""
+    from experiments.cfd_row import OUT, summary
+
+    rec = json.loads((OUT / "cfd_row.json").read_text())
+    for r in rec["agents"].values():
+        r["complete"], r["retest"] = True, dict(r["retest"] or {}, untested=0, lost_there=0, won_there=0, won=7, tested=20)
+    rec["agents"]["sac"]["retest"].update(lost_there=1, untested=1, won=6, tested=19)
+    rec["sample_efficiency"]["agents"]["td3"]["significant"] = True
+    text = " ".join(summary(rec).split())
+    n = sum(r["n"] for r in rec["agents"].values())
+    assert text.startswith(f"The row, all {n} trials: DDPG wins ")
+    assert "; re-tested on c50_in200: DDPG 7/20, TD3 7/20 and SAC 6/19 (1 not re-tested);" in text
+    assert "the steps to the first win differ from the Baseline's for TD3 (Mann-Whitney p " in text
+    assert "every verdict stands" not in text

@@ -131,3 +131,38 @@ def test_the_task2_fine_tuning_table_counts_an_evaluation_won_on_all_4_points(tm
     assert row[2] == "2" and [c.split(" ")[0] for c in row[3:7]] == ["1/2", "1/2", "1/2", "2/2"]
     assert row[7] == "3900 [600, 7200] (2/2)"  # first wins on all 4 after episodes 5 and 60: 600 and 7200 steps
     assert row[8].startswith("1/2") and row[9] == "not run"
+
+
+def test_the_from_scratch_paragraph_is_the_pages_and_the_results_pages(study, tmp_path, monkeypatch):
+    """transfer.md holds the paragraph that sets the fine-tuned cells beside the CFD row from scratch; the
+    study's own page (OUT, beside the study's archive) also rewrites docs/results.md's section with it,
+    and no other page does."""
+    from experiments import results_doc, transfer_page as tp
+
+    doc = tmp_path / "results.md"
+    text = f"By hand.\n\n{results_doc.begin(tp.COMMAND)}stale\n{results_doc.END}\nBy hand too.\n"
+    doc.write_text(text)
+    monkeypatch.setattr(tp, "RESULTS_MD", doc)
+    row = row_archive(tmp_path)
+    page = tp.write(study, row, figures=False)
+    assert doc.read_text() == text  # a page in another folder leaves docs/results.md alone
+    # by hand: from scratch (tests.test_cfd_row's archive) DDPG 0, 0, 0 of 2 and SAC 1, 1, 2 of 4 after
+    # 10, 25, 50; fine-tuned SAC 1, 2, 2 of 3; Fisher's p of the three SAC pairs
+    ps = [stats.fisher_p(k1, 3, k2, 4) for k1, k2 in ((1, 1), (2, 1), (2, 2))]
+    want = ("From scratch, the CFD row's trials so far (DDPG 2 and SAC 4 of 20 per agent) win 0/2, 0/2 and 0/2 (DDPG) "
+            "and 1/4, 1/4 and 2/4 (SAC) of their evaluations after 10, 25 and 50 CFD episodes, against 1/3, 2/3 and "
+            f"2/3 (SAC) fine-tuned; fine-tuned against from scratch, Fisher p {min(ps):.3f} to {max(ps):.3f} over the "
+            "budgets for SAC.")
+    para = tp.scratch_summary(*_tuned_and_scratch(study, row))
+    assert " ".join(para.split()) == want and f"\n{para}\n" in page
+    monkeypatch.setattr(tp, "OUT", study)
+    monkeypatch.setattr(tp, "DEFAULT_ARCHIVE", row)
+    tp.write(study, row, figures=False)
+    assert doc.read_text() == text.replace("stale\n", para)
+
+
+def _tuned_and_scratch(out, row):
+    from experiments.transfer import fine_tune_records
+    from experiments.transfer_page import FINE_TUNED, from_scratch
+
+    return {a: r for lb, a, r in fine_tune_records(out) if lb == FINE_TUNED}, from_scratch(row)
