@@ -64,7 +64,7 @@ from aerorl.errors import ConfigError, FileFormatError  # noqa: E402
 from experiments import stats  # noqa: E402
 from experiments.archive import DEFAULT_ARCHIVE, JOB_PROVENANCE  # noqa: E402
 from experiments.paper import AGENTS, CFD_EPISODES, load_paper  # noqa: E402
-from experiments.results_doc import RESULTS_MD, paragraph, splice  # noqa: E402
+from experiments.results_doc import RESULTS_MD, paragraph, series, splice  # noqa: E402
 
 ROW, TABLE, METRIC, BASELINE = "cfd", "table4", "won", "baseline"
 SEEDS = 20  # trials per agent (experiments.reproduce.DEFAULT_SEEDS)
@@ -429,11 +429,6 @@ def markdown(rep: dict) -> str:
 COMMAND = "python -m experiments.cfd_row report"  # the command that writes docs/results.md's section on the row
 
 
-def _series(parts: list) -> str:
-    """'a, b and c'."""
-    return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " and " + parts[-1]
-
-
 def summary(rec: dict) -> str:
     """docs/results.md's paragraph on the row (its generated section, experiments.results_doc), from the
     record that ``report`` writes to OUT/cfd_row.json: trials so far, won on the training grid beside the
@@ -444,27 +439,27 @@ def summary(rec: dict) -> str:
         return paragraph(f"No trial of the row has finished yet (0 of its {len(AGENTS) * rec['seeds']}).")
     n = sum(ag[a]["n"] for a in AGENTS)
     named = (lambda a: "") if len(run) == len(AGENTS) else (lambda a: f"{a.upper()} ")  # noqa: E731
-    won = _series([f"{a.upper()} " + ("wins " if i == 0 else "") + (f"{ag[a]['won']}/{ag[a]['n']}" if ag[a]["n"] else "none yet")
+    won = series([f"{a.upper()} " + ("wins " if i == 0 else "") + (f"{ag[a]['won']}/{ag[a]['n']}" if ag[a]["n"] else "none yet")
                    for i, a in enumerate(AGENTS)])
     flagged = [a.upper() for a in run if ag[a]["flag"]]
     text = ((f"The row, all {n} trials" if all(ag[a]["complete"] for a in AGENTS)
              else f"So far, {n} of its {len(AGENTS) * rec['seeds']} trials")
             + f": {won} on {grid} (the paper " + ", ".join(f"{named(a)}{ag[a]['paper_won']}/{ag[a]['paper_of']}" for a in run)
             + "; Fisher p " + ", ".join(f"{named(a)}{_f(ag[a]['fisher_p'], '{:.3f}')}" for a in run)
-            + (f": {_series(flagged)} below the paper at 5%" if flagged else "") + ")")
+            + (f": {series(flagged)} below the paper at 5%" if flagged else "") + ")")
     rts = {a: ag[a]["retest"] for a in run}
     if all(rt is None for rt in rts.values()):
         text += f", not re-tested on {ref} yet"
     elif all(rt and not rt["untested"] and not rt["lost_there"] and not rt["won_there"] for rt in rts.values()):
         text += f", and every verdict stands when re-tested on {ref}"
     else:
-        text += f"; re-tested on {ref}: " + _series([
+        text += f"; re-tested on {ref}: " + series([
             f"{a.upper()} not yet" if rt is None else
             f"{a.upper()} {rt['won']}/{rt['tested']}" + (f" ({rt['untested']} not re-tested)" if rt["untested"] else "")
             for a, rt in rts.items()])
     se = rec["sample_efficiency"]["agents"]
     differ = [a.upper() for a in run if se[a]["significant"]]
-    text += ("; the steps to the first win " + (f"differ from the Baseline's for {_series(differ)}" if differ
+    text += ("; the steps to the first win " + (f"differ from the Baseline's for {series(differ)}" if differ
                                                  else "do not differ from the Baseline's")
              + " (Mann-Whitney p " + ", ".join(f"{named(a)}{_f(se[a]['test']['p'], '{:.2f}')}" for a in run) + ")")
     q, c = rec["cost"]["core_h_per_trial"], rec["cost"]

@@ -31,6 +31,12 @@ def paragraph(text: str) -> str:
     return textwrap.fill(" ".join(text.split()), WIDTH, break_long_words=False, break_on_hyphens=False) + "\n"
 
 
+def series(parts: list) -> str:
+    """'a', 'a and b', 'a, b and c'; '' for none."""
+    parts = list(parts)
+    return ", ".join(parts[:-1]) + " and " + parts[-1] if len(parts) > 1 else "".join(parts)
+
+
 def _bounds(text: str, command: str, path) -> tuple[int, int]:
     """(start, stop) of COMMAND's section body in ``text``; FileFormatError naming ``path`` unless
     it holds exactly one such section, closed."""
@@ -41,7 +47,7 @@ def _bounds(text: str, command: str, path) -> tuple[int, int]:
                                     f"found {text.count(head)}")
     start = at + len(head)
     stop = text.find(END, start)
-    if stop < 0 or (stop > 0 and text[stop - 1] != "\n"):
+    if stop < 0 or text[stop - 1] != "\n" or "<!-- generated: " in text[start:stop]:
         raise FileFormatError(path, f"the generated section of `{command}` is not closed by a line {END!r}")
     return start, stop
 

@@ -35,6 +35,7 @@ def test_a_report_replaces_its_own_section_and_keeps_every_other_byte(tmp_path):
     (f"{rd.begin(CMD)}a\n{rd.END}\n{rd.begin(CMD)}b\n{rd.END}\n", "found 2"),
     (f"{rd.begin(CMD)}a section never closed\n", "not closed"),
     (f"{rd.begin(CMD)}closed mid-line {rd.END}\n", "not closed"),
+    (f"{rd.begin(CMD)}open\n{rd.begin('python -m experiments.other report')}b\n{rd.END}\n", "not closed"),
 ])
 def test_a_page_without_exactly_one_closed_section_is_refused_naming_it(tmp_path, text, problem):
     f = tmp_path / "results.md"
@@ -63,3 +64,7 @@ def test_the_committed_page_holds_the_rows_and_the_transfer_pages_committed_figu
     scratch = rd.section(transfer_page.COMMAND)
     assert scratch.startswith("From scratch, the CFD row's trials so far")
     assert f"\n{scratch}\n" in (transfer_page.OUT / transfer_page.PAGE).read_text()
+
+
+def test_a_series_reads_as_prose():
+    assert [rd.series(p) for p in ([], ["a"], ["a", "b"], ["a", "b", "c"])] == ["", "a", "a and b", "a, b and c"]
