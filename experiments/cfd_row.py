@@ -462,7 +462,8 @@ def summary(rec: dict) -> str:
     text += ("; the steps to the first win " + (f"differ from the Baseline's for {series(differ)}" if differ
                                                  else "do not differ from the Baseline's")
              + " (Mann-Whitney p " + ", ".join(f"{named(a)}{_f(se[a]['test']['p'], '{:.2f}')}" for a in run) + ")")
-    q, c = rec["cost"]["core_h_per_trial"], rec["cost"]
+    c = rec["cost"]
+    q = c["core_h_per_trial"]
     if q:
         text += (f"; a trial costs {q['median']:.2f} core-hours (median of {q['n']} job{'s' if q['n'] != 1 else ''}), "
                  f"as much as {_f(c['ratio'], '{:,.0f}')} low-order trials (the paper: {c['paper']['ratio']:,})")
@@ -572,9 +573,10 @@ def report(archive=None, root=None, baseline=DEFAULT_ARCHIVE, out: Path = OUT, f
                        for p in sorted((out / "img").glob("cfd_row_vorticity_*.png"))]
     out.mkdir(parents=True, exist_ok=True)
     (out / "cfd_row.md").write_text(markdown(rep))
-    (out / "cfd_row.json").write_text(json.dumps(_plain(rep), indent=1, allow_nan=True) + "\n")
+    record = json.dumps(_plain(rep), indent=1, allow_nan=True) + "\n"
+    (out / "cfd_row.json").write_text(record)
     if out.resolve() == OUT.resolve():  # the row's own report: its paragraph in docs/results.md follows it
-        splice(COMMAND, summary(json.loads((out / "cfd_row.json").read_text())), RESULTS_MD)
+        splice(COMMAND, summary(json.loads(record)), RESULTS_MD)
     return rep
 
 

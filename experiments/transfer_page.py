@@ -109,8 +109,8 @@ def scratch_summary(tuned: dict, scratch: dict, budgets=BUDGETS) -> str:
         return paragraph("The CFD row from scratch has no finished trial yet to set beside the fine-tuned cells.")
     run = [a for a in AGENTS if a in scratch]
     trials = series(f"{a.upper()} {scratch[a]['members']}" for a in run)
-    text = (f"From scratch, the CFD row's trials so far ({trials} of {SEEDS} per agent) win {counts(scratch, run)} of their evaluations after {series(map(str, budgets))} "
-            "CFD episodes")
+    text = (f"From scratch, the CFD row's trials so far ({trials} of {SEEDS} per agent) win {counts(scratch, run)} "
+            f"of their evaluations after {series(map(str, budgets))} CFD episodes")
     both = [a for a in run if a in tuned]
     ps = [stats.fisher_p(tuned[a]["won_after"][str(x)], tuned[a]["members"], scratch[a]["won_after"][str(x)],
                          scratch[a]["members"])
@@ -324,7 +324,8 @@ def write(out: Path = OUT, row_archive: Path | None = DEFAULT_ARCHIVE, figures: 
              ". Per-file provenance: zero_shot.md, fine_tune.md, retest.md, zero_shot_task2.md; from scratch: "
              "../cfd_row/cfd_row.md.", ""]
     lines += task1_zero_shot(out) + [""] + task1_fine_tuning(out, tuned, scratch, zero) + [""]
-    lines[-1:-1] = ["", scratch_summary(tuned, scratch).rstrip("\n")] if tuned or scratch else []
+    beside = scratch_summary(tuned, scratch)
+    lines[-1:-1] = ["", beside.rstrip("\n")] if tuned or scratch else []
     lines += task2_zero_shot(out) + [""] + task2_fine_tuning(out, records)
     if figures:
         p = won_fraction_figure(tuned, scratch, out / "img" / "transfer_won_fraction.png")
@@ -339,7 +340,7 @@ def write(out: Path = OUT, row_archive: Path | None = DEFAULT_ARCHIVE, figures: 
     out.mkdir(parents=True, exist_ok=True)
     (out / PAGE).write_text(text)
     if out.resolve() == OUT.resolve() and row_archive is not None and Path(row_archive).resolve() == DEFAULT_ARCHIVE.resolve():
-        splice(COMMAND, scratch_summary(tuned, scratch), RESULTS_MD)  # the study's own page: docs/results.md follows it
+        splice(COMMAND, beside, RESULTS_MD)  # the study's own page: docs/results.md follows it
     return text
 
 
