@@ -22,7 +22,7 @@ no ``policy.pt`` or ``networks.pt``; the analysis reads neither).
 had been trained there. Used by ``python -m experiments.reproduce ... --archive [DIR]``.
 
 Unfinished runs are carried too, where their checkpoint is small: ``carry`` packs the
-``checkpoint/`` (and the ``eval.csv`` files) of every run directory of an unfinished cell into
+``checkpoint/`` (and the ``eval.csv`` files, and a job's ``provenance.json``) of every run directory of an unfinished cell into
 ``ARCHIVE/unfinished/PRESET/AGENT[/seed_S].tar.xz`` when it is at most ``limit_mb`` (a CFD trial:
 agent, optimisers and a buffer of <= 500 episodes, up to ~2 MB packed; an ensemble of 20
 low-order members holds 20 buffers, 53 MB at episode 200 of 1000, and stays behind), and ``restore_unfinished`` puts it back
@@ -387,10 +387,13 @@ def _run_dirs(cell: Path, results: list[Path]) -> list[Path]:
 
 
 def _carry_files(d: Path) -> list[Path]:
+    """A run directory's checkpoint, its eval.csv files and a job's provenance.json (its starts so far,
+    so that a start on the next machine is added to them, not recorded alone)."""
     ck = d / CHECKPOINT
     if not (ck / rf.CHECKPOINT_META).exists():  # no checkpoint, or one being written
         return []
-    return sorted(f for f in ck.iterdir() if f.is_file()) + sorted(d.glob(rf.EVAL)) + sorted(d.glob(f"{rf.MEMBER_PREFIX}*/{rf.EVAL}"))
+    return (sorted(f for f in ck.iterdir() if f.is_file()) + sorted(d.glob(rf.EVAL))
+            + sorted(d.glob(f"{rf.MEMBER_PREFIX}*/{rf.EVAL}")) + sorted(d.glob(JOB_PROVENANCE)))
 
 
 def _read_checkpoint(d: Path, files: list[Path], tries: int = 5):

@@ -531,6 +531,10 @@ def _cost_lines(c: dict) -> list:
 
 def _job_lines(rep: dict) -> list:
     lines = ["", "## Which grid and solver each trial used (jobs)", "",
+             "From each job's provenance.json: commit, CPU, torch and uncommitted files are its last start's; "
+             "starts counts the starts it records. A job carried to a fresh machine before its checkpoint carried "
+             "its provenance.json with it (commit 2b232e5 and earlier) records only the starts from its last "
+             "restore on.", "",
              "| agent | job | trials | grid | solver version | commit | CPU | torch | starts | uncommitted files | "
              "wall [h] | core-h per trial |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for j in rep["cost"]["jobs"]:

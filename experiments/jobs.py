@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from aerorl import run_format as rf
+from aerorl.errors import FileFormatError
 from experiments.paper import CFD_JOB_MEMBERS, CFD_OVERRIDES, CONF_DIR, ROOT
 
 
@@ -239,7 +240,7 @@ def run_jobs(cmds: list[Command], slots: int, deadline: float | None, projected,
                     clock[slot] += need
                     continue
                 pre = (lambda s=slot: os.sched_setaffinity(0, {s})) if pin else None
-                write_job_provenance(c)
+                write_job_provenance(c, log)
                 proc = subprocess.Popen(c.argv, cwd=ROOT, start_new_session=True, preexec_fn=pre)
                 running[slot] = (c, proc, time.time())
             if dry_run:
@@ -277,16 +278,25 @@ def run_jobs(cmds: list[Command], slots: int, deadline: float | None, projected,
     return failed
 
 
-def write_job_provenance(c: Command) -> None:
-    """RUN_DIR/provenance.json of a job about to start (or to resume: the earlier starts are kept)."""
+def write_job_provenance(c: Command, log=print) -> None:
+    """RUN_DIR/provenance.json of a job about to start (or to resume: the earlier starts are kept, also
+    those of other machines, carried with the checkpoint). A file there that is not a job's provenance
+    is kept beside it as provenance.json.unreadable, said in the log, and the job starts a new record."""
     from experiments.archive import JOB_PROVENANCE, job_provenance
 
     c.job.mkdir(parents=True, exist_ok=True)
     f = c.job / JOB_PROVENANCE
-    try:
-        starts = json.loads(f.read_text()).get("starts", []) if f.exists() else []
-    except (OSError, ValueError, AttributeError):
-        starts = []
+    starts = []
+    if f.exists():
+        try:
+            starts = rf.read_json_object(f, "a job's provenance").get("starts", [])
+            if not isinstance(starts, list) or not all(isinstance(s, dict) for s in starts):
+                raise FileFormatError(f, "not a job's provenance: its 'starts' is not a list of mappings")
+        except FileFormatError as err:
+            kept = f.with_name(f.name + ".unreadable")
+            f.replace(kept)
+            log(f"{err}; kept as {kept}, and the job's earlier starts are not in its new provenance")
+            starts = []
     prov = job_provenance(c.seeds, c.job)
     f.write_text(json.dumps({**prov, "starts": [*starts, {k: prov[k] for k in ("commit", "cpu", "started", "uncommitted")}]},
                             indent=1) + "\n")

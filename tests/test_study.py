@@ -672,6 +672,40 @@ def test_carry_takes_a_finished_job_of_an_unfinished_cfd_cell_as_its_outputs(tmp
     assert (j0 / "member_01" / "results.json").exists() and (j1 / "checkpoint" / "trainer.json").exists()
 
 
+def test_a_job_carried_to_a_fresh_machine_keeps_its_earlier_starts(tmp_path):
+    """provenance.json travels with the carried checkpoint, so the start on the next machine is added
+    to the job's starts instead of replacing them; a provenance file that is not one is kept aside."""
+    from experiments import archive as AR
+    from experiments.jobs import Command, write_job_provenance
+
+    cell, arch = tmp_path / "root" / "cfd" / "ddpg", tmp_path / "arch"
+    job = cell / "seeds_0-1"
+    cmd = Command(["cfd"], ["ddpg"], [0, 1], [], job=job)
+    write_job_provenance(cmd)
+    first = json.loads((job / "provenance.json").read_text())["starts"]
+    assert len(first) == 1 and {"commit", "cpu", "started", "uncommitted"} == set(first[0])
+    (job / "checkpoint").mkdir()
+    (job / "checkpoint" / "trainer.json").write_text('{"episode": 140}')
+    for e in range(2):
+        (job / f"member_{e:02d}").mkdir()
+        (job / f"member_{e:02d}" / "eval.csv").write_text("episode,eval_return\n0,39.4\n")
+    cells = {("cfd", "ddpg"): (cell, [job / f"member_{e:02d}" / "results.json" for e in range(2)])}
+    [dest] = AR.carry(arch, cells)
+    with tarfile.open(dest) as tar:
+        assert "provenance.json" in tar.getnames()
+    shutil.rmtree(tmp_path / "root")  # the machine is lost
+    assert AR.restore_unfinished(arch, cells) == [job]
+    write_job_provenance(cmd)  # the job starts again on the fresh machine
+    starts = json.loads((job / "provenance.json").read_text())["starts"]
+    assert len(starts) == 2 and starts[0] == first[0]
+    (job / "provenance.json").write_text('{"starts": 3}')  # not a job's provenance: kept aside, said, not used
+    log = []
+    write_job_provenance(cmd, log.append)
+    assert (job / "provenance.json.unreadable").read_text() == '{"starts": 3}'
+    assert len(log) == 1 and "provenance.json" in log[0] and "'starts' is not a list of mappings" in log[0]
+    assert len(json.loads((job / "provenance.json").read_text())["starts"]) == 1
+
+
 def test_carry_limit_needs_archive(tmp_path):
     with pytest.raises(SystemExit):
         R.main(["table2", "--status", "--root", str(tmp_path), "--carry-limit", "4"])
