@@ -105,6 +105,32 @@ def machine_provenance() -> dict:
     return {"commit": commit, "cpu": cpu, "torch": torch}
 
 
+def cpu_family() -> str:
+    """The CPU family whose floating-point rounding a run's bytes hold for: vendor, family and model
+    from /proc/cpuinfo and torch's CPU capability (its kernels), e.g. ``AuthenticAMD family 25 model 1,
+    torch AVX2``; two machines whose model names read the same ("AMD EPYC") can differ here."""
+    import platform
+
+    import torch
+
+    info: dict = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if not key and info:
+                break  # the end of the first processor's block
+            if key in ("vendor_id", "cpu family", "model") and key not in info:
+                info[key] = value.strip()
+    except OSError:
+        pass
+    if len(info) == 3:
+        cpu = f"{info['vendor_id']} family {info['cpu family']} model {info['model']}"
+    else:
+        cpu = " ".join(x for x in (platform.machine(), platform.processor()) if x) or "unknown CPU"
+    return f"{cpu}, torch {torch.backends.cpu.get_cpu_capability()}"
+
+
 def job_provenance(seeds: list[int], run_dir: Path) -> dict:
     """Where and with what a CFD job runs: machine_provenance(), the files of the solver and of the
     package that differ from the commit (none for a clean checkout), the solver's version, the job's
@@ -119,7 +145,7 @@ def job_provenance(seeds: list[int], run_dir: Path) -> dict:
         dirty = sorted(line[3:] for line in dirty if line.strip())
     except (OSError, subprocess.SubprocessError):
         dirty = UNKNOWN
-    return {**machine_provenance(), "uncommitted": dirty, "solver_version": SOLVER_VERSION,
+    return {**machine_provenance(), "cpu_family": cpu_family(), "uncommitted": dirty, "solver_version": SOLVER_VERSION,
             "job": {"seeds": list(seeds), "members": len(seeds), "run_dir": Path(run_dir).name},
             "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 

@@ -298,5 +298,5 @@ def write_job_provenance(c: Command, log=print) -> None:
             log(f"{err}; kept as {kept}, and the job's earlier starts are not in its new provenance")
             starts = []
     prov = job_provenance(c.seeds, c.job)
-    f.write_text(json.dumps({**prov, "starts": [*starts, {k: prov[k] for k in ("commit", "cpu", "started", "uncommitted")}]},
+    f.write_text(json.dumps({**prov, "starts": [*starts, {k: prov[k] for k in ("commit", "cpu", "cpu_family", "started", "uncommitted")}]},
                             indent=1) + "\n")

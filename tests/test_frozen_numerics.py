@@ -75,27 +75,14 @@ UPDATE_VAR, FAMILY_VAR = "AERORL_FROZEN_UPDATE", "AERORL_FROZEN_FAMILY"
 
 # ------------------------------------------------------------------------------------ the key and the store
 def cpu_family() -> str:
-    """The CPU family whose floating-point rounding a stored byte comparison holds for."""
+    """The CPU family whose floating-point rounding a stored byte comparison holds for (the one a CFD
+    job's provenance records: experiments.archive.cpu_family)."""
     if os.environ.get(FAMILY_VAR):
         return os.environ[FAMILY_VAR]
-    import torch
+    sys.path.insert(0, str(ROOT))  # experiments/ is not part of the installed package
+    from experiments.archive import cpu_family as family
 
-    info: dict = {}
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            key = key.strip()
-            if not key and info:
-                break  # the end of the first processor's block
-            if key in ("vendor_id", "cpu family", "model") and key not in info:
-                info[key] = value.strip()
-    except OSError:
-        pass
-    if len(info) == 3:
-        cpu = f"{info['vendor_id']} family {info['cpu family']} model {info['model']}"
-    else:
-        cpu = " ".join(x for x in (platform.machine(), platform.processor()) if x) or "unknown CPU"
-    return f"{cpu}, torch {torch.backends.cpu.get_cpu_capability()}"
+    return family()
 
 
 def versions() -> dict:

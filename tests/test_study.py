@@ -4,6 +4,7 @@ synthetic run directories, restart/skip, a tiny end-to-end table, the parallel l
 import csv
 import json
 import os
+import re
 import shutil
 import sys
 import tarfile
@@ -683,7 +684,8 @@ def test_a_job_carried_to_a_fresh_machine_keeps_its_earlier_starts(tmp_path):
     cmd = Command(["cfd"], ["ddpg"], [0, 1], [], job=job)
     write_job_provenance(cmd)
     first = json.loads((job / "provenance.json").read_text())["starts"]
-    assert len(first) == 1 and {"commit", "cpu", "started", "uncommitted"} == set(first[0])
+    assert len(first) == 1 and {"commit", "cpu", "cpu_family", "started", "uncommitted"} == set(first[0])
+    assert re.fullmatch(r".+, torch \w+", first[0]["cpu_family"])  # e.g. AuthenticAMD family 25 model 1, torch AVX2
     (job / "checkpoint").mkdir()
     (job / "checkpoint" / "trainer.json").write_text('{"episode": 140}')
     for e in range(2):
