@@ -79,7 +79,8 @@ def cpu_family() -> str:
     job's provenance records: experiments.archive.cpu_family)."""
     if os.environ.get(FAMILY_VAR):
         return os.environ[FAMILY_VAR]
-    sys.path.insert(0, str(ROOT))  # experiments/ is not part of the installed package
+    if str(ROOT) not in sys.path:  # experiments/ is not part of the installed package
+        sys.path.insert(0, str(ROOT))
     from experiments.archive import cpu_family as family
 
     return family()
