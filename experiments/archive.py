@@ -22,9 +22,9 @@ no ``policy.pt`` or ``networks.pt``; the analysis reads neither).
 had been trained there. Used by ``python -m experiments.reproduce ... --archive [DIR]``.
 
 Unfinished runs are carried too, where their checkpoint is small: ``carry`` packs the
-``checkpoint/`` (and the ``eval.csv`` files, and a job's ``provenance.json``) of every run directory of an unfinished cell into
-``ARCHIVE/unfinished/PRESET/AGENT[/seed_S].tar.xz`` when it is at most ``limit_mb`` (a CFD trial:
-agent, optimisers and a buffer of <= 500 episodes, up to ~2 MB packed; an ensemble of 20
+``checkpoint/`` (and the ``eval.csv`` files, and a job's ``provenance.json``) of every run
+directory of an unfinished cell into ``ARCHIVE/unfinished/PRESET/AGENT[/seed_S].tar.xz`` when it
+is at most ``limit_mb`` (a CFD trial: agent, optimisers and a buffer of <= 500 episodes, up to ~2 MB packed; an ensemble of 20
 low-order members holds 20 buffers, 53 MB at episode 200 of 1000, and stays behind), and ``restore_unfinished`` puts it back
 where the run directory has no checkpoint, so that the next command resumes the run where the
 lost machine last checkpointed it (the trainer checks that the configuration is the same). A
@@ -90,19 +90,26 @@ def machine_provenance() -> dict:
                                 timeout=10).stdout.strip() or UNKNOWN
     except (OSError, subprocess.SubprocessError):
         commit = UNKNOWN
-    cpu = UNKNOWN
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        cpu = platform.processor() or UNKNOWN
+    info = _cpuinfo()
+    cpu = (platform.processor() or UNKNOWN) if info is None else info.get("model name", UNKNOWN)
     try:
         torch = metadata.version("torch")
     except metadata.PackageNotFoundError:
         torch = UNKNOWN
     return {"commit": commit, "cpu": cpu, "torch": torch}
+
+
+def _cpuinfo() -> dict | None:
+    """Each key of /proc/cpuinfo with its first value (the first processor's), or None where the
+    file cannot be read."""
+    info: dict = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
+    except OSError:
+        return None
+    return info
 
 
 def cpu_family() -> str:
@@ -113,18 +120,8 @@ def cpu_family() -> str:
 
     import torch
 
-    info: dict = {}
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            key = key.strip()
-            if not key and info:
-                break  # the end of the first processor's block
-            if key in ("vendor_id", "cpu family", "model") and key not in info:
-                info[key] = value.strip()
-    except OSError:
-        pass
-    if len(info) == 3:
+    info = _cpuinfo() or {}
+    if all(k in info for k in ("vendor_id", "cpu family", "model")):
         cpu = f"{info['vendor_id']} family {info['cpu family']} model {info['model']}"
     else:
         cpu = " ".join(x for x in (platform.machine(), platform.processor()) if x) or "unknown CPU"
