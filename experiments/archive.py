@@ -22,16 +22,16 @@ no ``policy.pt`` or ``networks.pt``; the analysis reads neither).
 had been trained there. Used by ``python -m experiments.reproduce ... --archive [DIR]``.
 
 Unfinished runs are carried too, where their checkpoint is small: ``carry`` packs the
-``checkpoint/`` (and the ``eval.csv`` files, and a job's ``provenance.json``) of every run
-directory of an unfinished cell into ``ARCHIVE/unfinished/PRESET/AGENT[/seed_S].tar.xz`` when it
-is at most ``limit_mb`` (a CFD trial: agent, optimisers and a buffer of <= 500 episodes, up to ~2 MB packed; an ensemble of 20
-low-order members holds 20 buffers, 53 MB at episode 200 of 1000, and stays behind), and ``restore_unfinished`` puts it back
-where the run directory has no checkpoint, so that the next command resumes the run where the
-lost machine last checkpointed it (the trainer checks that the configuration is the same). A
-finished cell's carried checkpoints are deleted when it is archived. TensorBoard events of the
-carried episodes are not kept. A single run (``seed_S``) that finishes before the rest of its cell
-is carried as its outputs (TRIAL_FILES, as in a finished cell's archive) in place of its last
-checkpoint, so that a lost machine does not send it back to that checkpoint.
+``checkpoint/`` (and the ``eval.csv`` files, and a job's ``provenance.json``) of every run directory
+of an unfinished cell into ``ARCHIVE/unfinished/PRESET/AGENT[/seed_S].tar.xz`` when it is at most
+``limit_mb`` (a CFD trial: agent, optimisers and a buffer of <= 500 episodes, up to ~2 MB packed; an
+ensemble of 20 low-order members holds 20 buffers, 53 MB at episode 200 of 1000, and stays behind),
+and ``restore_unfinished`` puts it back where the run directory has no checkpoint, so that the next
+command resumes the run where the lost machine last checkpointed it (the trainer checks that the
+configuration is the same). A finished cell's carried checkpoints are deleted when it is archived.
+TensorBoard events of the carried episodes are not kept. A single run (``seed_S``) that finishes
+before the rest of its cell is carried as its outputs (TRIAL_FILES, as in a finished cell's archive)
+in place of its last checkpoint, so that a lost machine does not send it back to that checkpoint.
 """
 
 from __future__ import annotations
