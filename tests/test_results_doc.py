@@ -62,7 +62,7 @@ def test_the_committed_page_holds_the_rows_and_the_transfer_pages_committed_figu
     rec = json.loads((cfd_row.OUT / "cfd_row.json").read_text())
     assert rd.section(cfd_row.COMMAND) == cfd_row.summary(rec)
     scratch = rd.section(transfer_page.COMMAND)
-    assert scratch.startswith("From scratch, the CFD row's trials so far")
+    assert scratch.startswith("From scratch, ")
     assert f"\n{scratch}\n" in (transfer_page.OUT / transfer_page.PAGE).read_text()
 
 

@@ -161,6 +161,21 @@ def test_the_from_scratch_paragraph_is_the_pages_and_the_results_pages(study, tm
     assert doc.read_text() == text.replace("stale\n", para)
 
 
+def test_the_from_scratch_paragraph_says_so_far_only_while_the_row_is_incomplete():
+    from experiments import transfer_page as tp
+
+    def rec(members, k10, k25, k50):
+        return {"members": members, "won_after": {"10": k10, "25": k25, "50": k50}}
+
+    whole = {"ddpg": rec(20, 0, 1, 1), "td3": rec(20, 1, 0, 1), "sac": rec(20, 0, 0, 0)}
+    para = " ".join(tp.scratch_summary({}, whole).split())
+    assert para == ("From scratch, all 60 of the CFD row's trials (DDPG 20, TD3 20 and SAC 20) win 0/20, 1/20 and "
+                    "1/20 (DDPG), 1/20, 0/20 and 1/20 (TD3) and 0/20, 0/20 and 0/20 (SAC) of their evaluations after "
+                    "10, 25 and 50 CFD episodes.")
+    for part in ({**whole, "sac": rec(18, 0, 0, 0)}, {a: whole[a] for a in ("ddpg", "td3")}):
+        assert " ".join(tp.scratch_summary({}, part).split()).startswith("From scratch, the CFD row's trials so far (")
+
+
 def _tuned_and_scratch(out, row):
     from experiments.transfer import fine_tune_records
     from experiments.transfer_page import FINE_TUNED, from_scratch
