@@ -109,7 +109,7 @@ def scratch_summary(tuned: dict, scratch: dict, budgets=BUDGETS) -> str:
         return paragraph("The CFD row from scratch has no finished trial yet to set beside the fine-tuned cells.")
     run = [a for a in AGENTS if a in scratch]
     trials = series(f"{a.upper()} {scratch[a]['members']}" for a in run)
-    complete = run == list(AGENTS) and all(scratch[a]["members"] == SEEDS for a in run)
+    complete = all(a in scratch and scratch[a]["members"] >= SEEDS for a in AGENTS)  # cfd_row's "complete", per agent
     which = (f"all {SEEDS * len(run)} of the CFD row's trials ({trials})" if complete
              else f"the CFD row's trials so far ({trials} of {SEEDS} per agent)")
     text = (f"From scratch, {which} win {counts(scratch, run)} "
